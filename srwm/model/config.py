@@ -1,0 +1,213 @@
+"""Model configuration: plain dataclasses, two named presets (``paper``, ``cpu``).
+
+Every width and count of every SR-WM module lives here, so a checkpoint can be
+rebuilt from ``dataclasses.asdict(config)`` alone. Nothing here is asserted
+against the paper's parameter totals; ``python -m srwm.model.summary`` counts
+them from the built modules.
+
+Time convention shared with the data windows: a chunk of ``chunk_len`` (H)
+actions is cut into ``num_segments`` (J) segments of ``segment_len = H / J``
+steps. History frames and future (boundary) frames are spaced one segment
+apart, so the LeWM predictor's unit step is one segment.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from types import MappingProxyType
+from dataclasses import dataclass, field
+
+#: The phase vocabulary, in label-id order (DESIGN §5). The head size is
+#: ``ModelConfig.num_phases`` and may exceed ``len(PHASES)``.
+PHASES: tuple[str, ...] = (
+    "approach",
+    "grasp",
+    "transport",
+    "align",
+    "release",
+    "complete",
+    "interact",
+    "transition",
+)
+
+#: Names of the five non-exchangeable predictive state components, in order.
+ROLES: tuple[str, ...] = ("gripper", "target", "goal", "relation", "phase")
+
+
+@dataclass
+class BackboneConfig:
+    """LeWM backbone: ViT encoder, CLS projector, AdaLN-zero causal predictor."""
+
+    image_size: int = 224
+    patch_size: int = 14
+    num_views: int = 2
+    embed_dim: int = 192
+    encoder_depth: int = 12
+    encoder_heads: int = 3
+    encoder_mlp_ratio: float = 4.0
+    projector_hidden: int = 2048
+    predictor_depth: int = 6
+    predictor_heads: int = 16
+    predictor_dim_head: int = 64
+    predictor_mlp_dim: int = 2048
+    max_frames: int = 16
+    dropout: float = 0.0
+
+
+@dataclass
+class EntityConfig:
+    """Soft entity encoder (N learned queries over multi-view patch tokens)."""
+
+    num_entities: int = 8
+    iterations: int = 3
+    heads: int = 4
+    mlp_ratio: float = 4.0
+    motion_dim: int = 32
+    # optional mask prior (eq. mask-prior)
+    lambda_seg: float = 1.0
+    drop_proposal_set: float = 0.2
+    drop_proposal: float = 0.2
+    drop_bias: float = 0.2
+
+
+@dataclass
+class InstructionConfig:
+    """Offline instruction encoder: learned word embedding + small transformer."""
+
+    vocab_size: int = 512
+    max_tokens: int = 24
+    depth: int = 2
+    heads: int = 4
+
+
+@dataclass
+class DynamicsConfig:
+    """Action encoder and gated role dynamics."""
+
+    action_encoder_depth: int = 2
+    depth: int = 3
+    heads: int = 4
+    mlp_ratio: float = 4.0
+    gate_bias_init: float = -1.0
+
+
+@dataclass
+class FlowConfig:
+    """Flow-matching action head."""
+
+    width: int = 384
+    depth: int = 6
+    heads: int = 6
+    mlp_ratio: float = 4.0
+    sample_steps: int = 10
+
+
+@dataclass
+class HeadsConfig:
+    """Semantic heads and stage-aware selector."""
+
+    readout_heads: int = 4
+    hidden: int = 256
+    selector_hidden: int = 256
+    stage_dim: int = 32
+    violation_threshold: float = 0.5
+
+
+@dataclass
+class ModelConfig:
+    name: str = "paper"
+    d_model: int = 192
+    action_dim: int = 7
+    state_dim: int = 8
+    chunk_len: int = 16
+    num_segments: int = 4
+    history: int = 3
+    max_leaves: int = 4
+    max_fixtures: int = 4
+    num_phases: int = 8
+    backbone: BackboneConfig = field(default_factory=BackboneConfig)
+    entity: EntityConfig = field(default_factory=EntityConfig)
+    instruction: InstructionConfig = field(default_factory=InstructionConfig)
+    dynamics: DynamicsConfig = field(default_factory=DynamicsConfig)
+    flow: FlowConfig = field(default_factory=FlowConfig)
+    heads: HeadsConfig = field(default_factory=HeadsConfig)
+
+    def __post_init__(self) -> None:
+        if self.chunk_len % self.num_segments:
+            raise ValueError(
+                f"chunk_len={self.chunk_len} must be divisible by num_segments={self.num_segments}"
+            )
+        if self.backbone.image_size % self.backbone.patch_size:
+            raise ValueError("image_size must be a multiple of patch_size")
+
+    @property
+    def segment_len(self) -> int:
+        return self.chunk_len // self.num_segments
+
+    @property
+    def patches_per_view(self) -> int:
+        g = self.backbone.image_size // self.backbone.patch_size
+        return g * g
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "ModelConfig":
+        d = dict(d)
+        subs = {
+            "backbone": BackboneConfig,
+            "entity": EntityConfig,
+            "instruction": InstructionConfig,
+            "dynamics": DynamicsConfig,
+            "flow": FlowConfig,
+            "heads": HeadsConfig,
+        }
+        for k, c in subs.items():
+            if k in d and isinstance(d[k], dict):
+                d[k] = c(**d[k])
+        return cls(**d)
+
+
+def paper_config() -> ModelConfig:
+    """Paper scale: ViT-Tiny (192-d, 12 layers, patch 14 at 224 px) + LeWM predictor."""
+    return ModelConfig(name="paper")
+
+
+def cpu_config() -> ModelConfig:
+    """Tiny model that trains on 2 CPU cores in minutes (2 cameras, 64x64 images)."""
+    return ModelConfig(
+        name="cpu",
+        d_model=64,
+        chunk_len=8,
+        num_segments=4,
+        history=2,
+        backbone=BackboneConfig(
+            image_size=64,
+            patch_size=8,
+            embed_dim=64,
+            encoder_depth=2,
+            encoder_heads=2,
+            encoder_mlp_ratio=2.0,
+            projector_hidden=128,
+            predictor_depth=2,
+            predictor_heads=2,
+            predictor_dim_head=32,
+            predictor_mlp_dim=128,
+        ),
+        entity=EntityConfig(num_entities=6, iterations=2, heads=2, mlp_ratio=2.0, motion_dim=16),
+        instruction=InstructionConfig(vocab_size=256, max_tokens=16, depth=1, heads=2),
+        dynamics=DynamicsConfig(action_encoder_depth=1, depth=1, heads=2, mlp_ratio=2.0),
+        flow=FlowConfig(width=64, depth=2, heads=2, mlp_ratio=2.0, sample_steps=5),
+        heads=HeadsConfig(readout_heads=2, hidden=64, selector_hidden=64, stage_dim=16),
+    )
+
+
+CONFIGS = MappingProxyType({"paper": paper_config, "cpu": cpu_config})
+
+
+def get_config(name: str) -> ModelConfig:
+    try:
+        return CONFIGS[name]()
+    except KeyError:
+        raise KeyError(f"unknown model config {name!r}; known: {sorted(CONFIGS)}") from None

@@ -1,0 +1,221 @@
+"""Patch-token augmentation, optional mask prior, and the soft entity encoder (paper §4.3)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from einops import rearrange, repeat
+from torch import nn
+
+from .config import EntityConfig
+from .layers import MLP, Attention
+
+GEOM_PER_VIEW = 5  # centre x, centre y, spread x, spread y, attention mass
+
+
+def patch_coordinates(grid: int, num_views: int, device=None) -> torch.Tensor:
+    """Normalised patch-centre coordinates in [0, 1] (x, y), tiled per view: (V * P, 2)."""
+    c = (torch.arange(grid, device=device, dtype=torch.float32) + 0.5) / grid
+    yy, xx = torch.meshgrid(c, c, indexing="ij")
+    xy = torch.stack([xx.flatten(), yy.flatten()], dim=-1)
+    return repeat(xy, "p c -> (v p) c", v=num_views)
+
+
+class PatchTokenAugmenter(nn.Module):
+    """Add normalised coordinates, view identity and temporal differences to patch tokens.
+
+    patch_tokens: (B, T, V, P, D) -> tokens (B, T, V*P, D), temporal differences (B, T, V*P, D).
+    The first frame's difference is zero.
+    """
+
+    def __init__(self, dim: int, num_views: int, grid: int, num_freqs: int = 8):
+        super().__init__()
+        self.grid = grid
+        self.num_views = num_views
+        self.register_buffer("freqs", 2.0 ** torch.arange(num_freqs).float() * torch.pi, persistent=False)
+        self.register_buffer("coords", patch_coordinates(grid, num_views), persistent=False)
+        self.norm = nn.LayerNorm(dim)
+        self.coord_proj = nn.Linear(4 * num_freqs, dim)
+        self.view_embed = nn.Parameter(torch.randn(num_views, dim) * 0.02)
+        self.diff_proj = nn.Linear(dim, dim)
+
+    def forward(self, patch_tokens: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        x = rearrange(patch_tokens, "b t v p d -> b t (v p) d")
+        diff = torch.cat([torch.zeros_like(x[:, :1]), x[:, 1:] - x[:, :-1]], dim=1)
+        ang = self.coords[..., None] * self.freqs  # (VP, 2, F)
+        fourier = rearrange(torch.cat([ang.sin(), ang.cos()], dim=-1), "n c f -> n (c f)")
+        view = repeat(self.view_embed, "v d -> (v p) d", p=self.grid**2)
+        tokens = self.norm(x) + self.coord_proj(fourier) + view + self.diff_proj(diff)
+        return tokens, diff
+
+
+@dataclass
+class SoftEntities:
+    """N exchangeable entity hypotheses for a batch of frames (leading dims ``*lead``)."""
+
+    appearance: torch.Tensor  # (*lead, N, D)
+    geometry: torch.Tensor  # (*lead, N, 5V)
+    motion: torch.Tensor  # (*lead, N, Dm)
+    confidence: torch.Tensor  # (*lead, N, 1) in (0, 1)
+    attention: torch.Tensor  # (*lead, N, V*P), rows sum to 1
+
+    @property
+    def vector(self) -> torch.Tensor:
+        """e = [appearance, geometry, motion, confidence]: (*lead, N, De)."""
+        return torch.cat([self.appearance, self.geometry, self.motion, self.confidence], dim=-1)
+
+    def permute(self, perm: torch.Tensor) -> "SoftEntities":
+        """Reorder the entity axis (dim -2) by ``perm`` (N,)."""
+        return SoftEntities(*(getattr(self, f).index_select(-2, perm) for f in self.__dataclass_fields__))
+
+    def map(self, fn) -> "SoftEntities":
+        return SoftEntities(*(fn(getattr(self, f)) for f in self.__dataclass_fields__))
+
+
+class MaskPrior(nn.Module):
+    """Proposal-to-patch affinities as an additive attention bias (eq. mask-prior).
+
+    Proposals are per-view masks in any order; their identities are not entity
+    addresses: each entity query softly picks proposals by content, so
+    ``M[n, i] = sum_p a[n, p] m[p, i]`` with ``a = softmax_p(q_n . k_p)``.
+    """
+
+    def __init__(self, dim: int, grid: int):
+        super().__init__()
+        self.grid = grid
+        self.norm = nn.LayerNorm(dim)
+        self.to_q = nn.Linear(dim, dim)
+        self.to_k = nn.Linear(dim, dim)
+
+    def patch_affinities(self, proposals: torch.Tensor) -> torch.Tensor:
+        """proposals (B, V, Pn, Hm, Wm) in [0, 1] -> (B, V*Pn, V*P), zero outside the proposal's view."""
+        b, v, pn = proposals.shape[:3]
+        m = F.adaptive_avg_pool2d(rearrange(proposals.float(), "b v n h w -> (b v n) 1 h w"), self.grid)
+        m = rearrange(m, "(b v n) 1 h w -> b v n (h w)", b=b, v=v)
+        eye = torch.eye(v, device=m.device, dtype=m.dtype)
+        m = torch.einsum("bvnp,vw->bvnwp", m, eye)
+        return rearrange(m, "b v n w p -> b (v n) (w p)")
+
+    def forward(
+        self,
+        queries: torch.Tensor,
+        tokens: torch.Tensor,
+        affinities: torch.Tensor,
+        proposal_mask: torch.Tensor,
+    ) -> torch.Tensor:
+        """queries (B, N, D), tokens (B, VP, D), affinities (B, Pt, VP), mask (B, Pt) -> M (B, N, VP)."""
+        w = affinities / affinities.sum(-1, keepdim=True).clamp_min(1e-6)
+        prop = torch.einsum("bpi,bid->bpd", w, tokens)
+        k = self.to_k(self.norm(prop))
+        q = self.to_q(queries)
+        logits = torch.einsum("bnd,bpd->bnp", q, k) * q.shape[-1] ** -0.5
+        logits = logits.masked_fill(~proposal_mask[:, None, :], float("-inf"))
+        any_valid = proposal_mask.any(-1)[:, None, None]
+        a = torch.where(any_valid, logits, torch.zeros_like(logits)).softmax(-1) * any_valid
+        return torch.einsum("bnp,bpi->bni", a, affinities)
+
+
+class EntityIteration(nn.Module):
+    """One round: queries cross-attend to all views' tokens (+bias), self-attend, MLP."""
+
+    def __init__(self, dim: int, heads: int, mlp_ratio: float):
+        super().__init__()
+        self.norm_q = nn.LayerNorm(dim)
+        self.norm_kv = nn.LayerNorm(dim)
+        self.cross = Attention(dim, heads)
+        self.norm_s = nn.LayerNorm(dim)
+        self.self_attn = Attention(dim, heads)
+        self.norm_m = nn.LayerNorm(dim)
+        self.mlp = MLP(dim, int(dim * mlp_ratio))
+
+    def forward(self, q, tokens, bias=None, return_weights=False):
+        out = self.cross(self.norm_q(q), self.norm_kv(tokens), bias=bias, return_weights=return_weights)
+        out, w = out if return_weights else (out, None)
+        q = q + out
+        q = q + self.self_attn(self.norm_s(q))
+        q = q + self.mlp(self.norm_m(q))
+        return q, w
+
+
+class SoftEntityEncoder(nn.Module):
+    """N learned queries iteratively cross-attend to multi-view patch tokens.
+
+    One softmax over the patches of *all* views per query, so views compete for
+    a shared set of hypotheses. tokens: (B, V*P, D), diff: (B, V*P, D);
+    optional proposals (B, V, Pn, Hm, Wm) with mask (B, V, Pn) -> SoftEntities (B, N, ...).
+    """
+
+    def __init__(self, cfg: EntityConfig, dim: int, num_views: int, grid: int):
+        super().__init__()
+        self.cfg = cfg
+        self.num_views = num_views
+        self.grid = grid
+        self.queries = nn.Parameter(torch.randn(cfg.num_entities, dim) * dim**-0.5)
+        self.iterations = nn.ModuleList([EntityIteration(dim, cfg.heads, cfg.mlp_ratio) for _ in range(cfg.iterations)])
+        self.mask_prior = MaskPrior(dim, grid)
+        self.motion = MLP(dim, dim, cfg.motion_dim)
+        self.confidence = nn.Sequential(nn.LayerNorm(dim), nn.Linear(dim, 1))
+        self.out_norm = nn.LayerNorm(dim)
+        self.register_buffer("coords", patch_coordinates(grid, num_views), persistent=False)
+
+    @property
+    def entity_dim(self) -> int:
+        return self.queries.shape[1] + GEOM_PER_VIEW * self.num_views + self.cfg.motion_dim + 1
+
+    def _drop_proposals(self, affinities: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Training-time dropout of whole proposal sets and single proposals."""
+        b = mask.shape[0]
+        keep_set = torch.rand(b, 1, device=mask.device) >= self.cfg.drop_proposal_set
+        keep_one = torch.rand(mask.shape, device=mask.device) >= self.cfg.drop_proposal
+        return affinities, mask & keep_set & keep_one
+
+    def geometry(self, attention: torch.Tensor) -> torch.Tensor:
+        """attention (B, N, V*P) -> per-view centre, spread, mass (B, N, 5V)."""
+        a = rearrange(attention, "b n (v p) -> b n v p", v=self.num_views)
+        xy = rearrange(self.coords, "(v p) c -> v p c", v=self.num_views)
+        mass = a.sum(-1, keepdim=True)
+        w = a / mass.clamp_min(1e-6)
+        centre = torch.einsum("bnvp,vpc->bnvc", w, xy)
+        var = torch.einsum("bnvp,bnvpc->bnvc", w, (xy[None, None] - centre[..., None, :]) ** 2)
+        g = torch.cat([centre, var.clamp_min(1e-8).sqrt(), mass], dim=-1)
+        return rearrange(g, "b n v c -> b n (v c)")
+
+    def forward(
+        self,
+        tokens: torch.Tensor,
+        diff: torch.Tensor,
+        proposals: torch.Tensor | None = None,
+        proposal_mask: torch.Tensor | None = None,
+        lambda_seg: float | None = None,
+    ) -> SoftEntities:
+        b = tokens.shape[0]
+        lam = self.cfg.lambda_seg if lambda_seg is None else float(lambda_seg)
+        use_prior = proposals is not None and lam != 0.0
+        if use_prior:
+            aff = self.mask_prior.patch_affinities(proposals)
+            pmask = (
+                torch.ones(aff.shape[:2], dtype=torch.bool, device=aff.device)
+                if proposal_mask is None
+                else rearrange(proposal_mask.bool(), "b v n -> b (v n)")
+            )
+            lam_b = torch.full((b, 1, 1, 1), lam, device=tokens.device, dtype=tokens.dtype)
+            if self.training:
+                aff, pmask = self._drop_proposals(aff, pmask)
+                lam_b = lam_b * (torch.rand(b, 1, 1, 1, device=tokens.device) >= self.cfg.drop_bias)
+        q = self.queries.expand(b, -1, -1)
+        weights = None
+        for i, it in enumerate(self.iterations):
+            bias = None
+            if use_prior:
+                bias = lam_b * rearrange(self.mask_prior(q, tokens, aff, pmask), "b n i -> b 1 n i")
+            q, weights = it(q, tokens, bias=bias, return_weights=i == len(self.iterations) - 1)
+        appearance = self.out_norm(q)
+        return SoftEntities(
+            appearance=appearance,
+            geometry=self.geometry(weights),
+            motion=self.motion(torch.einsum("bni,bid->bnd", weights, diff)),
+            confidence=torch.sigmoid(self.confidence(q)),
+            attention=weights,
+        )

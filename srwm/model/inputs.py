@@ -1,0 +1,66 @@
+"""The model's input batch: a dataclass of tensors, built from LeRobot-style feature dicts.
+
+Time layout (see ``config``): T history frames ending at the current frame t,
+spaced one action segment apart; the chunk A_t = (a_t .. a_{t+H-1}); J future
+frames at the segment boundaries t + segment_len * j, j = 1..J.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields, replace
+
+import torch
+
+CAMERA_KEYS = ("observation.images.image", "observation.images.image2")
+
+
+@dataclass
+class ModelInputs:
+    images: torch.Tensor  # (B, T, V, 3, H, W) uint8 or float in [0, 1]
+    state: torch.Tensor  # (B, T, 8) proprioception
+    instruction_ids: torch.Tensor  # (B, L) int64, see InstructionVocabulary
+    instruction_mask: torch.Tensor  # (B, L) bool
+    actions: torch.Tensor | None = None  # (B, H, 7) expert chunk (training)
+    past_actions: torch.Tensor | None = None  # (B, T-1, segment_len, 7) actions between history frames
+    future_images: torch.Tensor | None = None  # (B, J, V, 3, H, W) frames at segment boundaries (training)
+    future_state: torch.Tensor | None = None  # (B, J, 8)
+    negative_actions: torch.Tensor | None = None  # (B, Nn, H, 7) hard negatives (training)
+    proposals: torch.Tensor | None = None  # (B, T, V, Pn, Hm, Wm) optional mask proposals in [0, 1]
+    proposal_mask: torch.Tensor | None = None  # (B, T, V, Pn) bool, True = proposal present
+
+    @property
+    def batch_size(self) -> int:
+        return self.images.shape[0]
+
+    def to(self, device) -> "ModelInputs":
+        return replace(
+            self,
+            **{f.name: getattr(self, f.name).to(device) for f in fields(self) if getattr(self, f.name) is not None},
+        )
+
+    @classmethod
+    def from_features(cls, d: dict, camera_keys: tuple[str, ...] = CAMERA_KEYS) -> "ModelInputs":
+        """Build from a dict with DESIGN §5 names.
+
+        ``observation.images.*`` (B, T, 3, H, W) are stacked in ``camera_keys`` order;
+        ``observation.state`` (B, T, 8); ``instruction_ids`` / ``instruction_mask``;
+        optional ``action`` (B, H, 7), ``past_action``, ``future.observation.images.*``,
+        ``future.observation.state``, ``negative_action``, ``proposals``, ``proposal_mask``.
+        """
+        images = torch.stack([d[k] for k in camera_keys], dim=2)
+        future = None
+        if all(f"future.{k}" in d for k in camera_keys):
+            future = torch.stack([d[f"future.{k}"] for k in camera_keys], dim=2)
+        return cls(
+            images=images,
+            state=d["observation.state"],
+            instruction_ids=d["instruction_ids"],
+            instruction_mask=d["instruction_mask"].bool(),
+            actions=d.get("action"),
+            past_actions=d.get("past_action"),
+            future_images=future,
+            future_state=d.get("future.observation.state"),
+            negative_actions=d.get("negative_action"),
+            proposals=d.get("proposals"),
+            proposal_mask=d.get("proposal_mask"),
+        )

@@ -1,0 +1,137 @@
+"""Task-conditioned role binding (paper §4.4, eq. binding).
+
+Five separately parameterised, non-exchangeable queries bind exchangeable soft
+entities: b_{r,n} = softmax_n(q_r . k(e_n) / sqrt(d) + u_r . g_n), z_r = sum_n b_{r,n} v(e_n).
+
+* gripper: query from proprioception;
+* target / goal: queries pooled from the instruction tokens (separate pools);
+* relation: query from gripper-target and target-goal interaction features
+  (role states and bound geometries);
+* phase: query from the role history over the last ``history`` frames.
+
+Every role is a sum over entities, so permuting entities leaves roles unchanged.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from einops import rearrange, repeat
+from torch import nn
+
+from .config import ROLES
+from .entities import SoftEntities
+from .layers import MLP, Attention, AttentionPool
+
+
+@dataclass
+class RoleState:
+    tokens: torch.Tensor  # (B, T, R, D)
+    binding: torch.Tensor  # (B, T, R, N) binding weights, rows sum to 1
+    geometry: torch.Tensor  # (B, T, R, 5V) binding-weighted entity geometry
+    patch_attention: torch.Tensor  # (B, T, R, V*P) role attention over patches (b @ entity attention)
+
+
+class RoleBinder(nn.Module):
+    """(entities (B, T, N, ...), instruction (B, L, D), proprio (B, T, S)) -> RoleState with R = len(roles)."""
+
+    def __init__(
+        self,
+        dim: int,
+        entity_dim: int,
+        geom_dim: int,
+        state_dim: int,
+        heads: int,
+        history: int,
+        roles: tuple[str, ...] = ROLES,
+    ):
+        super().__init__()
+        unknown = set(roles) - set(ROLES)
+        if unknown:
+            raise ValueError(f"unknown roles {sorted(unknown)}")
+        self.roles = tuple(r for r in ROLES if r in roles)
+        self.dim = dim
+        self.history = history
+        self.norm_e = nn.LayerNorm(entity_dim)
+        self.to_k = nn.Linear(entity_dim, dim)
+        self.to_v = nn.Linear(entity_dim, dim)
+        self.base = nn.ParameterDict({r: nn.Parameter(torch.randn(dim) * 0.02) for r in self.roles})
+        self.geom_bias = nn.ParameterDict({r: nn.Parameter(torch.zeros(geom_dim)) for r in self.roles})
+        self.out = nn.ModuleDict({r: nn.Linear(dim, dim) for r in self.roles})
+        if "gripper" in self.roles:
+            self.proprio = MLP(state_dim, dim, dim)
+        for r in ("target", "goal"):
+            if r in self.roles:
+                self.add_module(f"{r}_pool", AttentionPool(dim, heads))
+                self.add_module(f"{r}_query", MLP(dim, dim, dim))
+        if "relation" in self.roles:
+            self.relation_query = MLP(4 * dim + 2 * geom_dim, 2 * dim, dim)
+        if "phase" in self.roles:
+            hist_roles = [r for r in self.roles if r != "phase"]
+            self.history_role_embed = nn.Parameter(torch.randn(len(hist_roles), dim) * 0.02)
+            self.history_age_bias = nn.Parameter(torch.zeros(history))
+            self.history_norm = nn.LayerNorm(dim)
+            self.history_attn = Attention(dim, heads)
+            self.phase_query = MLP(dim, dim, dim)
+
+    def _bind(self, role, q, k, v, geom, attention):
+        logits = torch.einsum("nkd,nd->nk", k, q) * self.dim**-0.5 + geom @ self.geom_bias[role]
+        b = logits.softmax(-1)
+        z = torch.einsum("nk,nkd->nd", b, v) + self.out[role](q)
+        return z, b, torch.einsum("nk,nkg->ng", b, geom), torch.einsum("nk,nki->ni", b, attention)
+
+    def _phase_history(self, hist: torch.Tensor) -> torch.Tensor:
+        """hist (B, T, R', D) -> per-frame aggregate of the last ``history`` frames (B, T, D)."""
+        b, t, r, _ = hist.shape
+        w = self.history
+        keys = hist + self.history_role_embed[None, None]
+        keys = rearrange(self.history_norm(keys), "b t r d -> b (t r) d")
+        q = repeat(self.base["phase"], "d -> b t d", b=b, t=t)
+        s = torch.arange(t, device=hist.device)
+        src = repeat(s, "t -> (t r)", r=r)
+        age = s[:, None] - src[None, :]  # (T, T*R'): how many frames back each key is
+        allowed = (age >= 0) & (age < w)
+        bias = self.history_age_bias[age.clamp(0, w - 1)].masked_fill(~allowed, float("-inf"))
+        return q + self.history_attn(q, keys, bias=bias[None, None])
+
+    def forward(
+        self,
+        entities: SoftEntities,
+        proprio: torch.Tensor,
+        instruction: torch.Tensor | None = None,
+        instruction_mask: torch.Tensor | None = None,
+    ) -> RoleState:
+        b, t = proprio.shape[:2]
+        flat = entities.map(lambda x: rearrange(x, "b t n d -> (b t) n d"))
+        e = self.norm_e(flat.vector)
+        k, v = self.to_k(e), self.to_v(e)
+        geom, att = flat.geometry, flat.attention
+        bt = k.shape[0]
+        out: dict[str, tuple] = {}
+        if "gripper" in self.roles:
+            q = self.base["gripper"] + self.proprio(rearrange(proprio, "b t s -> (b t) s"))
+            out["gripper"] = self._bind("gripper", q, k, v, geom, att)
+        for r in ("target", "goal"):
+            if r in self.roles:
+                pooled = getattr(self, f"{r}_pool")(instruction, instruction_mask)[:, 0]
+                q = self.base[r] + getattr(self, f"{r}_query")(pooled)
+                q = repeat(q, "b d -> (b t) d", t=t)
+                out[r] = self._bind(r, q, k, v, geom, att)
+        if "relation" in self.roles:
+            zero_d = k.new_zeros(bt, self.dim)
+            zero_g = k.new_zeros(bt, geom.shape[-1])
+            zg, gg = (out["gripper"][0], out["gripper"][2]) if "gripper" in out else (zero_d, zero_g)
+            zt, gt = (out["target"][0], out["target"][2]) if "target" in out else (zero_d, zero_g)
+            zo, go = (out["goal"][0], out["goal"][2]) if "goal" in out else (zero_d, zero_g)
+            feats = torch.cat([zg * zt, zt * zo, zg - zt, zt - zo, gg - gt, gt - go], dim=-1)
+            q = self.base["relation"] + self.relation_query(feats)
+            out["relation"] = self._bind("relation", q, k, v, geom, att)
+        if "phase" in self.roles:
+            hist = torch.stack([out[r][0] for r in self.roles if r != "phase"], dim=1)
+            hist = rearrange(hist, "(b t) r d -> b t r d", b=b)
+            q = rearrange(self.phase_query(self._phase_history(hist)), "b t d -> (b t) d") + self.base["phase"]
+            out["phase"] = self._bind("phase", q, k, v, geom, att)
+        stack = [torch.stack([out[r][i] for r in self.roles], dim=1) for i in range(4)]
+        tokens, binding, geometry, patch = (rearrange(x, "(b t) r d -> b t r d", b=b) for x in stack)
+        return RoleState(tokens=tokens, binding=binding, geometry=geometry, patch_attention=patch)

@@ -1,0 +1,134 @@
+"""Stage-aware semantic selector (eq. semantic-score), predictive uncertainty u_k, earliest violation j_k.
+
+Kept apart from the world model (a planning cost, stable-worldmodel style): it
+reads only the semantic head outputs of K candidate rollouts, so every
+variant and baseline shares it.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+from einops import rearrange
+from torch import nn
+
+from .config import PHASES, HeadsConfig
+
+CARRY_PHASES = ("transport", "align")
+
+
+def _binary_entropy(p: torch.Tensor) -> torch.Tensor:
+    p = p.clamp(1e-6, 1 - 1e-6)
+    return -(p * p.log() + (1 - p) * (1 - p).log()) / math.log(2.0)
+
+
+def predictive_uncertainty(heads: dict[str, torch.Tensor]) -> torch.Tensor:
+    """Mean normalised entropy of the predicted semantics over boundaries 1..J: (..., M, ...) -> (...), in [0, 1]."""
+    parts = []
+    for key in ("contact", "grasp", "conjunction"):
+        parts.append(_binary_entropy(torch.sigmoid(heads[key][..., 1:])).unsqueeze(-1))
+    for key in ("establish", "preserve", "fixture_state"):
+        parts.append(_binary_entropy(torch.sigmoid(heads[key][..., 1:, :])))
+    parts.append(_binary_entropy(torch.sigmoid(heads["phase_valid"])).unsqueeze(-1))
+    logp = heads["phase"][..., 1:, :].log_softmax(-1)
+    ent = -(logp.exp() * logp).sum(-1) / math.log(logp.shape[-1])
+    parts.append(ent.unsqueeze(-1))
+    return torch.cat(parts, dim=-1).mean(dim=(-1, -2))
+
+
+def earliest_violation(
+    heads: dict[str, torch.Tensor],
+    threshold: float = 0.5,
+    leaf_mask: torch.Tensor | None = None,
+    phases: tuple[str, ...] = PHASES,
+) -> torch.Tensor:
+    """0-based index of the first segment whose end boundary shows a violation; J where none.
+
+    A boundary j >= 1 is violated by: an invalid phase transition; a predicate
+    established at j-1 and not preserved at j; a grasp lost while the phase is
+    transport or align; a fixture state undone (true at j-1, false at j).
+    heads: logits with boundary axis M = J + 1 at dim -1 (scalars) / -2 (vectors);
+    leaf_mask: (..., L) bool. Returns (...) int64.
+    """
+    t = threshold
+    inval = torch.sigmoid(heads["phase_valid"]) < t  # (..., J)
+    est = torch.sigmoid(heads["establish"])
+    pres = torch.sigmoid(heads["preserve"])
+    undone = (est[..., :-1, :] >= t) & (pres[..., 1:, :] < t)
+    if leaf_mask is not None:
+        undone = undone & leaf_mask[..., None, :].bool()
+    grasp = torch.sigmoid(heads["grasp"])
+    phase = heads["phase"][..., 1:, :].argmax(-1)
+    carry_ids = [phases.index(p) for p in CARRY_PHASES if p in phases]
+    carrying = torch.zeros_like(phase, dtype=torch.bool)
+    for c in carry_ids:
+        carrying |= phase == c
+    dropped = (grasp[..., :-1] >= t) & (grasp[..., 1:] < t) & carrying
+    fix = torch.sigmoid(heads["fixture_state"])
+    fix_undone = ((fix[..., :-1, :] >= t) & (fix[..., 1:, :] < t)).any(-1)
+    bad = inval | undone.any(-1) | dropped | fix_undone  # (..., J)
+    j = bad.shape[-1]
+    idx = torch.arange(j, device=bad.device).expand_as(bad)
+    return torch.where(bad, idx, torch.full_like(idx, j)).min(-1).values
+
+
+@dataclass
+class Selection:
+    scores: torch.Tensor  # (B, K)
+    uncertainty: torch.Tensor  # (B, K) u_k
+    violation_segment: torch.Tensor  # (B, K) j_k in [0, J]; J = no predicted violation
+    best: torch.Tensor  # (B,) argmax_k score
+
+
+class StageAwareSelector(nn.Module):
+    """MLP over [stage_t, stage_{t+H}, phase_t, phase_{t+H}, p_contact, p_grasp, p_establish,
+    p_preserve, p_conjunction, p_fixture, p_phase_valid (all per boundary), u_k] -> S_k.
+
+    heads: dict of (B, K, M, ...) logits (M = J + 1) -> scores (B, K).
+    """
+
+    def __init__(self, cfg: HeadsConfig, num_segments: int, max_leaves: int, max_fixtures: int, num_phases: int):
+        super().__init__()
+        self.threshold = cfg.violation_threshold
+        j = num_segments
+        dim_in = 2 * cfg.stage_dim + 2 * num_phases + j * (2 + 2 * max_leaves + 1 + max_fixtures + 1) + 1
+        self.mlp = nn.Sequential(
+            nn.LayerNorm(dim_in),
+            nn.Linear(dim_in, cfg.selector_hidden),
+            nn.GELU(),
+            nn.Linear(cfg.selector_hidden, cfg.selector_hidden),
+            nn.GELU(),
+            nn.Linear(cfg.selector_hidden, 1),
+        )
+
+    def features(self, heads: dict[str, torch.Tensor], uncertainty: torch.Tensor) -> torch.Tensor:
+        sig = torch.sigmoid
+        phase = heads["phase"].softmax(-1)
+        parts = [
+            heads["stage"][..., 0, :],
+            heads["stage"][..., -1, :],
+            phase[..., 0, :],
+            phase[..., -1, :],
+            sig(heads["contact"][..., 1:]),
+            sig(heads["grasp"][..., 1:]),
+            rearrange(sig(heads["establish"][..., 1:, :]), "... m l -> ... (m l)"),
+            rearrange(sig(heads["preserve"][..., 1:, :]), "... m l -> ... (m l)"),
+            sig(heads["conjunction"][..., 1:]),
+            rearrange(sig(heads["fixture_state"][..., 1:, :]), "... m f -> ... (m f)"),
+            sig(heads["phase_valid"]),
+            uncertainty[..., None],
+        ]
+        return torch.cat(parts, dim=-1)
+
+    def forward(self, heads: dict[str, torch.Tensor]) -> torch.Tensor:
+        return self.mlp(self.features(heads, predictive_uncertainty(heads)))[..., 0]
+
+    def select(self, heads: dict[str, torch.Tensor], leaf_mask: torch.Tensor | None = None) -> Selection:
+        u = predictive_uncertainty(heads)
+        scores = self.mlp(self.features(heads, u))[..., 0]
+        if leaf_mask is not None and leaf_mask.dim() == 2:
+            leaf_mask = leaf_mask[:, None]
+        j = earliest_violation(heads, self.threshold, leaf_mask)
+        return Selection(scores=scores, uncertainty=u, violation_segment=j, best=scores.argmax(-1))

@@ -1,0 +1,360 @@
+"""SR-WM and the baselines as one composition: backbone -> state -> dynamics -> heads -> selector, + FM head.
+
+Every variant shares the LeWM backbone (and its objective), the FM action head,
+the semantic heads and the selector; only the state construction differs:
+
+* ``RoleStateModel``: soft entities -> role binder -> typed gated dynamics (SR-WM and the
+  Table 5 role rungs, which keep a subset of the five roles);
+* ``SlotStateModel``: soft entities used directly as exchangeable instance slots;
+* ``LatentStateModel``: the monolithic LeWM latent, rolled out by the LeWM predictor.
+
+Inference per replan: ``encode`` -> ``generate`` (K candidates) -> ``score``
+(rollout + heads + selector) -> ``repair`` if a violation is predicted.
+``forward`` computes everything the eleven training losses need.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+import torch
+from einops import rearrange, repeat
+from torch import nn
+
+from .backbone import BackboneOutput, LeWMBackbone
+from .config import ROLES, ModelConfig
+from .dynamics import ActionEncoder, GatedStateDynamics
+from .entities import GEOM_PER_VIEW, PatchTokenAugmenter, SoftEntities, SoftEntityEncoder
+from .flow_matching import FlowMatchingHead
+from .heads import SemanticHeads
+from .inputs import ModelInputs
+from .instruction import InstructionEncoder
+from .roles import RoleBinder
+from .selector import Selection, StageAwareSelector
+
+
+@dataclass
+class FrameStates:
+    tokens: torch.Tensor  # (B, T, S, D) state tokens per frame
+    extras: dict = field(default_factory=dict)  # per-frame diagnostics, leading dims (B, T)
+
+
+@dataclass
+class Encoding:
+    """Everything a replan needs about the current observation."""
+
+    z: torch.Tensor  # (B, S, D) state Z_t
+    cond: torch.Tensor  # (B, Nc, D) FM condition tokens (state + instruction)
+    cond_mask: torch.Tensor  # (B, Nc) bool
+    leaves: torch.Tensor  # (B, L_max, D) leaf embeddings for the per-leaf heads
+    instruction: torch.Tensor | None  # (B, L, D)
+    instruction_mask: torch.Tensor | None  # (B, L)
+    history_latents: torch.Tensor  # (B, T, D) LeWM latents of the history
+    history_actions: torch.Tensor  # (B, T-1, D) embedded past segments
+    extras: dict = field(default_factory=dict)
+
+    def expand(self, k: int) -> "Encoding":
+        """Repeat every per-sample tensor K times: leading B -> B*K (candidate-major within a sample)."""
+
+        def rep(x):
+            return None if x is None else repeat(x, "b ... -> (b k) ...", k=k)
+
+        return dataclasses.replace(
+            self,
+            **{f.name: rep(getattr(self, f.name)) for f in dataclasses.fields(self) if f.name != "extras"},
+            extras={},
+        )
+
+
+class WorldModel(nn.Module):
+    """Shared skeleton; subclasses implement ``frame_states``, ``predict_states``, ``state_condition``."""
+
+    variant: str = "base"
+
+    def __init__(self, config: ModelConfig, uses_instruction: bool, num_state_types: int | None):
+        super().__init__()
+        self.config = config
+        d = config.d_model
+        bc = config.backbone
+        self.uses_instruction = uses_instruction
+        self.backbone = LeWMBackbone(bc, config.segment_len, config.action_dim)
+        self.latent_to_model = nn.Identity() if bc.embed_dim == d else nn.Linear(bc.embed_dim, d)
+        if uses_instruction:
+            self.instruction = InstructionEncoder(config.instruction, d)
+            self.instruction_type = nn.Parameter(torch.zeros(d))
+        self.heads = SemanticHeads(
+            config.heads, d, num_state_types, config.max_leaves, config.max_fixtures, config.num_phases, uses_instruction
+        )
+        self.selector = StageAwareSelector(
+            config.heads, config.num_segments, config.max_leaves, config.max_fixtures, config.num_phases
+        )
+        self.fm_head = FlowMatchingHead(config.flow, config.action_dim, config.chunk_len, d)
+
+    # ---- variant hooks -------------------------------------------------------------------------
+    def frame_states(self, bb: BackboneOutput, inputs_state, instruction, instruction_mask, proposals, proposal_mask, lambda_seg) -> FrameStates:
+        raise NotImplementedError
+
+    def predict_states(self, enc: Encoding, z0: torch.Tensor, actions: torch.Tensor):
+        """z0 (B', S, D), actions (B', H, A), enc already expanded to B' -> ((B', J, S, D), gates or None)."""
+        raise NotImplementedError
+
+    def state_condition(self, z: torch.Tensor, history_latents: torch.Tensor) -> torch.Tensor:
+        """State part of the FM condition: (B, S', D)."""
+        return z
+
+    # ---- encoding ------------------------------------------------------------------------------
+    def encode_instruction(self, ids, mask):
+        if not self.uses_instruction:
+            return None, None
+        return self.instruction(ids, mask), mask.bool()
+
+    def embed_past_actions(self, past_actions: torch.Tensor | None, b: int, t: int, like: torch.Tensor) -> torch.Tensor:
+        """(B, T-1, segment_len, A) or None (zeros) -> (B, T-1, D_backbone)."""
+        if past_actions is None:
+            past_actions = like.new_zeros(b, t - 1, self.config.segment_len, self.config.action_dim)
+        return self.backbone.action_embedder(past_actions.to(like.dtype))
+
+    def _encoding(self, frames: FrameStates, latents, hist_act, instr, imask, t_index: int) -> Encoding:
+        z = frames.tokens[:, t_index]
+        b = z.shape[0]
+        hist = latents[:, : t_index + 1][:, -self.config.history :]
+        state_cond = self.state_condition(z, hist)
+        cond, cond_mask = state_cond, torch.ones(state_cond.shape[:2], dtype=torch.bool, device=z.device)
+        if instr is not None:
+            cond = torch.cat([state_cond, instr + self.instruction_type], dim=1)
+            cond_mask = torch.cat([cond_mask, imask], dim=1)
+        leaves = self.heads.leaf_context(b, instr, imask)
+        extras = {k: v[:, t_index] for k, v in frames.extras.items()}
+        return Encoding(z, cond, cond_mask, leaves, instr, imask, hist, hist_act, extras)
+
+    def encode(self, inputs: ModelInputs, lambda_seg: float | None = None) -> Encoding:
+        """Current state Z_t from the T history frames: images (B, T, V, 3, H, W)."""
+        b, t = inputs.images.shape[:2]
+        bb = self.backbone.encode(inputs.images)
+        instr, imask = self.encode_instruction(inputs.instruction_ids, inputs.instruction_mask)
+        frames = self.frame_states(
+            bb, inputs.state, instr, imask, inputs.proposals, inputs.proposal_mask, lambda_seg
+        )
+        hist_act = self.embed_past_actions(inputs.past_actions, b, t, bb.latent)
+        return self._encoding(frames, bb.latent, hist_act, instr, imask, t - 1)
+
+    # ---- prediction, semantics, selection ------------------------------------------------------
+    def rollout(self, enc: Encoding, actions: torch.Tensor):
+        """actions (B, K, H, A) -> states (B, K, J+1, S, D) (index 0 = Z_t) and gates (B, K, J, S, D) or None."""
+        b, k = actions.shape[:2]
+        e = enc.expand(k)
+        pred, gates = self.predict_states(e, e.z, rearrange(actions, "b k h a -> (b k) h a"))
+        states = torch.cat([e.z[:, None], pred], dim=1)
+        states = rearrange(states, "(b k) m s d -> b k m s d", b=b)
+        if gates is not None:
+            gates = rearrange(gates, "(b k) j s d -> b k j s d", b=b)
+        return states, gates
+
+    def semantics(self, enc: Encoding, states: torch.Tensor) -> dict[str, torch.Tensor]:
+        """states (B, K, M, S, D) -> head logits, each (B, K, M, ...) (phase_valid: (B, K, M-1))."""
+        b, k = states.shape[:2]
+        leaves = repeat(enc.leaves, "b l d -> (b k) l d", k=k)
+        out = self.heads(rearrange(states, "b k m s d -> (b k) m s d"), leaves)
+        return {name: rearrange(v, "(b k) ... -> b k ...", b=b) for name, v in out.items()}
+
+    def score(self, enc: Encoding, actions: torch.Tensor, leaf_mask: torch.Tensor | None = None):
+        """actions (B, K, H, A) -> (Selection, heads, states)."""
+        states, _ = self.rollout(enc, actions)
+        heads = self.semantics(enc, states)
+        return self.selector.select(heads, leaf_mask), heads, states
+
+    def generate(self, enc: Encoding, num_candidates: int = 4, steps: int | None = None, seeds=None, prefix=None, prefix_mask=None):
+        """K chunks (B, K, H, A) from independent per-candidate noise, one batched FM call."""
+        return self.fm_head.sample(enc.cond, enc.cond_mask, num_candidates, steps, seeds, prefix, prefix_mask)
+
+    def suffix_mask(self, violation_segment: torch.Tensor) -> torch.Tensor:
+        """(B,) first violated segment j* -> prefix mask (B, H): True on the retained segments < j*."""
+        steps = torch.arange(self.config.chunk_len, device=violation_segment.device)
+        return steps[None] < (violation_segment[:, None] * self.config.segment_len)
+
+    def repair(self, enc: Encoding, chunk: torch.Tensor, violation_segment: torch.Tensor, num_candidates: int = 1, steps=None, seeds=None):
+        """Resample the suffix from segment j* of ``chunk`` (B, H, A); the prefix stays exactly pinned."""
+        return self.generate(enc, num_candidates, steps, seeds, prefix=chunk, prefix_mask=self.suffix_mask(violation_segment))
+
+    @torch.no_grad()
+    def replan(self, inputs: ModelInputs, num_candidates: int = 4, steps: int | None = None, seeds=None, lambda_seg=None) -> dict:
+        enc = self.encode(inputs, lambda_seg)
+        cands = self.generate(enc, num_candidates, steps, seeds)
+        sel, heads, _ = self.score(enc, cands)
+        best = cands[torch.arange(cands.shape[0]), sel.best]
+        return {"candidates": cands, "selection": sel, "heads": heads, "chunk": best}
+
+    # ---- training ------------------------------------------------------------------------------
+    def forward(self, inputs: ModelInputs, repair_prob: float = 0.5, lambda_seg: float | None = None) -> dict:
+        """Training pass over history + future frames. Returns every tensor the eleven losses need:
+
+        lewm_pred / lewm_target (B, T+J-1, Db), lewm_latents (B, T+J, Db);
+        dyn_pred / dyn_target (B, J, S, D) (target is the encoder's state on the observed future);
+        heads: dict (B, J+1, ...) for the expert chunk; score_pos (B,), score_neg (B, Nn);
+        fm_velocity / fm_target (B, H, A), fm_act_mask / fm_suffix_mask (B, H);
+        role variants also: binding (B, R, N), role_patch_attention (B, R, V*P), role_geometry (B, R, 5V) at t.
+        """
+        cfg = self.config
+        if inputs.actions is None or inputs.future_images is None:
+            raise ValueError("training forward needs actions and future_images")
+        b, t = inputs.images.shape[:2]
+        j = cfg.num_segments
+        images = torch.cat([inputs.images, inputs.future_images.to(inputs.images.dtype)], dim=1)
+        fstate = inputs.future_state if inputs.future_state is not None else inputs.state[:, -1:].expand(-1, j, -1)
+        state = torch.cat([inputs.state, fstate], dim=1)
+        proposals, pmask = inputs.proposals, inputs.proposal_mask
+        if proposals is not None:
+            if pmask is None:
+                pmask = torch.ones(proposals.shape[:4], dtype=torch.bool, device=proposals.device)
+            proposals = torch.cat([proposals, proposals.new_zeros(b, j, *proposals.shape[2:])], dim=1)
+            pmask = torch.cat([pmask.bool(), pmask.new_zeros(b, j, *pmask.shape[2:]).bool()], dim=1)
+
+        bb = self.backbone.encode(images)
+        instr, imask = self.encode_instruction(inputs.instruction_ids, inputs.instruction_mask)
+        frames = self.frame_states(bb, state, instr, imask, proposals, pmask, lambda_seg)
+        hist_act = self.embed_past_actions(inputs.past_actions, b, t, bb.latent)
+        enc = self._encoding(frames, bb.latent, hist_act, instr, imask, t - 1)
+
+        # 1. LeWM objective, teacher-forced over the whole window
+        chunk_seg = rearrange(inputs.actions, "b (j s) a -> b j s a", j=j)
+        act_emb = torch.cat([hist_act, self.backbone.action_embedder(chunk_seg)], dim=1)
+        out = {
+            "lewm_pred": self.backbone.predictor(bb.latent[:, :-1], act_emb),
+            "lewm_target": bb.latent[:, 1:],
+            "lewm_latents": bb.latent,
+            "dyn_target": frames.tokens[:, t:],
+        }
+        # 2. rollouts of the expert chunk and the hard negatives, in one batch
+        acts = inputs.actions[:, None]
+        if inputs.negative_actions is not None:
+            acts = torch.cat([acts, inputs.negative_actions.to(acts.dtype)], dim=1)
+        states, gates = self.rollout(enc, acts)
+        heads = self.semantics(enc, states)
+        scores = self.selector(heads)
+        out["dyn_pred"] = states[:, 0, 1:]
+        out["heads"] = {k: v[:, 0] for k, v in heads.items()}
+        out["score_pos"] = scores[:, 0]
+        out["score_neg"] = scores[:, 1:]
+        if gates is not None:
+            out["gates"] = gates[:, 0]
+        # 3. flow matching, with suffix inpainting on a random subset of rows
+        a1 = inputs.actions
+        tau = torch.rand(b, device=a1.device, dtype=a1.dtype)
+        eps = torch.randn_like(a1)
+        repair_rows = torch.rand(b, device=a1.device) < repair_prob
+        jstar = torch.randint(1, max(j, 2), (b,), device=a1.device)
+        pinned = self.suffix_mask(jstar) & repair_rows[:, None]
+        a_tau = tau[:, None, None] * a1 + (1 - tau[:, None, None]) * eps
+        a_tau = torch.where(pinned[..., None], a1, a_tau)
+        out["fm_velocity"] = self.fm_head(a_tau, tau, enc.cond, enc.cond_mask, pinned)
+        out["fm_target"] = a1 - eps
+        out["fm_act_mask"] = (~repair_rows[:, None]).expand(-1, cfg.chunk_len).float()
+        out["fm_suffix_mask"] = ((~pinned) & repair_rows[:, None]).float()
+        for k, v in enc.extras.items():
+            out[k] = v
+        return out
+
+
+class RoleStateModel(WorldModel):
+    """SR-WM: soft entities bound to (a subset of) the five roles; typed gated role dynamics."""
+
+    def __init__(self, config: ModelConfig, roles: tuple[str, ...] = ROLES, variant: str = "srwm"):
+        self.role_names = tuple(r for r in ROLES if r in roles)
+        super().__init__(config, uses_instruction=True, num_state_types=len(self.role_names))
+        self.variant = variant
+        d, bc = config.d_model, config.backbone
+        grid = bc.image_size // bc.patch_size
+        self.patch_proj = nn.Identity() if bc.embed_dim == d else nn.Linear(bc.embed_dim, d)
+        self.augment = PatchTokenAugmenter(d, bc.num_views, grid)
+        self.entities = SoftEntityEncoder(config.entity, d, bc.num_views, grid)
+        self.binder = RoleBinder(
+            d,
+            self.entities.entity_dim,
+            GEOM_PER_VIEW * bc.num_views,
+            config.state_dim,
+            config.entity.heads,
+            config.history,
+            self.role_names,
+        )
+        self.role_embed = nn.Parameter(torch.randn(len(self.role_names), d) * 0.02)
+        self.action_encoder = ActionEncoder(config.dynamics, d, config.action_dim, config.segment_len, config.num_segments)
+        self.dynamics = GatedStateDynamics(config.dynamics, d, len(self.role_names))
+
+    def soft_entities(self, bb: BackboneOutput, proposals, proposal_mask, lambda_seg) -> SoftEntities:
+        """-> SoftEntities with leading dims (B, T)."""
+        b = bb.patch_tokens.shape[0]
+        tokens, diff = self.augment(self.patch_proj(bb.patch_tokens))
+        flat = lambda x: None if x is None else rearrange(x, "b t ... -> (b t) ...")  # noqa: E731
+        ents = self.entities(flat(tokens), flat(diff), flat(proposals), flat(proposal_mask), lambda_seg)
+        return ents.map(lambda x: rearrange(x, "(b t) ... -> b t ...", b=b))
+
+    def frame_states(self, bb, state, instruction, instruction_mask, proposals, proposal_mask, lambda_seg):
+        ents = self.soft_entities(bb, proposals, proposal_mask, lambda_seg)
+        roles = self.binder(ents, state, instruction, instruction_mask)
+        return FrameStates(
+            tokens=roles.tokens,
+            extras={
+                "binding": roles.binding,
+                "role_geometry": roles.geometry,
+                "role_patch_attention": roles.patch_attention,
+                "entity_confidence": ents.confidence[..., 0],
+            },
+        )
+
+    def state_condition(self, z, history_latents):
+        return z + self.role_embed
+
+    def predict_states(self, enc, z0, actions):
+        out = self.dynamics(z0, self.action_encoder(actions), enc.instruction, enc.instruction_mask)
+        return out.states, out.gates
+
+
+class SlotStateModel(WorldModel):
+    """Instance-slot baseline: the soft entities themselves are the (exchangeable) state."""
+
+    def __init__(self, config: ModelConfig, num_slots: int | None = None, uses_instruction: bool = True, variant: str = "instance_slots_fm"):
+        if num_slots is not None:
+            config = dataclasses.replace(config, entity=dataclasses.replace(config.entity, num_entities=num_slots))
+        super().__init__(config, uses_instruction=uses_instruction, num_state_types=None)
+        self.variant = variant
+        d, bc = config.d_model, config.backbone
+        grid = bc.image_size // bc.patch_size
+        self.patch_proj = nn.Identity() if bc.embed_dim == d else nn.Linear(bc.embed_dim, d)
+        self.augment = PatchTokenAugmenter(d, bc.num_views, grid)
+        self.entities = SoftEntityEncoder(config.entity, d, bc.num_views, grid)
+        self.slot_proj = nn.Sequential(nn.LayerNorm(self.entities.entity_dim), nn.Linear(self.entities.entity_dim, d))
+        self.action_encoder = ActionEncoder(config.dynamics, d, config.action_dim, config.segment_len, config.num_segments)
+        self.dynamics = GatedStateDynamics(config.dynamics, d, None)
+
+    soft_entities = RoleStateModel.soft_entities
+
+    def frame_states(self, bb, state, instruction, instruction_mask, proposals, proposal_mask, lambda_seg):
+        ents = self.soft_entities(bb, proposals, proposal_mask, lambda_seg)
+        return FrameStates(tokens=self.slot_proj(ents.vector), extras={"entity_confidence": ents.confidence[..., 0]})
+
+    def predict_states(self, enc, z0, actions):
+        out = self.dynamics(z0, self.action_encoder(actions), enc.instruction, enc.instruction_mask)
+        return out.states, out.gates
+
+
+class LatentStateModel(WorldModel):
+    """LeWM latent + FM baseline: the monolithic CLS latent, rolled out by the LeWM predictor."""
+
+    variant = "lewm_fm"
+
+    def __init__(self, config: ModelConfig):
+        super().__init__(config, uses_instruction=True, num_state_types=1)
+        self.history_embed = nn.Parameter(torch.randn(config.history, config.d_model) * 0.02)
+
+    def frame_states(self, bb, state, instruction, instruction_mask, proposals, proposal_mask, lambda_seg):
+        return FrameStates(tokens=self.latent_to_model(bb.latent)[:, :, None])
+
+    def state_condition(self, z, history_latents):
+        h = self.latent_to_model(history_latents)
+        return h + self.history_embed[-h.shape[1] :]
+
+    def predict_states(self, enc, z0, actions):
+        seg = rearrange(actions, "b (j s) a -> b j s a", j=self.config.num_segments)
+        pred = self.backbone.predictor.rollout(enc.history_latents, enc.history_actions, self.backbone.action_embedder(seg))
+        return self.latent_to_model(pred)[:, :, None], None
