@@ -1,0 +1,511 @@
+"""Privileged-state scripted expert for LIBERO tasks (issue 3).
+
+The expert reads object poses, sites and joints straight from the MuJoCo simulator
+(the model never does) and emits LIBERO's 7-D OSC_POSE delta actions: `a[:3]` is a
+position delta in units of 0.05 m, `a[3:6]` an axis-angle delta in units of 0.5 rad
+(world frame, applied on the left), `a[6]` the gripper (-1 open, +1 close).
+
+What to do comes from the TaskSpec alone: every goal leaf is turned into a skill by
+its predicate and the kind of its receptacle, never by task name or language.
+
+    relation on/in  -> pick(target) then place(target, receptacle)
+    open / close    -> drawer: grasp handle and pull / push the front shut
+                       hinged door: sweep the door about its hinge
+    turnon / turnoff-> rotate the knob by pushing its lever sideways
+
+Ordering (`plan_order`): opening leaves first, relation leaves next, closing leaves
+last; an `in` leaf whose container is a closed articulated fixture gets an implicit
+"open it" step first. Every skill is closed loop (it re-reads the scene each step), so
+an expert constructed on any state -- e.g. after an injected deviation -- re-plans from
+there: satisfied leaves are skipped and a held object is carried on.
+
+Motion is demonstrator-like: approach above, descend, grasp, lift to a cruise height
+that clears the scene, transport, align, lower, release, retreat. Actions are
+proportional-control deltas with a speed cap and a slew-rate limit, so they are smooth
+and bounded.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from srwm.labeling.sources import geometry as geo
+from srwm.labeling.taskspec import GoalLeaf, TaskSpec
+
+POS_SCALE = 0.05  # metres per unit action (OSC_POSE output_max)
+ROT_SCALE = 0.5  # radians per unit action
+OPEN, CLOSE = -1.0, 1.0
+GRIPPER_MAX_OPENING = 0.08
+
+
+@dataclass
+class ExpertConfig:
+    gain: float = 1.0  # action per unit (error / POS_SCALE)
+    v_max: float = 0.75  # cap on |a[:3]|
+    v_fine: float = 0.35  # cap near contact (descend / lower / push)
+    slew: float = 0.25  # max change of each action component per step
+    rot_gain: float = 1.0
+    w_max: float = 0.6
+    clearance: float = 0.07  # cruise height above everything between here and there
+    grip_steps: int = 14
+    release_steps: int = 10
+    post_success_steps: int = 10
+    max_attempts: int = 3
+    max_steps: int = 1500
+
+
+def _rotz(a: float) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
+
+
+def _axis_angle(R: np.ndarray) -> np.ndarray:
+    """Axis-angle vector of rotation matrix R."""
+    cos = np.clip((np.trace(R) - 1) / 2, -1, 1)
+    ang = np.arccos(cos)
+    if ang < 1e-6:
+        return np.zeros(3)
+    v = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    n = np.linalg.norm(v)
+    if n < 1e-9:  # angle ~ pi
+        w, vecs = np.linalg.eigh((R + np.eye(3)) / 2)
+        return vecs[:, -1] * ang
+    return v / n * ang
+
+
+def _wrap(a: float) -> float:
+    return (a + np.pi) % (2 * np.pi) - np.pi
+
+
+class LeafFailed(RuntimeError):
+    pass
+
+
+@dataclass
+class Step:
+    """One planned skill: kind in {pick_place, open, close, turnon, turnoff}."""
+
+    kind: str
+    leaf: GoalLeaf | None
+    target: str  # object / fixture site
+    goal: str  # receptacle / desired state
+    implicit: bool = False  # a precondition the goal does not name
+
+    def describe(self) -> str:
+        return f"{self.kind}({self.target} -> {self.goal}){' [implicit]' if self.implicit else ''}"
+
+
+def plan_order(spec: TaskSpec) -> list[Step]:
+    """Order the goal leaves into skills (see module docstring)."""
+    opening, relations, closing = [], [], []
+    fixture_of_region = {}
+    for lf in spec.goal_leaves:
+        if lf.kind == "fixture":
+            fixture_of_region[lf.target] = lf
+    for lf in spec.goal_leaves:
+        if lf.kind == "relation":
+            relations.append(Step("pick_place", lf, lf.target, lf.goal))
+        elif lf.kind == "fixture":
+            kind = {"open": "open", "close": "close", "turnon": "turnon", "turnoff": "turnoff"}[lf.predicate]
+            (closing if kind in ("close", "turnoff") else opening).append(Step(kind, lf, lf.target, lf.goal))
+        else:
+            raise LeafFailed(f"unsupported leaf kind {lf.kind!r} ({lf.predicate})")
+    pre = []
+    for st in relations:
+        if st.leaf.predicate == "in":
+            region = spec.regions.get(st.goal)
+            if region is not None and region.kind == "fixture_site":
+                pre.append(Step("open", None, st.goal, "open", implicit=True))
+    # an explicit open of the same region already covers the implicit one
+    explicit = {s.target for s in opening if s.kind == "open"}
+    pre = [p for p in pre if p.target not in explicit]
+    return pre + opening + relations + closing
+
+
+class Expert:
+    """Closed-loop scripted expert on a live LIBERO env (ControlEnv / OffScreenRenderEnv).
+
+    `act()` returns the next action; `done` turns true `post_success_steps` after the
+    task succeeds (or when the plan is exhausted / failed).
+    """
+
+    def __init__(self, env, spec: TaskSpec, config: ExpertConfig | None = None):
+        self.env = env
+        self.inner = env.env if hasattr(env, "env") else env
+        self.sim = self.inner.sim
+        self.spec = spec
+        self.cfg = config or ExpertConfig()
+        self.steps = plan_order(spec)
+        self.robot = self.inner.robots[0]
+        self._prev = np.zeros(7)
+        self._prev[6] = OPEN if self._gripper_opening() > 0.03 else CLOSE
+        self._clouds: dict[int, geo.BodyCloud] = {}
+        self._init_frames()
+        self.log: list[str] = []
+        self.current: Step | None = None
+        self.failed = False
+        self._after_success = 0
+        self._gen = self._run()
+        self.done = False
+
+    # ----------------------------------------------------------------- scene reads
+    def _init_frames(self):
+        model, data = geo.raw(self.sim)
+        import mujoco
+
+        R = self.eef_mat()
+        # "down" orientation: the eef z axis points to -z world; keep the current yaw
+        z = np.array([0, 0, -1.0])
+        x = R[:, 0] - z * (R[:, 0] @ z)
+        x /= np.linalg.norm(x)
+        self.R_down = np.stack([x, np.cross(z, x), z], 1)
+        g1 = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, "gripper0_finger1_pad_collision")
+        g2 = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, "gripper0_finger2_pad_collision")
+        c = data.geom_xpos[g1] - data.geom_xpos[g2]
+        self._close_local = R.T @ (c / np.linalg.norm(c))  # closing axis in eef frame
+        self._pad_geoms = (g1, g2)
+        c0 = self.R_down @ self._close_local
+        self._yaw0 = np.arctan2(c0[1], c0[0])
+        self._gripper_geoms = set()
+        for g in range(model.ngeom):
+            name = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, g) or ""
+            if name.startswith("gripper0_"):
+                self._gripper_geoms.add(g)
+
+    def eef_pos(self) -> np.ndarray:
+        return np.array(self.sim.data.site_xpos[self.robot.eef_site_id])
+
+    def eef_mat(self) -> np.ndarray:
+        return np.array(self.sim.data.site_xmat[self.robot.eef_site_id]).reshape(3, 3)
+
+    def _gripper_opening(self) -> float:
+        q = self.sim.data.qpos[self.robot._ref_gripper_joint_pos_indexes]
+        return float(abs(q[0]) + abs(q[1]))
+
+    def body_id(self, name: str) -> int:
+        return self.inner.obj_body_id[name]
+
+    def cloud(self, body: int) -> np.ndarray:
+        if body not in self._clouds:
+            self._clouds[body] = geo.BodyCloud(self.sim, body)
+        return self._clouds[body].world(self.sim)
+
+    def shape(self, name: str) -> geo.Shape:
+        return geo.shape_of(self.cloud(self.body_id(name)))
+
+    def obj_pos(self, name: str) -> np.ndarray:
+        return np.array(self.sim.data.body_xpos[self.body_id(name)])
+
+    def leaf_true(self, leaf: GoalLeaf) -> bool:
+        return bool(self.inner._eval_predicate([leaf.predicate, *leaf.args]))
+
+    def success(self) -> bool:
+        return bool(self.inner._check_success())
+
+    def _contacts(self, body_a: int, bodies_b: set[int]) -> bool:
+        model, data = geo.raw(self.sim)
+        sa = set(geo.subtree(model, body_a))
+        for i in range(data.ncon):
+            c = data.contact[i]
+            b1, b2 = model.geom_bodyid[c.geom1], model.geom_bodyid[c.geom2]
+            if (b1 in sa and b2 in bodies_b) or (b2 in sa and b1 in bodies_b):
+                return True
+        return False
+
+    def holding(self, name: str) -> bool:
+        """Both finger pads touch the object and the gripper is not shut."""
+        model, data = geo.raw(self.sim)
+        sa = set(geo.subtree(model, self.body_id(name)))
+        touched = set()
+        for i in range(data.ncon):
+            c = data.contact[i]
+            for g, other in ((c.geom1, c.geom2), (c.geom2, c.geom1)):
+                if g in self._pad_geoms and model.geom_bodyid[other] in sa:
+                    touched.add(g)
+        return len(touched) == 2 and self._gripper_opening() > 0.004
+
+    def scene_top(self, xy_a, xy_b, exclude=(), margin=0.06) -> float:
+        """Highest point of any object/fixture near the straight segment a->b (xy)."""
+        a, b = np.asarray(xy_a[:2]), np.asarray(xy_b[:2])
+        top = 0.0
+        d = b - a
+        L2 = max(float(d @ d), 1e-9)
+        ex = {self.body_id(n) for n in exclude}
+        for name in list(self.inner.objects_dict) + list(self.inner.fixtures_dict):
+            bid = self.body_id(name)
+            if bid in ex:
+                continue
+            if "table" in name or name in ("floor",):
+                continue
+            pts = self.cloud(bid)
+            if len(pts) == 0:
+                continue
+            t = np.clip(((pts[:, :2] - a) @ d) / L2, 0, 1)
+            dist = np.linalg.norm(pts[:, :2] - (a + t[:, None] * d), axis=1)
+            near = pts[dist < margin]
+            if len(near):
+                top = max(top, float(near[:, 2].max()))
+        return top
+
+    # ----------------------------------------------------------------- control
+    def _target_mat(self, yaw: float) -> np.ndarray:
+        return _rotz(yaw) @ self.R_down
+
+    def yaw_for_closing(self, axis_xy: np.ndarray) -> float:
+        """Yaw offset (about world z, from R_down) that aligns the closing axis with axis_xy."""
+        want = np.arctan2(axis_xy[1], axis_xy[0])
+        return _wrap(2 * (want - self._yaw0)) / 2  # modulo pi, smallest rotation
+
+    def _action(self, pos, yaw, grip, v_max) -> np.ndarray:
+        cfg = self.cfg
+        a = np.zeros(7)
+        d = (np.asarray(pos) - self.eef_pos()) / POS_SCALE * cfg.gain
+        n = np.linalg.norm(d)
+        if n > v_max:
+            d *= v_max / n
+        a[:3] = d
+        if yaw is not None:
+            rot = _axis_angle(self._target_mat(yaw) @ self.eef_mat().T) / ROT_SCALE * cfg.rot_gain
+            rn = np.linalg.norm(rot)
+            if rn > cfg.w_max:
+                rot *= cfg.w_max / rn
+            a[3:6] = rot
+        a[6] = grip
+        lim = np.array([cfg.slew] * 6 + [2.0])
+        a = self._prev + np.clip(a - self._prev, -lim, lim)
+        a[:6] = np.clip(a[:6], -1, 1)
+        self._prev = a
+        return a
+
+    def _ori_err(self, yaw) -> float:
+        if yaw is None:
+            return 0.0
+        return float(np.linalg.norm(_axis_angle(self._target_mat(yaw) @ self.eef_mat().T)))
+
+    def move(self, pos, yaw=None, grip=None, *, tol=0.006, rot_tol=0.08, max_steps=200,
+             v_max=None, stop=None):
+        """Servo the eef to pos (and yaw); generator of actions; returns True on arrival."""
+        grip = self._prev[6] if grip is None else grip
+        v_max = self.cfg.v_max if v_max is None else v_max
+        for _ in range(max_steps):
+            if stop is not None and stop():
+                return True
+            if np.linalg.norm(np.asarray(pos) - self.eef_pos()) < tol and self._ori_err(yaw) < rot_tol:
+                return True
+            yield self._action(pos, yaw, grip, v_max)
+        return False
+
+    def hold(self, n: int, grip: float, yaw=None):
+        p = self.eef_pos()
+        for _ in range(n):
+            yield self._action(p, yaw, grip, self.cfg.v_fine)
+
+    # ----------------------------------------------------------------- skills
+    def grasp_plan(self, name: str):
+        """(grasp point, closing-axis yaw) for a top-down grasp of object `name`."""
+        sh = self.shape(name)
+        eef = self.eef_pos()
+        if sh.width <= GRIPPER_MAX_OPENING - 0.012:
+            # across the narrow side, at the centre
+            p = np.array([*sh.center, max(sh.bottom + 0.015, sh.top - 0.03)])
+            if sh.height > 0.12:
+                p[2] = sh.top - 0.05
+            yaw = self.yaw_for_closing(sh.short_axis)
+        else:
+            # wide hollow object (bowl, plate): pinch the rim on the side facing the gripper
+            pts = self.cloud(self.body_id(name))
+            d = eef[:2] - sh.center
+            d = d / (np.linalg.norm(d) + 1e-9)
+            proj = (pts[:, :2] - sh.center) @ d
+            r = float(proj.max())
+            rim = pts[proj > r - 0.02]
+            p = np.array([*(sh.center + d * (r - 0.012)), float(rim[:, 2].max()) - 0.022])
+            p[2] = max(p[2], sh.bottom + 0.008)
+            yaw = self.yaw_for_closing(d)
+        return p, yaw
+
+    def cruise_z(self, a, b, exclude=(), carried_below=0.0) -> float:
+        top = self.scene_top(a, b, exclude=exclude)
+        return max(top + self.cfg.clearance + carried_below, float(self.eef_pos()[2]) if False else 0.0)
+
+    def pick(self, name: str):
+        cfg = self.cfg
+        for attempt in range(cfg.max_attempts):
+            if self.holding(name):
+                return True
+            gp, yaw = self.grasp_plan(name)
+            eef = self.eef_pos()
+            z_cruise = max(self.cruise_z(eef, gp, exclude=()), gp[2] + 0.08)
+            if self._prev[6] > 0 or self._gripper_opening() < 0.06:
+                yield from self.hold(6, OPEN)
+            if eef[2] < z_cruise - 0.02 and np.linalg.norm(eef[:2] - gp[:2]) > 0.03:
+                yield from self.move([*eef[:2], z_cruise], None, OPEN, tol=0.02, max_steps=60)
+            yield from self.move([*gp[:2], z_cruise], yaw, OPEN, tol=0.01, max_steps=150)
+            yield from self.move([*gp[:2], gp[2] + 0.04], yaw, OPEN, tol=0.008, max_steps=60)
+            gp, yaw2 = self.grasp_plan(name)  # re-read: the object may have been nudged
+            yield from self.move(gp, yaw, OPEN, tol=0.006, max_steps=60, v_max=cfg.v_fine)
+            yield from self.hold(cfg.grip_steps, CLOSE, yaw)
+            lift = self.eef_pos() + [0, 0, 0.05]
+            yield from self.move(lift, yaw, CLOSE, tol=0.01, max_steps=30, v_max=cfg.v_fine)
+            if self.holding(name):
+                return True
+            self.log.append(f"grasp of {name} failed (attempt {attempt + 1})")
+            yield from self.hold(8, OPEN, yaw)
+            yield from self.move(self.eef_pos() + [0, 0, 0.06], yaw, OPEN, tol=0.01, max_steps=30)
+        return False
+
+    def place_target(self, name: str, leaf_goal: str, predicate: str):
+        """(xy where the object's body origin should go, floor z under the object, region kind)."""
+        spec = self.spec
+        model, data = geo.raw(self.sim)
+        sh = self.shape(name)
+        radius = 0.5 * max(sh.length, sh.width)
+        if leaf_goal in self.inner.object_sites_dict:
+            site = self.inner.object_sites_dict[leaf_goal]
+            site_name = site.name if hasattr(site, "name") else leaf_goal
+            sid = model.site(site_name).id if hasattr(model, "site") else None
+            xy = np.array(data.site_xpos[sid][:2])
+            body = int(model.site_bodyid[sid])
+            pts = self.cloud(body)
+            ztop = None
+            if predicate == "in":
+                size = np.abs(data.site_xmat[sid].reshape(3, 3) @ np.asarray(site.size, dtype=float))
+                ztop = float(data.site_xpos[sid][2] + size[2])
+        else:
+            xy = self.obj_pos(leaf_goal)[:2]
+            pts = self.cloud(self.body_id(leaf_goal))
+            ztop = None
+        near = pts[np.linalg.norm(pts[:, :2] - xy, axis=1) < radius]
+        if ztop is not None:
+            near = near[near[:, 2] < ztop]
+        floor = float(near[:, 2].max()) if len(near) else float(pts[:, 2].max())
+        return xy, floor
+
+    def place(self, name: str, leaf: GoalLeaf):
+        cfg = self.cfg
+        yaw = self._current_yaw()
+        xy, floor = self.place_target(name, leaf.goal, leaf.predicate)
+        eef = self.eef_pos()
+        obj = self.obj_pos(name)
+        off = obj - eef  # object origin relative to the eef, held fixed while carried
+        below = eef[2] - float(self.cloud(self.body_id(name))[:, 2].min())
+        goal_eef_xy = xy - off[:2]
+        z_cruise = max(self.cruise_z(eef, goal_eef_xy, exclude=(name,)) + below, floor + below + 0.06)
+        z_cruise = max(z_cruise, eef[2])
+        yield from self.move([*eef[:2], z_cruise], yaw, CLOSE, tol=0.015, max_steps=80)
+        yield from self.move([*goal_eef_xy, z_cruise], yaw, CLOSE, tol=0.01, max_steps=200)
+        # align: correct for the carried object's swing, then lower
+        for _ in range(3):
+            off = self.obj_pos(name) - self.eef_pos()
+            goal_eef_xy = xy - off[:2]
+            yield from self.move([*goal_eef_xy, z_cruise], yaw, CLOSE, tol=0.006, max_steps=40,
+                                 v_max=cfg.v_fine)
+        z_release = floor + below + 0.012
+        yield from self.move([*goal_eef_xy, z_release], yaw, CLOSE, tol=0.006, max_steps=120,
+                             v_max=cfg.v_fine)
+        yield from self.hold(cfg.release_steps, OPEN, yaw)
+        up = self.eef_pos() + [0, 0, 0.08]
+        yield from self.move(up, yaw, OPEN, tol=0.015, max_steps=40)
+
+    def _current_yaw(self) -> float:
+        R = self.eef_mat()
+        c = R @ self._close_local
+        return _wrap(np.arctan2(c[1], c[0]) - self._yaw0)
+
+    def pick_place(self, step: Step):
+        name = step.target
+        ok = yield from self.pick(name)
+        if not ok:
+            raise LeafFailed(f"could not grasp {name}")
+        yield from self.place(name, step.leaf)
+
+    # ----------------------------------------------------------------- top level
+    def _step_satisfied(self, st: Step) -> bool:
+        if st.leaf is not None:
+            return self.leaf_true(st.leaf)
+        if st.kind == "open":
+            return self.fixture_is(st.target, "open")
+        return False
+
+    def fixture_is(self, entity: str, state: str) -> bool:
+        os_ = self.inner.object_states_dict[entity]
+        return bool(os_.is_open() if state == "open" else os_.is_close())
+
+    def _run(self):
+        for st in self.steps:
+            self.current = st
+            for attempt in range(self.cfg.max_attempts):
+                if self._step_satisfied(st):
+                    break
+                self.log.append(f"start {st.describe()} (attempt {attempt + 1})")
+                fn = getattr(self, "skill_" + st.kind, None)
+                if st.kind == "pick_place":
+                    fn = self.pick_place
+                if fn is None:
+                    raise LeafFailed(f"no skill for {st.kind}")
+                try:
+                    yield from fn(st)
+                except LeafFailed as e:
+                    self.log.append(str(e))
+        self.current = None
+
+    def act(self) -> np.ndarray:
+        """Next action. After success, `post_success_steps` hold actions, then done."""
+        if self.success():
+            self._after_success += 1
+            if self._after_success > self.cfg.post_success_steps:
+                self.done = True
+            return self._action(self.eef_pos(), None, self._prev[6], self.cfg.v_fine)
+        self._after_success = 0
+        try:
+            return next(self._gen)
+        except StopIteration:
+            self.done = True
+            self.failed = not self.success()
+            return self._action(self.eef_pos(), None, self._prev[6], self.cfg.v_fine)
+
+
+@dataclass
+class Episode:
+    actions: np.ndarray
+    states: np.ndarray  # (T+1, S) flattened sim state before each action and after the last
+    success: bool
+    length: int
+    log: list[str] = field(default_factory=list)
+
+
+def run_expert(env, spec: TaskSpec, *, config: ExpertConfig | None = None, max_steps=None,
+               record_states=True, on_step=None) -> Episode:
+    """Roll the expert from the env's current state until done or max_steps."""
+    ex = Expert(env, spec, config)
+    max_steps = max_steps or ex.cfg.max_steps
+    actions, states = [], []
+    inner = ex.inner
+    for t in range(max_steps):
+        if record_states:
+            states.append(inner.sim.get_state().flatten())
+        a = ex.act()
+        if ex.done:
+            if record_states:
+                states.pop()
+            break
+        env.step(a)
+        actions.append(a)
+        if on_step is not None:
+            on_step(t, a)
+    if record_states:
+        states.append(inner.sim.get_state().flatten())
+    return Episode(
+        actions=np.array(actions).reshape(-1, 7), states=np.array(states) if record_states else np.zeros((0,)),
+        success=ex.success(), length=len(actions), log=ex.log,
+    )
+
+
+def load_spec(bddl_path: str) -> TaskSpec:
+    """Parse a BDDL file and resolve its fixture joints (what the expert plans from)."""
+    from srwm.labeling.bddl import parse_bddl
+    from srwm.labeling.fixtures import resolve_fixture_joints
+
+    return resolve_fixture_joints(parse_bddl(bddl_path))
