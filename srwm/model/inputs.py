@@ -64,3 +64,41 @@ class ModelInputs:
             proposals=d.get("proposals"),
             proposal_mask=d.get("proposal_mask"),
         )
+
+
+def random_inputs(
+    config,
+    batch_size: int = 2,
+    seed: int = 0,
+    training: bool = True,
+    num_negatives: int = 2,
+    num_proposals: int = 3,
+    instruction_len: int = 8,
+) -> ModelInputs:
+    """Random tensors with the feature contract's shapes, for tests, benches and smoke runs."""
+    g = torch.Generator().manual_seed(seed)
+    b, t, v = batch_size, config.history, config.backbone.num_views
+    j, h, a, s = config.num_segments, config.chunk_len, config.action_dim, config.backbone.image_size
+    vocab = config.instruction.vocab_size
+    ids = torch.randint(3, vocab, (b, instruction_len), generator=g)
+    ids[:, 0] = 2
+    mask = torch.ones(b, instruction_len, dtype=torch.bool)
+    mask[0, instruction_len // 2 :] = False
+    ids = ids * mask
+    inp = ModelInputs(
+        images=torch.randint(0, 256, (b, t, v, 3, s, s), generator=g, dtype=torch.uint8),
+        state=torch.randn(b, t, config.state_dim, generator=g),
+        instruction_ids=ids,
+        instruction_mask=mask,
+    )
+    if num_proposals:
+        inp.proposals = (torch.rand(b, t, v, num_proposals, 16, 16, generator=g) > 0.7).float()
+        inp.proposal_mask = torch.rand(b, t, v, num_proposals, generator=g) > 0.2
+    if training:
+        inp.actions = torch.randn(b, h, a, generator=g)
+        inp.past_actions = torch.randn(b, t - 1, config.segment_len, a, generator=g)
+        inp.future_images = torch.randint(0, 256, (b, j, v, 3, s, s), generator=g, dtype=torch.uint8)
+        inp.future_state = torch.randn(b, j, config.state_dim, generator=g)
+        if num_negatives:
+            inp.negative_actions = torch.randn(b, num_negatives, h, a, generator=g)
+    return inp
