@@ -314,17 +314,50 @@ class Expert:
                 p[2] = sh.top - 0.05
             yaw = self.yaw_for_closing(sh.short_axis)
         else:
-            # wide hollow object (bowl, plate): pinch the rim on the side facing the gripper
+            # wide hollow object (bowl, plate): pinch the rim where the fingers and hand
+            # are clear of the other objects, preferring the side facing the gripper
             pts = self.cloud(self.body_id(name))
-            d = eef[:2] - sh.center
-            d = d / (np.linalg.norm(d) + 1e-9)
-            proj = (pts[:, :2] - sh.center) @ d
-            r = float(proj.max())
-            rim = pts[proj > r - 0.02]
-            p = np.array([*(sh.center + d * (r - 0.012)), float(rim[:, 2].max()) - 0.022])
-            p[2] = max(p[2], sh.bottom + 0.008)
+            others = self.obstacle_points(exclude=(name,))
+            d_eef = eef[:2] - sh.center
+            ang_eef = np.arctan2(d_eef[1], d_eef[0])
+            best = None
+            for ang in ang_eef + np.linspace(-np.pi, np.pi, 24, endpoint=False):
+                d = np.array([np.cos(ang), np.sin(ang)])
+                proj = (pts[:, :2] - sh.center) @ d
+                r = float(proj.max())
+                rim = pts[proj > r - 0.02]
+                q = np.array([*(sh.center + d * (r - 0.012)), float(rim[:, 2].max()) - 0.022])
+                q[2] = max(q[2], sh.bottom + 0.008)
+                hits = self.gripper_hits(q, d, others)
+                cost = hits * 10.0 + abs(_wrap(ang - ang_eef))
+                if best is None or cost < best[0]:
+                    best = (cost, q, d)
+            _, p, d = best
             yaw = self.yaw_for_closing(d)
         return p, yaw
+
+    def obstacle_points(self, exclude=()) -> np.ndarray:
+        ex = {self.body_id(n) for n in exclude}
+        out = []
+        for name in list(self.inner.objects_dict) + list(self.inner.fixtures_dict):
+            bid = self.body_id(name)
+            if bid in ex or "table" in name or name == "floor":
+                continue
+            out.append(self.cloud(bid))
+        return np.concatenate(out) if out else np.zeros((0, 3))
+
+    @staticmethod
+    def gripper_hits(p, closing_xy, pts, margin=0.008) -> int:
+        """How many obstacle points a top-down gripper at p (closing along closing_xy) would touch."""
+        if len(pts) == 0:
+            return 0
+        d = np.asarray(closing_xy) / np.linalg.norm(closing_xy)
+        n = np.array([-d[1], d[0]])
+        rel = pts[:, :2] - p[:2]
+        u, v, z = np.abs(rel @ d), np.abs(rel @ n), pts[:, 2] - p[2]
+        fingers = (u < 0.055 + margin) & (v < 0.013 + margin) & (z > -0.01) & (z < 0.07)
+        hand = (u < 0.11 + margin) & (v < 0.035 + margin) & (z >= 0.05) & (z < 0.16)
+        return int(fingers.sum() + hand.sum())
 
     def cruise_z(self, a, b, exclude=(), carried_below=0.0) -> float:
         top = self.scene_top(a, b, exclude=exclude)
