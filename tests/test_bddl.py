@@ -158,3 +158,13 @@ def test_cli_parse_json_and_error_exit(bddl_root, tmp_path):
     bad.write_text(f.read_text()[:300])
     r = subprocess.run([sys.executable, "-m", "srwm.labeling.cli", "parse", str(bad)], capture_output=True, text=True)
     assert r.returncode == 2 and str(bad) in r.stderr and "Traceback" not in r.stderr
+
+
+def test_lenient_parse_keeps_unsupported_leaf_masked(bddl_root, tmp_path):
+    text = (bddl_root / "libero_10" / "KITCHEN_SCENE3_turn_on_the_stove_and_put_the_moka_pot_on_it.bddl").read_text()
+    bad = tmp_path / "heat.bddl"
+    bad.write_text(text.replace("(Turnon flat_stove_1)", "(Heat flat_stove_1)"))
+    spec = parse_bddl(bad, strict=False)
+    heat, on = spec.goal_leaves
+    assert not heat.supported and heat.predicate == "heat" and heat.kind == "unsupported"
+    assert on.supported and on.predicate == "on"

@@ -122,3 +122,13 @@ def test_conjunction_needs_all_leaves_and_fixture_phases():
     assert between.any() and not lab.fixture_state_mask[between, 0].any()
     assert lab.fixture_state_mask[~between, 0].all() and not lab.fixture_state_mask[:, 1].any()
     assert lab.fixture_joint_mask[:, 0].all() and not lab.fixture_joint_mask[:, 1].any()
+
+
+def test_unsupported_leaf_is_masked_everywhere():
+    spec = spec_of(ON_PLATE)
+    sig = pick_place_signals()
+    sig.predicate_mask = np.zeros_like(sig.satisfied)
+    lab = label_episode(spec, sig)
+    assert not lab.predicate_mask.any() and not lab.predicate.any()
+    assert not lab.establish_mask.any() and not lab.preserve_mask.any()
+    assert not lab.conjunction_mask.any() and not lab.phase_mask.any()

@@ -159,3 +159,23 @@ def test_stove_turn_on_and_microwave_close_match_native():
     assert (lab.predicate[:, i] == (q > -0.005)).all() and lab.predicate[-1, i]
     assert (lab.fixture_state[q < -1.3, i] == 1).all()  # open by LIBERO's range
     env.close()
+
+
+def test_unsupported_leaf_recorded_with_mask_zero(tmp_path):
+    ref = task_ref("libero_10", 2)  # turn on the stove and put the moka pot on it
+    text = open(ref.bddl_path).read().replace("(Turnon flat_stove_1)", "(Heat flat_stove_1)")
+    bad = tmp_path / "heat.bddl"
+    bad.write_text(text)
+    spec = resolve_fixture_joints(parse_bddl(bad, strict=False))
+    env = make_env(ref.bddl_path, render=False)
+    reset_to(env, load_init_states(ref)[0])
+    rec = EpisodeRecorder(env, spec)
+    for _ in range(3):
+        env.step([0, 0, 0, 0, 0, 0, -1])
+        fr = rec.record()
+        on = env.env._eval_predicate(["on", "moka_pot_1", "flat_stove_1_cook_region"])
+        assert fr.predicate[1] == on and not fr.success
+    lab = rec.labels()
+    assert not lab.predicate_mask[:, 0].any() and lab.predicate_mask[:, 1].all()
+    assert not lab.conjunction_mask.any()
+    env.close()

@@ -186,9 +186,15 @@ def _goal_tree(node, path: str, leaves: list[GoalLeaf], spec_ctx: dict, desired:
             # A negated leaf: keep it one leaf with desired=False, so labels stay per leaf.
             return _goal_tree(child, path, leaves, spec_ctx, not desired)
         return GoalNode("not", (_goal_tree(child, path, leaves, spec_ctx, desired),))
-    if head not in SUPPORTED_PREDICATES:
-        raise UnsupportedPredicate(path, node.line, head)
     args = tuple(_atoms(node, path, f"({head} ...)"))
+    if head not in SUPPORTED_PREDICATES:
+        if spec_ctx["strict"]:
+            raise UnsupportedPredicate(path, node.line, head)
+        target = args[0] if args else ""
+        leaves.append(GoalLeaf(len(leaves), head, args, desired, target=target,
+                               goal=args[1] if len(args) > 1 else head, kind="unsupported",
+                               line=node.line, supported=False))
+        return GoalNode("leaf", leaf=len(leaves) - 1)
     leaves.append(_make_leaf(len(leaves), head, args, desired, node.line, path, spec_ctx))
     return GoalNode("leaf", leaf=len(leaves) - 1)
 
@@ -220,10 +226,12 @@ def _make_leaf(index, pred, args, desired, line, path, ctx) -> GoalLeaf:
     return GoalLeaf(index, pred, args, desired, target=entity, goal=goal_state, kind="fixture", line=line, fixture=ref)
 
 
-def parse_bddl(path: str | Path, text: str | None = None) -> TaskSpec:
+def parse_bddl(path: str | Path, text: str | None = None, strict: bool = True) -> TaskSpec:
     """Parse one LIBERO BDDL problem file into its TaskSpec.
 
     Raises BDDLError (or its subclass UnsupportedPredicate) naming file and line.
+    With strict=False an unsupported goal predicate is kept as a leaf with
+    `supported=False`: the labeler masks it (mask 0), never labels it negative.
     """
     path = str(path)
     if text is None:
@@ -294,7 +302,7 @@ def parse_bddl(path: str | Path, text: str | None = None) -> TaskSpec:
     if len(goal_sec.items) != 2:
         raise BDDLError(path, goal_sec.line, ":goal must hold exactly one expression")
     ctx = {"known": set(objects) | set(fixtures) | set(regions), "regions": regions,
-           "objects": objects, "fixtures": fixtures}
+           "objects": objects, "fixtures": fixtures, "strict": strict}
     leaves: list[GoalLeaf] = []
     goal = _goal_tree(goal_sec.items[1], path, leaves, ctx)
     if goal.op == "leaf":  # LIBERO treats a bare predicate as a one-leaf conjunction

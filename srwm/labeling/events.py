@@ -74,7 +74,7 @@ class EpisodeSignals:
 
     @staticmethod
     def stack(frames: list) -> "EpisodeSignals":
-        names = [f.name for f in fields(EpisodeSignals) if f.name != "predicate_mask"]
+        names = [f.name for f in fields(EpisodeSignals)]
         return EpisodeSignals(**{n: np.stack([getattr(fr, n) for fr in frames]) for n in names})
 
     @property

@@ -82,6 +82,7 @@ class GoalLeaf:
     kind: str  # "relation" | "fixture" | "unary"
     line: int
     fixture: FixtureRef | None = None
+    supported: bool = True  # False: kept by parse_bddl(strict=False); its labels are masked
 
 
 @dataclass(frozen=True)

@@ -35,6 +35,7 @@ class FrameSignals:
     """Signals of one frame; L = number of goal leaves.
 
     contact, contact_valid, pad_left, pad_right, satisfied, predicate: (L,) bool
+    predicate_mask: (L,) bool, False for leaves LIBERO cannot evaluate (unsupported)
     target_pos: (L, 3) float64 world position of each leaf's target body
     goal_pos:   (L, 3) float64 position of the goal entity (nan for fixture leaves)
     fixture_joint: (L,) float64 qpos of the leaf's articulated joint (nan if none)
@@ -49,6 +50,7 @@ class FrameSignals:
     pad_right: np.ndarray
     predicate: np.ndarray
     satisfied: np.ndarray
+    predicate_mask: np.ndarray
     target_pos: np.ndarray
     goal_pos: np.ndarray
     fixture_joint: np.ndarray
@@ -105,13 +107,21 @@ class SignalReader:
         states = env.object_states_dict
         for i, leaf in enumerate(spec.goal_leaves):
             body_name = leaf.fixture.body if leaf.fixture else leaf.target
-            b = env.obj_body_id[body_name]
-            self._target_body[i] = b
             mask = np.zeros(m.ngeom, dtype=bool)
-            mask[_body_subtree_geoms(m, b)] = True
+            b = env.obj_body_id.get(body_name)
+            if b is None:  # an unsupported leaf may name a region: no body, no contact
+                if leaf.supported:
+                    raise ValueError(f"{spec.bddl_path}:{leaf.line}: {body_name!r} is not a simulator body")
+                b = 0
+            else:
+                mask[_body_subtree_geoms(m, b)] = True
+            self._target_body[i] = b
             self._target_geoms.append(mask)
-            fn = get_predicate_fn(leaf.predicate)
-            self._predicates.append((fn, tuple(states[a] for a in leaf.args)))
+            if leaf.supported:
+                fn = get_predicate_fn(leaf.predicate)
+                self._predicates.append((fn, tuple(states[a] for a in leaf.args)))
+            else:
+                self._predicates.append((lambda *a: False, ()))
             if leaf.kind == "relation":
                 g = leaf.goal
                 if g in env.obj_body_id:
@@ -132,6 +142,7 @@ class SignalReader:
             else:
                 self._fix_jadr.append([]); self._fix_obj.append(None)
         self._leaves = spec.goal_leaves
+        self._pred_mask = np.array([lf.supported for lf in spec.goal_leaves], dtype=bool)
 
     def _contacts(self, L: int):
         d = self._d
@@ -184,11 +195,11 @@ class SignalReader:
                 fix_state[i] = self._fixture_state(i, leaf.predicate, qpos)
         return FrameSignals(
             contact=contact, contact_valid=valid, pad_left=pad_l, pad_right=pad_r,
-            predicate=pred, satisfied=pred == desired, target_pos=target_pos, goal_pos=goal_pos,
+            predicate=pred, satisfied=pred == desired, predicate_mask=self._pred_mask.copy(), target_pos=target_pos, goal_pos=goal_pos,
             fixture_joint=fix_joint, fixture_state=fix_state,
             eef_pos=d.site_xpos[self.env.robots[0].eef_site_id].copy(),
             gripper_qpos=qpos[self.env.robots[0]._ref_gripper_joint_pos_indexes].copy(),
-            success=self.spec.goal.evaluate(list(pred == desired)),
+            success=bool(self._pred_mask.all()) and self.spec.goal.evaluate(list(pred == desired)),
         )
 
     def _fixture_state(self, i: int, predicate: str, qpos) -> int:
