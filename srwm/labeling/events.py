@@ -139,8 +139,7 @@ def stable_grasp(sig: EpisodeSignals, cfg: EventConfig) -> tuple[np.ndarray, np.
     run_both = _run_length(both)
     run_touch = _run_length(touching)
     rel = sig.target_pos - sig.eef_pos[:, None, :]  # (T, L, 3)
-    lag = np.concatenate([np.repeat(rel[:1], w - 1, axis=0), rel[: len(rel) - (w - 1)]], axis=0) \
-        if w > 1 else rel
+    lag = rel[np.maximum(np.arange(len(rel)) - (w - 1), 0)]  # rel at the window's first frame
     follows = np.linalg.norm(rel - lag, axis=-1) < cfg.follow_tol
     grasp = (run_both >= w) & follows
     # Defined: no contact at all (clearly not grasped), or contact long enough to judge.

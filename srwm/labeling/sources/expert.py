@@ -75,6 +75,13 @@ def _axis_angle(R: np.ndarray) -> np.ndarray:
     return v / n * ang
 
 
+def _rot(axis: np.ndarray, ang: float) -> np.ndarray:
+    """Rotation matrix about a unit axis (Rodrigues)."""
+    a = np.asarray(axis, dtype=float) / np.linalg.norm(axis)
+    K = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
+    return np.eye(3) + np.sin(ang) * K + (1 - np.cos(ang)) * K @ K
+
+
 def _wrap(a: float) -> float:
     return (a + np.pi) % (2 * np.pi) - np.pi
 
@@ -454,12 +461,208 @@ class Expert:
             raise LeafFailed(f"could not grasp {name}")
         yield from self.place(name, step.leaf)
 
+    # ----------------------------------------------------------------- fixtures
+    def articulation(self, entity: str, joints: tuple[str, ...] = ()):
+        """(joint name, fixture object) of the articulated part an entity (fixture or site) reads."""
+        import mujoco
+
+        model, _ = geo.raw(self.sim)
+        if not joints:
+            obj = self.inner.get_object(entity)
+            joints = tuple(getattr(obj, "joints", ()) or ())
+        cands = []
+        for j in joints:
+            jid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, j)
+            if jid >= 0 and int(model.jnt_type[jid]) in (int(mujoco.mjtJoint.mjJNT_SLIDE), int(mujoco.mjtJoint.mjJNT_HINGE)):
+                cands.append(j)
+        if not cands:
+            raise LeafFailed(f"no articulated joint for {entity} (joints {joints})")
+        site = self.inner.object_sites_dict.get(entity)
+        parent = site.parent_name if site is not None else entity
+        return cands[0], self.inner.get_object(parent)
+
+    def q_goal(self, fixture_obj, state: str, q: float) -> float:
+        """Joint value to drive to so that LIBERO reads `state` ('open'|'closed'|'on'|'off')."""
+        art = fixture_obj.object_properties["articulation"]
+        key = {"open": "default_open_ranges", "closed": "default_close_ranges",
+               "on": "default_turnon_ranges", "off": "default_turnoff_ranges"}[state]
+        lo, hi = min(art[key]), max(art[key])
+        if hi - lo > 0.3:  # wide range: go a safe distance past its near edge
+            return lo + 0.35 if q < lo else hi - 0.35 if q > hi else q
+        return 0.5 * (lo + hi)
+
+    def _fixture_step(self, st: Step):
+        joints = st.leaf.fixture.joints if (st.leaf is not None and st.leaf.fixture is not None) else ()
+        jname, fobj = self.articulation(st.target, joints)
+        state = {"open": "open", "close": "closed", "turnon": "on", "turnoff": "off"}[st.kind]
+        return jname, fobj, state
+
+    def _fixture_done(self, st: Step) -> bool:
+        return self._step_satisfied(st)
+
+    def skill_open(self, st: Step):
+        yield from self._actuate(st)
+
+    def skill_close(self, st: Step):
+        yield from self._actuate(st)
+
+    def skill_turnon(self, st: Step):
+        yield from self._actuate(st)
+
+    def skill_turnoff(self, st: Step):
+        yield from self._actuate(st)
+
+    def _actuate(self, st: Step):
+        import mujoco
+
+        jname, fobj, state = self._fixture_step(st)
+        model, _ = geo.raw(self.sim)
+        jid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, jname)
+        q = geo.joint_qpos(self.sim, jname)
+        qg = self.q_goal(fobj, state, q)
+        sgn = 1.0 if qg > q else -1.0
+        if int(model.jnt_type[jid]) == int(mujoco.mjtJoint.mjJNT_SLIDE):
+            if state == "open":  # pull out by the handle; shutting is a push
+                yield from self._pull_slide(st, jname, qg, sgn)
+            else:
+                yield from self._push_slide(st, jname, qg, sgn)
+        else:
+            yield from self._sweep_hinge(st, jname, qg, sgn)
+
+    def _part_cloud(self, jname: str) -> np.ndarray:
+        b = geo.joint_body(self.sim, jname)
+        key = ("part", b)
+        if key not in self._clouds:
+            self._clouds[key] = geo.BodyCloud(self.sim, b, bodies=[b])
+        return self._clouds[key].world(self.sim)
+
+    def _handle(self, jname: str, u: np.ndarray):
+        """Centre, thickness along u, of the part's outermost collision geom along u (the handle)."""
+        b = geo.joint_body(self.sim, jname)
+        key = ("part", b)
+        self._part_cloud(jname)
+        bc = self._clouds[key]
+        best = None
+        for g, loc in zip(bc.geoms, bc.local):
+            _, data = geo.raw(self.sim)
+            w = loc @ data.geom_xmat[g].reshape(3, 3).T + data.geom_xpos[g]
+            c = w.mean(0)
+            if best is None or c @ u > best[0] @ u:
+                best = (c, w)
+        c, w = best
+        pr = w @ u
+        return (w.max(0) + w.min(0)) / 2, float(pr.max() - pr.min())
+
+    def _h_open(self) -> float:
+        _, data = geo.raw(self.sim)
+        g1, g2 = self._pad_geoms
+        return float(np.linalg.norm(data.geom_xpos[g1] - data.geom_xpos[g2]) / 2 - 0.004)
+
+    def _approach_from_above(self, p, yaw, grip, exclude_top=None):
+        eef = self.eef_pos()
+        z_cruise = max(self.cruise_z(eef, p), p[2] + 0.06)
+        if eef[2] < z_cruise - 0.02 and np.linalg.norm(eef[:2] - p[:2]) > 0.03:
+            yield from self.move([*eef[:2], z_cruise], None, grip, tol=0.02, max_steps=60)
+        yield from self.move([*p[:2], z_cruise], yaw, grip, tol=0.01, max_steps=150)
+        yield from self.move([*p[:2], p[2] + 0.03], yaw, grip, tol=0.008, max_steps=80)
+        yield from self.move(p, yaw, grip, tol=0.005, max_steps=60, v_max=self.cfg.v_fine)
+
+    def _pull_slide(self, st, jname, qg, sgn):
+        """Drawer: straddle the handle bar with the fingers, close, pull along the slide, release."""
+        anchor, axis = geo.joint_axis_world(self.sim, jname)
+        u = sgn * axis
+        u[2] = 0
+        u /= np.linalg.norm(u)
+        if self._gripper_opening() < 0.06:
+            yield from self.hold(8, OPEN)
+        hc, t = self._handle(jname, u)
+        h = self._h_open()
+        p = hc + u * (h - t / 2 - 0.002)
+        yaw = self.yaw_for_closing(u[:2])
+        yield from self._approach_from_above(p, yaw, OPEN)
+        yield from self.hold(self.cfg.grip_steps, CLOSE, yaw)
+        q0 = geo.joint_qpos(self.sim, jname)
+        start = self.eef_pos()
+        goal = start + u * (abs(qg - q0) + 0.01)
+        yield from self.move(goal, yaw, CLOSE, tol=0.004, max_steps=150, v_max=self.cfg.v_fine,
+                             stop=lambda: sgn * (geo.joint_qpos(self.sim, jname) - qg) > 0)
+        yield from self.hold(self.cfg.release_steps, OPEN, yaw)
+        yield from self.move(self.eef_pos() + u * 0.02 + [0, 0, 0.1], yaw, OPEN, tol=0.015, max_steps=50)
+
+    def _push_slide(self, st, jname, qg, sgn):
+        """Drawer: with the gripper closed, push the handle along the slide until shut."""
+        anchor, axis = geo.joint_axis_world(self.sim, jname)
+        u = sgn * axis  # direction the part must move
+        u[2] = 0
+        u /= np.linalg.norm(u)
+        hc, t = self._handle(jname, -u)
+        yaw = self.yaw_for_closing(np.array([-u[1], u[0]]))  # fingers side by side across the bar
+        p = hc - u * (t / 2 + 0.03)
+        if self._prev[6] < 0:
+            yield from self.hold(8, CLOSE)
+        yield from self._approach_from_above(p, yaw, CLOSE)
+        for _ in range(200):
+            q = geo.joint_qpos(self.sim, jname)
+            if sgn * (q - qg) > 0:
+                break
+            hc, t = self._handle(jname, -u)
+            tgt = hc - u * (t / 2 + 0.005) + u * min(0.04, abs(qg - q) + 0.015)
+            tgt[2] = p[2]
+            yield self._action(tgt, yaw, CLOSE, self.cfg.v_fine)
+        yield from self.move(self.eef_pos() - u * 0.05, yaw, CLOSE, tol=0.01, max_steps=40)
+        yield from self.move(self.eef_pos() + [0, 0, 0.1], yaw, CLOSE, tol=0.015, max_steps=40)
+
+    def _sweep_hinge(self, st, jname, qg, sgn):
+        """Door / knob: push the part's trailing face along its arc about the hinge axis."""
+        anchor, axis = geo.joint_axis_world(self.sim, jname)
+        pts = self._part_cloud(jname)
+        rel = pts - anchor
+        along = rel @ axis
+        radial = rel - along[:, None] * axis
+        rad = np.linalg.norm(radial, axis=1)
+        zmax = float(pts[:, 2].max())
+        hgt = zmax - float(pts[:, 2].min())
+        zc = zmax - min(0.03, 0.3 * hgt)
+        r = 0.7 * float(rad.max())
+        band = pts[(np.abs(rad - r) < 0.025) & (np.abs(pts[:, 2] - zc) < max(0.02, 0.2 * hgt))]
+        if len(band) == 0:
+            band = pts[np.abs(rad - r) < 0.03]
+        tang = np.cross(axis * sgn, band - anchor)
+        tang /= np.linalg.norm(tang, axis=1, keepdims=True) + 1e-9
+        t_mean = tang.mean(0)
+        t_mean /= np.linalg.norm(t_mean)
+        trail = band[np.argmin(band @ t_mean)]  # the face the push meets first
+        p = trail - t_mean * 0.03
+        p[2] = zc
+        yaw = self.yaw_for_closing(np.cross([0, 0, 1.0], t_mean)[:2])  # fingers side by side facing the push
+        if self._prev[6] < 0:
+            yield from self.hold(8, CLOSE)
+        yield from self._approach_from_above(p, yaw, CLOSE)
+        q0 = geo.joint_qpos(self.sim, jname)
+        contact0 = trail - anchor
+        lead = min(0.25, 0.03 / max(r, 1e-3))
+        for _ in range(250):
+            q = geo.joint_qpos(self.sim, jname)
+            if sgn * (q - qg) > 0:
+                break
+            ang = (q - q0) + sgn * lead
+            tgt = anchor + _rot(axis, ang) @ contact0
+            tgt[2] = zc
+            yield self._action(tgt, yaw, CLOSE, self.cfg.v_fine)
+        # retreat: back off along the push direction's reverse, then up
+        q = geo.joint_qpos(self.sim, jname)
+        back = _rot(axis, q - q0) @ t_mean
+        yield from self.move(self.eef_pos() - back * 0.04, yaw, CLOSE, tol=0.01, max_steps=30)
+        yield from self.move(self.eef_pos() + [0, 0, 0.1], yaw, CLOSE, tol=0.015, max_steps=40)
+
     # ----------------------------------------------------------------- top level
     def _step_satisfied(self, st: Step) -> bool:
         if st.leaf is not None:
             return self.leaf_true(st.leaf)
         if st.kind == "open":
-            return self.fixture_is(st.target, "open")
+            jname, fobj = self.articulation(st.target)
+            q = geo.joint_qpos(self.sim, jname)
+            return self.fixture_is(st.target, "open") and abs(q - self.q_goal(fobj, "open", q)) < 0.03
         return False
 
     def fixture_is(self, entity: str, state: str) -> bool:

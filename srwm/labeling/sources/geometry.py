@@ -30,7 +30,7 @@ def subtree(model, root: int) -> list[int]:
 
 
 def _geom_local_points(model, g: int) -> np.ndarray | None:
-    t, s = model.geom_type[g], model.geom_size[g]
+    t, s = mujoco.mjtGeom(int(model.geom_type[g])), model.geom_size[g]
     if t == mujoco.mjtGeom.mjGEOM_MESH:
         mid = model.geom_dataid[g]
         a, n = model.mesh_vertadr[mid], model.mesh_vertnum[mid]
