@@ -365,3 +365,22 @@ def test_instruction_vocabulary_and_encoder():
     ids2 = ids.clone()
     ids2[1, 4] = 7  # change a padded position: the real tokens must not move
     torch.testing.assert_close(enc(ids2, mask)[1, :2], out[1, :2])
+
+
+def test_fm_sampler_matches_reference_euler_loop():
+    """The cached sampler integrates exactly the velocity field of ``forward``."""
+    fm = _fm()
+    cond, cmask = torch.randn(2, 7, D), torch.tensor([[1] * 7, [1] * 4 + [0] * 3], dtype=torch.bool)
+    seeds = torch.tensor([[1, 2], [3, 4]])
+    prefix, pmask = torch.randn(2, H, A), torch.zeros(2, H, dtype=torch.bool)
+    pmask[:, :2] = True
+    fast = fm.sample(cond, cmask, 2, steps=3, seeds=seeds, prefix=prefix, prefix_mask=pmask)
+    a = candidate_noise(seeds, (H, A)).flatten(0, 1)
+    c2, m2 = cond.repeat_interleave(2, 0), cmask.repeat_interleave(2, 0)
+    anchor, pin = prefix.repeat_interleave(2, 0), pmask.repeat_interleave(2, 0)
+    a = torch.where(pin[..., None], anchor, a)
+    with torch.no_grad():
+        for i in range(3):
+            a = a + fm(a, torch.full((4,), i / 3), c2, m2, pin) / 3
+            a = torch.where(pin[..., None], anchor, a)
+    torch.testing.assert_close(fast.flatten(0, 1), a, atol=1e-5, rtol=1e-5)

@@ -13,7 +13,7 @@ from einops import rearrange, repeat
 from torch import nn
 
 from .config import FlowConfig
-from .layers import MLP, AdaLNZeroBlock, modulate, sinusoidal_embedding
+from .layers import MLP, AdaLNZeroBlock, masked_bias, modulate, sinusoidal_embedding
 
 
 def candidate_noise(seeds: torch.Tensor, shape: tuple[int, ...], device=None, dtype=torch.float32) -> torch.Tensor:
@@ -122,10 +122,22 @@ class FlowMatchingHead(nn.Module):
             anchor = rearrange(anchor, "b k h a -> (b k) h a").to(a.dtype)
             pinned = rearrange(pmask.bool(), "b k h -> (b k) h")
             a = torch.where(pinned[..., None], anchor, a)
+        # everything that does not depend on the current iterate is computed once per call
         dt = 1.0 / steps
+        taus = torch.arange(steps, device=a.device, dtype=a.dtype) * dt
+        c_all = self.time_mlp(sinusoidal_embedding(taus, pooled.shape[-1]))[:, None] + pooled[None]  # (steps, BK, W)
+        mods = [rearrange(blk.ada(c_all), "s n d -> s n 1 d") for blk in self.blocks]
+        finals = rearrange(self.final_ada(c_all), "s n d -> s n 1 d").chunk(2, dim=-1)
+        kvs = [blk.cross_attn.project_kv(ctx) for blk in self.blocks]
+        bias = masked_bias(cmask, None, a.dtype)
+        pin_f = (pinned if pinned is not None else torch.zeros(a.shape[:2], dtype=torch.bool, device=a.device)).to(a.dtype)
+        pin_f = pin_f[..., None]
         for i in range(steps):
-            tau = torch.full((a.shape[0],), i * dt, device=a.device, dtype=a.dtype)
-            a = a + dt * self.velocity_from_context(a, tau, ctx, pooled, cmask, pinned)
+            x = self.in_proj(torch.cat([a, pin_f], dim=-1)) + self.pos_embed
+            for blk, mod, kv in zip(self.blocks, mods, kvs):
+                x = blk(x, None, mod=mod[i], context_kv=kv, context_bias=bias)
+            v = self.out(modulate(self.final_norm(x), finals[0][i], finals[1][i]))
+            a = a + dt * v
             if pinned is not None:
                 a = torch.where(pinned[..., None], anchor, a)
         return rearrange(a, "(b k) h a -> b k h a", k=k)

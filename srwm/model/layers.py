@@ -59,10 +59,10 @@ class Attention(nn.Module):
         key_mask: torch.Tensor | None = None,
         causal: bool = False,
         return_weights: bool = False,
+        kv: tuple[torch.Tensor, torch.Tensor] | None = None,
     ):
-        context = x if context is None else context
         q = rearrange(self.to_q(x), "b n (h d) -> b h n d", h=self.heads)
-        k, v = rearrange(self.to_kv(context), "b n (two h d) -> two b h n d", two=2, h=self.heads)
+        k, v = self.project_kv(x if context is None else context) if kv is None else kv
         attn_bias = masked_bias(key_mask, bias, q.dtype)
         if causal:
             nq, nk = q.shape[-2], k.shape[-2]
@@ -79,6 +79,11 @@ class Attention(nn.Module):
             return out, w.mean(dim=1)
         out = F.scaled_dot_product_attention(q, k, v, attn_mask=attn_bias)
         return self.to_out(rearrange(out, "b h n d -> b n (h d)"))
+
+    def project_kv(self, context: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(B, Nk, Dc) -> keys and values (B, h, Nk, d); lets a caller reuse them across calls."""
+        k, v = rearrange(self.to_kv(context), "b n (two h d) -> two b h n d", two=2, h=self.heads)
+        return k, v
 
 
 class Block(nn.Module):
@@ -152,15 +157,26 @@ class AdaLNZeroBlock(nn.Module):
         context: torch.Tensor | None = None,
         context_mask: torch.Tensor | None = None,
         causal: bool = False,
+        mod: torch.Tensor | None = None,
+        context_kv: tuple[torch.Tensor, torch.Tensor] | None = None,
+        context_bias: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        mod = self.ada(cond)
-        if mod.dim() == 2:
-            mod = rearrange(mod, "b d -> b 1 d")
+        """``mod`` = precomputed ``modulation(cond)``; ``context_kv`` = ``cross_attn.project_kv(context)``;
+        ``context_bias`` = additive key bias replacing ``context_mask`` (all reusable across solver steps)."""
+        if mod is None:
+            mod = self.modulation(cond)
         s1, sc1, g1, s2, sc2, g2 = mod.chunk(6, dim=-1)
         x = x + g1 * self.attn(modulate(self.norm1(x), s1, sc1), causal=causal)
         if self.cross:
-            x = x + self.cross_attn(self.norm_c(x), context, key_mask=context_mask)
+            x = x + self.cross_attn(
+                self.norm_c(x), context, bias=context_bias, key_mask=None if context_bias is not None else context_mask, kv=context_kv
+            )
         return x + g2 * self.mlp(modulate(self.norm2(x), s2, sc2))
+
+    def modulation(self, cond: torch.Tensor) -> torch.Tensor:
+        """cond (B, Dc) or (B, N, Dc) -> (B, 1|N, 6D)."""
+        mod = self.ada(cond)
+        return rearrange(mod, "b d -> b 1 d") if mod.dim() == 2 else mod
 
 
 class RoleLinear(nn.Module):
