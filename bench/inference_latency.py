@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import statistics
 import time
+from types import MappingProxyType
 
 import torch
 
@@ -25,7 +26,7 @@ from srwm.model.config import get_config
 from srwm.model.factory import build_model
 from srwm.model.inputs import random_inputs
 
-TARGETS = {"generate": 1.1, "score": 1.6}
+TARGETS = MappingProxyType({"generate": 1.1, "score": 1.6})
 CPU_TOTAL_MS = 50.0
 STAGES = ("encode", "generate", "score", "total")
 

@@ -184,3 +184,16 @@ def test_configs():
         ModelConfig(chunk_len=10, num_segments=4)
     with pytest.raises(KeyError):
         build_model(cpu, "nope")
+
+
+def test_summary_cli_counts_modules_and_compares_with_table7(capsys):
+    from srwm.model import summary
+
+    assert summary.main(["--config", "cpu", "--variant", "srwm", "--variant", "lewm_fm"]) == 0
+    out = capsys.readouterr().out
+    assert "## srwm" in out and "## lewm_fm" in out and "world only" in out and "backbone.encoder" in out
+    text = summary.summarize("paper", ["srwm", "lewm_fm"])
+    assert "vs paper Table 7" in text and "45.400M" in text
+    srwm_total = build_model(get_config("paper"), "srwm")
+    n = sum(p.numel() for p in srwm_total.parameters())
+    assert f"{n / 1e6:8.3f}M" in text

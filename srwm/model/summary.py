@@ -50,7 +50,7 @@ def module_counts(model: torch.nn.Module) -> dict[str, int]:
 
 
 def _m(n: int) -> str:
-    return f"{n / 1e6:8.2f}M"
+    return f"{n / 1e6:8.3f}M"
 
 
 def summarize(config_name: str, variants=None) -> str:
