@@ -66,8 +66,9 @@ def bench_config(name, k, warmup, repeats, device, dtype, steps=None):
     times = {v: {s: [] for s in STAGES} for v in models}
     with torch.inference_mode():
         for i in range(warmup + repeats):
-            for v, m in models.items():  # interleaved, so both see the same machine load
-                r = time_replan(m, inputs, k, steps, device)
+            order = list(models) if i % 2 == 0 else list(models)[::-1]
+            for v in order:  # interleaved, alternating order, so both see the same machine load
+                r = time_replan(models[v], inputs, k, steps, device)
                 if i >= warmup:
                     for s in STAGES:
                         times[v][s].append(r[s])
@@ -76,13 +77,14 @@ def bench_config(name, k, warmup, repeats, device, dtype, steps=None):
 
 def report(name, cfg, times, k, device, threads):
     med = {v: {s: statistics.median(x) for s, x in d.items()} for v, d in times.items()}
+    best = {v: {s: min(x) for s, x in d.items()} for v, d in times.items()}
     sd = {v: {s: (statistics.stdev(x) if len(x) > 1 else 0.0) for s, x in d.items()} for v, d in times.items()}
     n = len(times["srwm"]["total"])
     steps = cfg.flow.sample_steps
     print(f"\n== config {name}: K={k}, {steps} Euler steps, H={cfg.chunk_len}, J={cfg.num_segments}, "
           f"T={cfg.history}, {cfg.backbone.num_views} views at {cfg.backbone.image_size}px; "
           f"device {device}, {threads} thread(s); median ± std of {n} replans (ms)")
-    print(f"  {'stage':<10s}{'SR-WM':>18s}{'LeWM+FM':>18s}{'ratio':>8s}  target")
+    print(f"  {'stage':<10s}{'SR-WM':>18s}{'LeWM+FM':>18s}{'ratio':>8s}{'min SR':>9s}{'min LeWM':>9s}{'ratio':>7s}  target (on medians)")
     ok = True
     for s in STAGES:
         a, b = med["srwm"][s], med["lewm_fm"][s]
@@ -96,7 +98,11 @@ def report(name, cfg, times, k, device, threads):
             passed = a <= CPU_TOTAL_MS
             ok &= passed
             tgt = f"SR-WM <= {CPU_TOTAL_MS:.0f} ms  {'PASS' if passed else 'FAIL'}"
-        print(f"  {s:<10s}{a:10.2f} ±{sd['srwm'][s]:6.2f}{b:10.2f} ±{sd['lewm_fm'][s]:6.2f}{ratio:8.2f}  {tgt}")
+        ma, mb = best["srwm"][s], best["lewm_fm"][s]
+        print(
+            f"  {s:<10s}{a:10.2f} ±{sd['srwm'][s]:6.2f}{b:10.2f} ±{sd['lewm_fm'][s]:6.2f}{ratio:8.2f}"
+            f"{ma:9.2f}{mb:9.2f}{ma / mb:7.2f}  {tgt}"
+        )
     return ok
 
 
@@ -105,7 +111,7 @@ def main(argv=None) -> int:
     ap.add_argument("--config", action="append", choices=["cpu", "paper"], help="repeatable; default both")
     ap.add_argument("-k", "--candidates", type=int, default=4)
     ap.add_argument("--warmup", type=int, default=None, help="default 20 (cpu) / 3 (paper on CPU) / 100 (GPU)")
-    ap.add_argument("--repeats", type=int, default=None, help="default 50 (cpu) / 5 (paper on CPU) / 100 (GPU)")
+    ap.add_argument("--repeats", type=int, default=None, help="default 50 (cpu) / 20 (paper on CPU) / 100 (GPU)")
     ap.add_argument("--threads", type=int, default=1, help="torch CPU threads (1 keeps a shared machine fair)")
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"])
@@ -117,7 +123,7 @@ def main(argv=None) -> int:
     for name in args.config or ["cpu", "paper"]:
         heavy = name == "paper" and device.type == "cpu"
         warm = args.warmup if args.warmup is not None else (3 if heavy else (100 if device.type == "cuda" else 20))
-        reps = args.repeats if args.repeats is not None else (5 if heavy else (100 if device.type == "cuda" else 50))
+        reps = args.repeats if args.repeats is not None else (20 if heavy else (100 if device.type == "cuda" else 50))
         cfg, times = bench_config(name, args.candidates, warm, reps, device, dtype)
         ok &= report(name, cfg, times, args.candidates, device, args.threads)
     print("\nall targets met" if ok else "\nsome targets missed")

@@ -197,3 +197,18 @@ def test_summary_cli_counts_modules_and_compares_with_table7(capsys):
     srwm_total = build_model(get_config("paper"), "srwm")
     n = sum(p.numel() for p in srwm_total.parameters())
     assert f"{n / 1e6:8.3f}M" in text
+
+
+def test_decide_accepts_or_repairs_keeping_the_prefix():
+    torch.manual_seed(0)
+    model = build_model(CFG, "srwm").eval()
+    inp = random_inputs(CFG, B, training=False)
+    easy = model.decide(inp, 4, eta=float("-inf"), repair=False)
+    assert easy["chunk"].shape == (B, H, A) and easy["accepted"].dtype == torch.bool
+    hard = model.decide(inp, 4, eta=float("inf"))  # nothing can pass: every row is repaired, none accepted
+    assert bool(hard["repaired"].all()) and not bool(hard["accepted"].any())
+    first = hard["candidates"][torch.arange(B), hard["selection"].best]
+    for b in range(B):
+        keep = int(hard["repair_segment"][b]) * CFG.segment_len
+        assert torch.equal(hard["chunk"][b, :keep], first[b, :keep])
+        assert not torch.allclose(hard["chunk"][b, keep:], first[b, keep:])

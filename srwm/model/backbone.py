@@ -50,7 +50,8 @@ class ViTEncoder(nn.Module):
     def forward(self, pixels: torch.Tensor) -> torch.Tensor:
         if pixels.shape[-1] != self.image_size or pixels.shape[-2] != self.image_size:
             pixels = F.interpolate(pixels, size=(self.image_size, self.image_size), mode="bilinear", align_corners=False)
-        x = self.patch_embed((pixels - self.mean) / self.std)
+        pixels = pixels.to(self.patch_embed.weight.dtype)
+        x = self.patch_embed((pixels - self.mean.to(pixels.dtype)) / self.std.to(pixels.dtype))
         x = rearrange(x, "b d h w -> b (h w) d")
         x = torch.cat([self.cls_token.expand(x.shape[0], -1, -1), x], dim=1) + self.pos_embed
         for blk in self.blocks:

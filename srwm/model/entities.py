@@ -92,7 +92,7 @@ class MaskPrior(nn.Module):
     def patch_affinities(self, proposals: torch.Tensor) -> torch.Tensor:
         """proposals (B, V, Pn, Hm, Wm) in [0, 1] -> (B, V*Pn, V*P), zero outside the proposal's view."""
         b, v, pn = proposals.shape[:3]
-        m = F.adaptive_avg_pool2d(rearrange(proposals.float(), "b v n h w -> (b v n) 1 h w"), self.grid)
+        m = F.adaptive_avg_pool2d(rearrange(proposals.to(self.to_k.weight.dtype), "b v n h w -> (b v n) 1 h w"), self.grid)
         m = rearrange(m, "(b v n) 1 h w -> b v n (h w)", b=b, v=v)
         eye = torch.eye(v, device=m.device, dtype=m.dtype)
         m = torch.einsum("bvnp,vw->bvnwp", m, eye)

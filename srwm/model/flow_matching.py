@@ -70,7 +70,7 @@ class FlowMatchingHead(nn.Module):
         if cond_mask is None:
             pooled = cond.mean(1)
         else:
-            m = cond_mask.float()[..., None]
+            m = cond_mask.to(cond.dtype)[..., None]
             pooled = (cond * m).sum(1) / m.sum(1).clamp_min(1.0)
         return self.cond_proj(cond), self.cond_pool(pooled)
 
