@@ -257,8 +257,22 @@ class Expert:
         return top
 
     # ----------------------------------------------------------------- control
-    def _target_mat(self, yaw: float) -> np.ndarray:
+    def _target_mat(self, yaw) -> np.ndarray:
+        if isinstance(yaw, np.ndarray) and yaw.shape == (3, 3):
+            return yaw
         return _rotz(yaw) @ self.R_down
+
+    def frame_for(self, approach: np.ndarray, closing: np.ndarray) -> np.ndarray:
+        """eef orientation whose approach (z) axis is `approach` and fingers close along `closing`."""
+        e3 = np.array([0, 0, 1.0])
+        cl = self._close_local - e3 * (self._close_local @ e3)
+        cl /= np.linalg.norm(cl)
+        a = approach / np.linalg.norm(approach)
+        c = closing - a * (closing @ a)
+        c /= np.linalg.norm(c)
+        L = np.stack([cl, np.cross(e3, cl), e3], 1)
+        W = np.stack([c, np.cross(a, c), a], 1)
+        return W @ L.T
 
     def yaw_for_closing(self, axis_xy: np.ndarray) -> float:
         """Yaw offset (about world z, from R_down) that aligns the closing axis with axis_xy."""
@@ -454,8 +468,54 @@ class Expert:
         c = R @ self._close_local
         return _wrap(np.arctan2(c[1], c[0]) - self._yaw0)
 
+    def pushable(self, name: str, goal: str) -> bool:
+        """Too wide to grasp across, too flat to pinch, and bound for a table zone: push it."""
+        region = self.spec.regions.get(goal)
+        sh = self.shape(name)
+        return (region is not None and region.kind == "table_zone"
+                and sh.width > GRIPPER_MAX_OPENING - 0.012 and sh.height < 0.035)
+
+    def push(self, name: str, leaf: GoalLeaf):
+        """Slide the object over the table with the open fingers as a fork behind it."""
+        cfg = self.cfg
+        model, data = geo.raw(self.sim)
+        sid = model.site(self.inner.object_sites_dict[leaf.goal].name).id
+        goal = np.array(data.site_xpos[sid][:2])
+        sh = self.shape(name)
+        R = 0.5 * max(sh.length, sh.width)
+        z = sh.bottom + 0.012
+        for _reapproach in range(4):
+            c = self.obj_pos(name)[:2]
+            if np.linalg.norm(goal - c) < 0.004:
+                return
+            d = (goal - c) / np.linalg.norm(goal - c)
+            yaw = self.yaw_for_closing(np.array([-d[1], d[0]]))
+            start = np.array([*(c - d * (R + 0.04)), z])
+            yield from self._approach_from_above(start, yaw, OPEN)
+            for _ in range(250):
+                c = self.obj_pos(name)[:2]
+                err = goal - c
+                if np.linalg.norm(err) < 0.004 or self.leaf_true(leaf) and np.linalg.norm(err) < 0.008:
+                    break
+                d2 = err / np.linalg.norm(err)
+                behind = c - d2 * (R + 0.005)
+                lateral = (self.eef_pos()[:2] - behind) @ np.array([-d2[1], d2[0]])
+                if abs(lateral) > 0.025:
+                    break  # lost the object: come round again
+                tgt = np.array([*(behind + d2 * min(0.03, np.linalg.norm(err) + 0.002)), z])
+                yield self._action(tgt, yaw, OPEN, cfg.v_fine)
+            else:
+                continue
+            yield from self.move(self.eef_pos() - [*(d * 0.03), -0.0], yaw, OPEN, tol=0.01, max_steps=20)
+            yield from self.move(self.eef_pos() + [0, 0, 0.08], yaw, OPEN, tol=0.015, max_steps=40)
+            if np.linalg.norm(goal - self.obj_pos(name)[:2]) < 0.008:
+                return
+
     def pick_place(self, step: Step):
         name = step.target
+        if not self.holding(name) and self.pushable(name, step.goal):
+            yield from self.push(name, step.leaf)
+            return
         ok = yield from self.pick(name)
         if not ok:
             raise LeafFailed(f"could not grasp {name}")
@@ -568,26 +628,41 @@ class Expert:
         yield from self.move(p, yaw, grip, tol=0.005, max_steps=60, v_max=self.cfg.v_fine)
 
     def _pull_slide(self, st, jname, qg, sgn):
-        """Drawer: straddle the handle bar with the fingers, close, pull along the slide, release."""
+        """Drawer: turn the hand horizontal, pinch the handle bar top-and-bottom, pull, release."""
         anchor, axis = geo.joint_axis_world(self.sim, jname)
         u = sgn * axis
         u[2] = 0
         u /= np.linalg.norm(u)
+        hc, t = self._handle(jname, u)
+        R = self.frame_for(-u, np.array([0, 0, 1.0]))
         if self._gripper_opening() < 0.06:
             yield from self.hold(8, OPEN)
+        front = hc + u * 0.12
+        eef = self.eef_pos()
+        z_cruise = max(self.cruise_z(eef, front), front[2] + 0.05)
+        yield from self.move([*eef[:2], max(eef[2], z_cruise)], None, OPEN, tol=0.02, max_steps=60)
+        yield from self.move([*front[:2], max(eef[2], z_cruise)], R, OPEN, tol=0.015, rot_tol=0.1, max_steps=150)
+        yield from self.move(front, R, OPEN, tol=0.008, rot_tol=0.06, max_steps=100)
         hc, t = self._handle(jname, u)
-        h = self._h_open()
-        p = hc + u * (h - t / 2 - 0.002)
-        yaw = self.yaw_for_closing(u[:2])
-        yield from self._approach_from_above(p, yaw, OPEN)
-        yield from self.hold(self.cfg.grip_steps, CLOSE, yaw)
+        yield from self.move(hc - u * 0.004, R, OPEN, tol=0.005, max_steps=80, v_max=self.cfg.v_fine)
+        yield from self.hold(self.cfg.grip_steps, CLOSE, R)
         q0 = geo.joint_qpos(self.sim, jname)
-        start = self.eef_pos()
-        goal = start + u * (abs(qg - q0) + 0.01)
-        yield from self.move(goal, yaw, CLOSE, tol=0.004, max_steps=150, v_max=self.cfg.v_fine,
+        goal = self.eef_pos() + u * (abs(qg - q0) + 0.01)
+        yield from self.move(goal, R, CLOSE, tol=0.004, max_steps=150, v_max=self.cfg.v_fine,
                              stop=lambda: sgn * (geo.joint_qpos(self.sim, jname) - qg) > 0)
-        yield from self.hold(self.cfg.release_steps, OPEN, yaw)
-        yield from self.move(self.eef_pos() + u * 0.02 + [0, 0, 0.1], yaw, OPEN, tol=0.015, max_steps=50)
+        yield from self.hold(self.cfg.release_steps, OPEN, R)
+        yield from self.move(self.eef_pos() + u * 0.08, R, OPEN, tol=0.015, max_steps=50)
+        yield from self.move(self.eef_pos() + [0, 0, 0.08], self._current_yaw_safe(), OPEN, tol=0.02, rot_tol=0.15,
+                             max_steps=60)
+
+    def _current_yaw_safe(self) -> float:
+        """A top-down yaw close to the current heading (for turning back down)."""
+        R = self.eef_mat()
+        c = R @ self._close_local
+        c[2] = 0
+        if np.linalg.norm(c) < 0.3:
+            return 0.0
+        return _wrap(2 * (np.arctan2(c[1], c[0]) - self._yaw0)) / 2
 
     def _push_slide(self, st, jname, qg, sgn):
         """Drawer: with the gripper closed, push the handle along the slide until shut."""
