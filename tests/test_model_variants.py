@@ -212,3 +212,21 @@ def test_decide_accepts_or_repairs_keeping_the_prefix():
         keep = int(hard["repair_segment"][b]) * CFG.segment_len
         assert torch.equal(hard["chunk"][b, :keep], first[b, :keep])
         assert not torch.allclose(hard["chunk"][b, keep:], first[b, keep:])
+
+
+def test_a_few_optimizer_steps_reduce_the_objective():
+    torch.manual_seed(0)
+    model = build_model(CFG, "srwm").train()
+    opt = torch.optim.AdamW(model.parameters(), 1e-3)
+    inp = random_inputs(CFG, 4, num_negatives=1)
+    labels = {"contact": torch.ones(4, J), "grasp": torch.zeros(4, J), "phase": torch.full((4, J), 2), "phase_valid": torch.ones(4, J)}
+    losses = []
+    for _ in range(8):
+        torch.manual_seed(1)  # same tau / noise / repair rows every step: a fixed objective
+        total, terms = srwm_objective(model(inp), labels, role_names=model.role_names)
+        opt.zero_grad()
+        total.backward()
+        opt.step()
+        losses.append((float(total.detach()), float(terms["contact"].detach()), float(terms["phase"].detach())))
+    assert losses[-1][0] < losses[0][0]
+    assert losses[-1][1] < losses[0][1] and losses[-1][2] < losses[0][2]
