@@ -9,6 +9,8 @@ Stages per replan (batch size 1, T history frames, 2 views):
   generate = K chunks from the FM head (one batched call, configured Euler steps)
   score    = K rollouts over J segments + semantic heads + selector (+ u_k, j_k)
   total    = the three in sequence (one full ``replan``)
+Both the wall clock and, for single-threaded CPU runs, this thread's CPU time are
+reported: on a machine shared with other jobs the wall clock includes preemption.
 Targets (issue 5): generate ratio SR-WM / LeWM+FM <= 1.1, score ratio <= 1.6,
 ``cpu`` config total <= 50 ms.
 """
@@ -16,6 +18,7 @@ Targets (issue 5): generate ratio SR-WM / LeWM+FM <= 1.1, score ratio <= 1.6,
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import time
 from types import MappingProxyType
@@ -29,6 +32,7 @@ from srwm.model.inputs import random_inputs
 TARGETS = MappingProxyType({"generate": 1.1, "score": 1.6})
 CPU_TOTAL_MS = 50.0
 STAGES = ("encode", "generate", "score", "total")
+CLOCKS = ("wall", "cpu")
 
 
 def _sync(device):
@@ -37,23 +41,30 @@ def _sync(device):
 
 
 def time_replan(model, inputs, k, steps, device):
-    """One replan, stage by stage; returns ms per stage."""
-    out = {}
-    _sync(device)
-    t0 = time.perf_counter()
+    """One replan, stage by stage; returns {clock: {stage: ms}} for the wall clock and this
+    thread's CPU time (with one torch thread the CPU clock excludes time spent preempted by
+    other processes on a shared machine; it is meaningless for GPU runs)."""
+    marks = []
+
+    def mark():
+        _sync(device)
+        marks.append((time.perf_counter(), time.thread_time()))
+
+    mark()
     enc = model.encode(inputs)
-    _sync(device)
-    t1 = time.perf_counter()
+    mark()
     cands = model.generate(enc, k, steps)
-    _sync(device)
-    t2 = time.perf_counter()
+    mark()
     sel, _, _ = model.score(enc, cands)
     sel.best.tolist()  # forces the selection result, like a controller would
-    _sync(device)
-    t3 = time.perf_counter()
-    out["encode"], out["generate"], out["score"], out["total"] = (
-        1e3 * (t1 - t0), 1e3 * (t2 - t1), 1e3 * (t3 - t2), 1e3 * (t3 - t0),
-    )
+    mark()
+    out = {}
+    for c, clock in enumerate(CLOCKS):
+        t = [m[c] for m in marks]
+        out[clock] = {
+            "encode": 1e3 * (t[1] - t[0]), "generate": 1e3 * (t[2] - t[1]),
+            "score": 1e3 * (t[3] - t[2]), "total": 1e3 * (t[3] - t[0]),
+        }
     return out
 
 
@@ -63,19 +74,20 @@ def bench_config(name, k, warmup, repeats, device, dtype, steps=None):
     models = {v: build_model(cfg, v).to(device=device, dtype=dtype).eval() for v in ("srwm", "lewm_fm")}
     inputs = random_inputs(cfg, batch_size=1, training=False, num_proposals=0).to(device)
     inputs.state = inputs.state.to(dtype)
-    times = {v: {s: [] for s in STAGES} for v in models}
+    times = {c: {v: {s: [] for s in STAGES} for v in models} for c in CLOCKS}
     with torch.inference_mode():
         for i in range(warmup + repeats):
             order = list(models) if i % 2 == 0 else list(models)[::-1]
             for v in order:  # interleaved, alternating order, so both see the same machine load
                 r = time_replan(models[v], inputs, k, steps, device)
                 if i >= warmup:
-                    for s in STAGES:
-                        times[v][s].append(r[s])
+                    for c in CLOCKS:
+                        for s in STAGES:
+                            times[c][v][s].append(r[c][s])
     return cfg, times
 
 
-def report(name, cfg, times, k, device, threads):
+def report(name, cfg, times, k, device, threads, clock="wall"):
     med = {v: {s: statistics.median(x) for s, x in d.items()} for v, d in times.items()}
     best = {v: {s: min(x) for s, x in d.items()} for v, d in times.items()}
     sd = {v: {s: (statistics.stdev(x) if len(x) > 1 else 0.0) for s, x in d.items()} for v, d in times.items()}
@@ -83,7 +95,7 @@ def report(name, cfg, times, k, device, threads):
     steps = cfg.flow.sample_steps
     print(f"\n== config {name}: K={k}, {steps} Euler steps, H={cfg.chunk_len}, J={cfg.num_segments}, "
           f"T={cfg.history}, {cfg.backbone.num_views} views at {cfg.backbone.image_size}px; "
-          f"device {device}, {threads} thread(s); median ± std of {n} replans (ms)")
+          f"device {device}, {threads} thread(s); {clock} clock; median ± std of {n} replans (ms)")
     print(f"  {'stage':<10s}{'SR-WM':>18s}{'LeWM+FM':>18s}{'ratio':>8s}{'min SR':>9s}{'min LeWM':>9s}{'ratio':>7s}  target (on medians)")
     ok = True
     for s in STAGES:
@@ -125,8 +137,12 @@ def main(argv=None) -> int:
         warm = args.warmup if args.warmup is not None else (3 if heavy else (100 if device.type == "cuda" else 20))
         reps = args.repeats if args.repeats is not None else (20 if heavy else (100 if device.type == "cuda" else 50))
         cfg, times = bench_config(name, args.candidates, warm, reps, device, dtype)
-        ok &= report(name, cfg, times, args.candidates, device, args.threads)
-    print("\nall targets met" if ok else "\nsome targets missed")
+        ok &= report(name, cfg, times["wall"], args.candidates, device, args.threads, "wall")
+        if device.type == "cpu" and args.threads == 1:
+            report(name, cfg, times["cpu"], args.candidates, device, args.threads, "thread CPU-time (excludes preemption)")
+    if hasattr(os, "getloadavg"):
+        print(f"\nload average (1 min) at the end: {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs")
+    print("all wall-clock targets met" if ok else "some wall-clock targets missed")
     return 0
 
 
