@@ -1,0 +1,217 @@
+"""Data manifests: what a dataset is built from (`data_manifests/*.toml`).
+
+A manifest is parsed into frozen dataclasses; any key the dataclasses do not declare
+is an error naming the file and the key, so a typo never silently falls back to a
+default. `Manifest.hash()` is the sha256 of the canonical JSON of the parsed values
+(stable across comment / key-order edits of the file).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import tomllib
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from srwm.datasets.schema import CAMERA_KEYS, CONTROL_HZ, NEGATIVE_TYPES, SCHEMA_VERSION, SOURCES
+
+
+class ManifestError(ValueError):
+    pass
+
+
+@dataclass(frozen=True)
+class TaskSelection:
+    """Either a suite with task indices, or explicit BDDL files (with their init-state file)."""
+
+    suite: str | None = None
+    indices: tuple[int, ...] = ()
+    bddl: str | None = None
+    init_states: str | None = None  # .npz with "states"; default: the official file of `bddl`
+
+
+@dataclass(frozen=True)
+class Splits:
+    """Official init-state indices per split. Frozen in the manifest, never chosen from outcomes."""
+
+    train: tuple[int, ...] = (0,)
+    val: tuple[int, ...] = ()
+    test: tuple[int, ...] = ()
+
+
+@dataclass(frozen=True)
+class EpisodeConfig:
+    per_init: int = 1  # episodes per init state (seeds seed + k)
+    max_steps: int = 600  # control steps per episode at most
+    action_noise: float = 0.0  # std of Gaussian noise on executed expert actions (seeded)
+    require_success: bool = False  # drop (and report) episodes whose source failed
+
+
+@dataclass(frozen=True)
+class NegativeConfig:
+    anchors_per_episode: int = 2  # anchors sampled per type and episode
+    chunk: int = 16  # control steps per negative action chunk
+    segments: int = 4  # J: segment boundaries at which outcomes are recorded
+    types: tuple[str, ...] = NEGATIVE_TYPES
+    execute: bool = True  # simulate each negative from the stored state
+
+
+@dataclass(frozen=True)
+class HDF5Config:
+    paths: tuple[str, ...] = ()
+
+
+@dataclass(frozen=True)
+class Manifest:
+    name: str
+    tasks: tuple[TaskSelection, ...]
+    source: str = "expert"
+    description: str = ""
+    label_schema_version: str = SCHEMA_VERSION
+    fps: int = 10
+    image_size: int = 64
+    cameras: tuple[str, ...] = ("agentview", "robot0_eye_in_hand")
+    seed: int = 0
+    use_videos: bool = True
+    fast_render: bool = True  # no shadows / reflections: the labels do not need them
+    splits: Splits = field(default_factory=Splits)
+    episodes: EpisodeConfig = field(default_factory=EpisodeConfig)
+    negatives: NegativeConfig = field(default_factory=NegativeConfig)
+    hdf5: HDF5Config = field(default_factory=HDF5Config)
+    path: str = ""  # where it was loaded from (not part of the hash)
+    root: str = ""  # what relative file paths are relative to (not part of the hash)
+
+    @property
+    def stride(self) -> int:
+        return CONTROL_HZ // self.fps
+
+    def to_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        d.pop("path"), d.pop("root")
+        return d
+
+    def resolve(self, p: str | None) -> str | None:
+        """A file path as written in the manifest, made absolute (relative to `root`)."""
+        if p is None or Path(p).is_absolute():
+            return p
+        return str(Path(self.root) / p)
+
+    def canonical_json(self) -> str:
+        return json.dumps(self.to_dict(), sort_keys=True, separators=(",", ":"))
+
+    def hash(self) -> str:
+        return hashlib.sha256(self.canonical_json().encode()).hexdigest()
+
+    def init_splits(self) -> list[tuple[str, int]]:
+        return [(s, i) for s in ("train", "val", "test") for i in getattr(self.splits, s)]
+
+
+def _build(cls, data: dict, where: str, file: str):
+    if not isinstance(data, dict):
+        raise ManifestError(f"{file}: [{where}] must be a table, got {type(data).__name__}")
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls) if f.name not in ("path", "root")}
+    unknown = sorted(set(data) - names)
+    if unknown:
+        raise ManifestError(f"{file}: unknown key {unknown[0]!r} in [{where}] "
+                            f"(allowed: {', '.join(sorted(names))})")
+    kw = {}
+    for k, v in data.items():
+        kw[k] = _convert(hints[k], v, f"{where}.{k}" if where != "manifest" else k, file)
+    missing = [f.name for f in dataclasses.fields(cls)
+               if f.name not in kw and f.name not in ("path", "root")
+               and f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING]
+    if missing:
+        raise ManifestError(f"{file}: missing required key {missing[0]!r} in [{where}]")
+    return cls(**kw)
+
+
+def _convert(tp, v, where: str, file: str):
+    origin = typing.get_origin(tp)
+    if dataclasses.is_dataclass(tp):
+        return _build(tp, v, where, file)
+    if origin is tuple:
+        (inner, _) = typing.get_args(tp)
+        if not isinstance(v, list):
+            raise ManifestError(f"{file}: {where} must be a list")
+        return tuple(_convert(inner, x, f"{where}[{i}]", file) for i, x in enumerate(v))
+    if origin in (typing.Union, types.UnionType):
+        args = [a for a in typing.get_args(tp) if a is not type(None)]
+        return _convert(args[0], v, where, file)
+    if tp is bool and not isinstance(v, bool) or tp is int and (not isinstance(v, int) or isinstance(v, bool)):
+        raise ManifestError(f"{file}: {where} must be {tp.__name__}, got {v!r}")
+    if tp is float and not isinstance(v, (int, float)):
+        raise ManifestError(f"{file}: {where} must be a number, got {v!r}")
+    if tp is str and not isinstance(v, str):
+        raise ManifestError(f"{file}: {where} must be a string, got {v!r}")
+    return float(v) if tp is float else v
+
+
+def _validate(m: Manifest, file: str) -> None:
+    def bad(msg):
+        raise ManifestError(f"{file}: {msg}")
+
+    if m.source not in SOURCES:
+        bad(f"source {m.source!r} is not one of {SOURCES}")
+    if m.label_schema_version != SCHEMA_VERSION:
+        bad(f"label_schema_version {m.label_schema_version!r} != this code's {SCHEMA_VERSION!r}")
+    if m.fps <= 0 or CONTROL_HZ % m.fps:
+        bad(f"fps {m.fps} must divide the {CONTROL_HZ} Hz control rate")
+    for c in m.cameras:
+        if c not in CAMERA_KEYS:
+            bad(f"camera {c!r} is not one of {sorted(CAMERA_KEYS)}")
+    if not m.tasks:
+        bad("no [[tasks]]")
+    for i, t in enumerate(m.tasks):
+        if (t.suite is None) == (t.bddl is None):
+            bad(f"tasks[{i}] needs exactly one of 'suite' (with 'indices') or 'bddl'")
+        if t.suite is not None and not t.indices:
+            bad(f"tasks[{i}] (suite {t.suite!r}) has no 'indices'")
+        for p in (m.resolve(t.bddl), m.resolve(t.init_states)):
+            if p is not None and not Path(p).is_file():
+                bad(f"tasks[{i}]: file not found: {p}")
+    if not m.init_splits():
+        bad("[splits] names no init-state index")
+    seen = {}
+    for s, i in m.init_splits():
+        if i in seen:
+            bad(f"init index {i} is in both split {seen[i]!r} and {s!r}")
+        seen[i] = s
+    for t in m.negatives.types:
+        if t not in NEGATIVE_TYPES:
+            bad(f"negatives.types: unknown type {t!r} (known: {NEGATIVE_TYPES})")
+    if m.negatives.segments < 1 or m.negatives.chunk < m.negatives.segments:
+        bad("negatives: need 1 <= segments <= chunk")
+    if m.source == "hdf5":
+        if not m.hdf5.paths:
+            bad("source 'hdf5' needs [hdf5] paths")
+        for p in map(m.resolve, m.hdf5.paths):
+            if not Path(p).is_file():
+                bad(f"hdf5.paths: file not found: {p}")
+
+
+def load_manifest(path: str | Path) -> Manifest:
+    path = Path(path)
+    file = str(path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise ManifestError(f"{file}: manifest file not found") from None
+    except tomllib.TOMLDecodeError as e:
+        raise ManifestError(f"{file}: not valid TOML: {e}") from None
+    m = _build(Manifest, data, "manifest", file)
+    # relative file paths: relative to the repository root for registered manifests
+    # (data_manifests/*.toml), else to the manifest's own folder
+    base = path.resolve().parent
+    root = base.parent if base.name == "data_manifests" else base
+    m = dataclasses.replace(m, path=file, root=str(root))
+    _validate(m, file)
+    return m
+
+
+__all__ = ["Manifest", "ManifestError", "TaskSelection", "Splits", "EpisodeConfig", "NegativeConfig",
+           "HDF5Config", "load_manifest"]

@@ -1,0 +1,95 @@
+"""The dataset schema: feature names, shapes and dtypes, versioned (DESIGN §5).
+
+One place fixes what `datasets.writer` writes and what `datasets.windows` / the trainer
+read. Change anything here -> bump `SCHEMA_VERSION`.
+
+Conventions
+- Observations follow LeRobot's LIBERO names: `observation.images.image` (agentview),
+  `observation.images.image2` (wrist), `observation.state` (8), `action` (7).
+  Images are stored rotated by 180 degrees from robosuite's raw OpenGL render, the
+  orientation of LeRobot's LIBERO datasets (its env processor applies the same flip).
+- `action` is the control action issued at the frame's control step; the dataset fps
+  may be below LIBERO's 20 Hz control rate, so `action.substeps` holds all
+  `stride = 20 / fps` control actions up to the next frame: replaying them from
+  `observation.sim_state` reproduces the episode exactly.
+- Every `label.X` has a `mask.X` of the same shape (1 = defined). Per-leaf labels have
+  `MAX_LEAVES` columns; columns past the task's leaf count are masked.
+- Image-space coordinates are continuous pixels of the stored image: (x = column,
+  y = row), origin at the top-left corner; boxes are (x0, y0, x1, y1).
+"""
+
+from __future__ import annotations
+
+from srwm.labeling.events import PHASES
+
+SCHEMA_VERSION = "1.0"
+CONTROL_HZ = 20  # LIBERO's OSC_POSE control rate
+MAX_LEAVES = 4  # goal leaves per task (LIBERO's most is 3)
+STATE_DIM = 8
+ACTION_DIM = 7
+
+# simulator camera -> LeRobot LIBERO image key
+CAMERA_KEYS = {"agentview": "image", "robot0_eye_in_hand": "image2"}
+SOURCES = ("expert", "hdf5", "deviation")
+
+# Negative types (labeling.negatives)
+NEGATIVE_TYPES = ("segment_shuffle", "reversed_approach_grasp", "cross_trajectory", "release_timing")
+
+# name -> (dtype, per-leaf?) for the event labels of labeling.events.EpisodeLabels
+_SCALAR_LABELS = {
+    "active_leaf": "int64", "contact": "float32", "grasp": "float32", "conjunction": "float32",
+    "phase": "int64", "phase_valid": "float32",
+}
+_LEAF_LABELS = {
+    "contact_leaf": "float32", "grasp_leaf": "float32", "predicate": "float32",
+    "establish": "float32", "preserve": "float32", "fixture_state": "int64", "fixture_joint": "float32",
+}
+EVENT_LABELS = {**{k: (v, False) for k, v in _SCALAR_LABELS.items()},
+                **{k: (v, True) for k, v in _LEAF_LABELS.items()}}
+
+
+def binding_names(camera_keys: list[str]) -> dict[str, tuple[str, tuple[int, ...], tuple[int, ...]]]:
+    """Role-binding label name -> (dtype, label shape, mask shape)."""
+    L = MAX_LEAVES
+    out = {"target_id": ("int64", (L,), (L,)), "goal_id": ("int64", (L,), (L,))}
+    for cam in camera_keys:
+        for role in ("target", "goal"):
+            out[f"{role}_center.{cam}"] = ("float32", (L, 2), (L,))
+            out[f"{role}_box.{cam}"] = ("float32", (L, 4), (L,))
+    return out
+
+
+def features(cameras: list[str], image_size: int, sim_state_dim: int, stride: int,
+             use_videos: bool = True) -> dict[str, dict]:
+    """LeRobot `features` dict of a dataset with these cameras and padded sim-state length."""
+    f: dict[str, dict] = {}
+    img = "video" if use_videos else "image"
+    for cam in cameras:
+        f[f"observation.images.{CAMERA_KEYS[cam]}"] = {
+            "dtype": img, "shape": (image_size, image_size, 3), "names": ["height", "width", "channels"]}
+    f["observation.state"] = {"dtype": "float32", "shape": (STATE_DIM,), "names": [
+        "eef_x", "eef_y", "eef_z", "eef_ax", "eef_ay", "eef_az", "gripper_q0", "gripper_q1"]}
+    f["action"] = {"dtype": "float32", "shape": (ACTION_DIM,), "names": [
+        "dx", "dy", "dz", "drx", "dry", "drz", "gripper"]}
+    f["action.substeps"] = {"dtype": "float32", "shape": (stride, ACTION_DIM), "names": None}
+    f["observation.sim_state"] = {"dtype": "float64", "shape": (sim_state_dim,), "names": None}
+    f["observation.sim_state_len"] = {"dtype": "int64", "shape": (1,), "names": None}
+    leaf_names = [f"leaf{i}" for i in range(MAX_LEAVES)]
+    for name, (dtype, per_leaf) in EVENT_LABELS.items():
+        shape = (MAX_LEAVES,) if per_leaf else (1,)
+        names = leaf_names if per_leaf else None
+        f[f"label.{name}"] = {"dtype": dtype, "shape": shape, "names": names}
+        f[f"mask.{name}"] = {"dtype": "float32", "shape": shape, "names": names}
+    f["label.phase"]["info"] = {"label_schema_version": SCHEMA_VERSION, "vocabulary": list(PHASES)}
+    for name, (dtype, shape, mshape) in binding_names([CAMERA_KEYS[c] for c in cameras]).items():
+        f[f"label.{name}"] = {"dtype": dtype, "shape": shape, "names": None}
+        f[f"mask.{name}"] = {"dtype": "float32", "shape": mshape, "names": None}
+    return f
+
+
+def label_keys(feats: dict) -> list[str]:
+    return [k for k in feats if k.startswith("label.")]
+
+
+__all__ = ["SCHEMA_VERSION", "CONTROL_HZ", "MAX_LEAVES", "CAMERA_KEYS", "SOURCES", "NEGATIVE_TYPES",
+           "EVENT_LABELS", "PHASES", "features", "binding_names", "label_keys"]
