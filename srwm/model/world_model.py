@@ -31,7 +31,7 @@ from .heads import SemanticHeads
 from .inputs import ModelInputs
 from .instruction import InstructionEncoder
 from .roles import RoleBinder
-from .selector import Selection, StageAwareSelector
+from .selector import StageAwareSelector
 
 
 @dataclass
