@@ -820,3 +820,18 @@ def load_spec(bddl_path: str) -> TaskSpec:
     from srwm.labeling.fixtures import resolve_fixture_joints
 
     return resolve_fixture_joints(parse_bddl(bddl_path))
+
+
+def solve_task(suite: str, task_id: int, init: int = 0, *, max_steps: int | None = None,
+               cameras: bool = False):
+    """Build the env for a suite task, load official init state `init`, run the expert.
+
+    Returns (env, spec, bddl_path, Episode); the caller closes the env.
+    """
+    from srwm.labeling.sources.env import make_env, reset_to, task_bddl, task_init_states
+
+    path, _ = task_bddl(suite, task_id)
+    spec = load_spec(path)
+    env = make_env(path, cameras=cameras)
+    reset_to(env, task_init_states(suite, task_id)[init])
+    return env, spec, path, run_expert(env, spec, max_steps=max_steps)
