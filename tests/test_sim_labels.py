@@ -123,6 +123,9 @@ def test_drawer_open_fixture_labels_match_native():
     (leaf,) = spec.goal_leaves
     assert leaf.predicate == "open" and leaf.fixture.kind == "drawer"
     joint = leaf.fixture.joints[0]
+    m = env.env.sim.model._model
+    # the leaf's target is the middle drawer the joint moves, not the whole cabinet
+    assert m.body(int(rec.reader._target_body[0])).name == "wooden_cabinet_1_cabinet_middle"
     q = _drive_joint(env, rec, spec, joint, np.linspace(0.004, -0.16, 17))
     lab = rec.labels()
     sig = rec.signals()

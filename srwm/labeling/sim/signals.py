@@ -5,7 +5,8 @@ joint addresses, predicate callables), then `read()` turns the current MuJoCo
 state into a `FrameSignals` record: plain numpy values, no simulator objects.
 
 - contact: any MuJoCo contact between a gripper collision geom and a geom of the
-  leaf's target body subtree (by geom id); contacts deeper than `max_penetration`
+  leaf's target body subtree (by geom id; a fixture leaf's target is the part its
+  articulated joint moves, so touching the cabinet frame is not touching the drawer); contacts deeper than `max_penetration`
   are flagged invalid and masked.
 - finger pads: left/right pad contact with the target, the raw input of stable grasp
   (the temporal window lives in `labeling.grasp`, pure numpy).
@@ -36,7 +37,8 @@ class FrameSignals:
 
     contact, contact_valid, pad_left, pad_right, satisfied, predicate: (L,) bool
     predicate_mask: (L,) bool, False for leaves LIBERO cannot evaluate (unsupported)
-    target_pos: (L, 3) float64 world position of each leaf's target body
+    target_pos: (L, 3) float64 world position of each leaf's target body (for a fixture
+                leaf: the part its joint moves, e.g. the drawer, the door, the knob)
     goal_pos:   (L, 3) float64 position of the goal entity (nan for fixture leaves)
     fixture_joint: (L,) float64 qpos of the leaf's articulated joint (nan if none)
     fixture_state: (L,) int8  1 = desired-side state holds (open / on), 0 = the
@@ -106,17 +108,33 @@ class SignalReader:
 
         states = env.object_states_dict
         for i, leaf in enumerate(spec.goal_leaves):
-            body_name = leaf.fixture.body if leaf.fixture else leaf.target
+            jadr, part_body = [], None
+            if leaf.fixture is not None:
+                arts = [m.joint(j) for j in leaf.fixture.joints
+                        if _has_joint(m, j) and m.joint(j).type[0] in _ARTICULATED]
+                if not arts:
+                    raise ValueError(f"{spec.bddl_path}:{leaf.line}: no articulated joint among "
+                                     f"{leaf.fixture.joints} in the simulator model")
+                jadr = [j.qposadr[0] for j in arts]
+                self._fix_qadr[i] = jadr[0]
+                # the fixture part acted on: the body the joint moves (drawer, door, knob)
+                part_body = int(arts[0].bodyid[0])
+                self._fix_obj.append(env.get_object(leaf.fixture.body))
+            else:
+                self._fix_obj.append(None)
+            self._fix_jadr.append(jadr)
+
             mask = np.zeros(m.ngeom, dtype=bool)
-            b = env.obj_body_id.get(body_name)
+            b = part_body if part_body is not None else env.obj_body_id.get(leaf.target)
             if b is None:  # an unsupported leaf may name a region: no body, no contact
                 if leaf.supported:
-                    raise ValueError(f"{spec.bddl_path}:{leaf.line}: {body_name!r} is not a simulator body")
+                    raise ValueError(f"{spec.bddl_path}:{leaf.line}: {leaf.target!r} is not a simulator body")
                 b = 0
             else:
                 mask[_body_subtree_geoms(m, b)] = True
             self._target_body[i] = b
             self._target_geoms.append(mask)
+
             if leaf.supported:
                 fn = get_predicate_fn(leaf.predicate)
                 self._predicates.append((fn, tuple(states[a] for a in leaf.args)))
@@ -130,17 +148,6 @@ class SignalReader:
                     self._goal_kind.append("site"); self._goal_ref.append(m.site(g).id)
             else:
                 self._goal_kind.append(None); self._goal_ref.append(None)
-            if leaf.fixture is not None:
-                adr = [m.joint(j).qposadr[0] for j in leaf.fixture.joints
-                       if _has_joint(m, j) and m.joint(j).type[0] in _ARTICULATED]
-                if not adr:
-                    raise ValueError(f"{spec.bddl_path}:{leaf.line}: no articulated joint among "
-                                     f"{leaf.fixture.joints} in the simulator model")
-                self._fix_jadr.append(adr)
-                self._fix_qadr[i] = adr[0]
-                self._fix_obj.append(env.get_object(leaf.fixture.body))
-            else:
-                self._fix_jadr.append([]); self._fix_obj.append(None)
         self._leaves = spec.goal_leaves
         self._pred_mask = np.array([lf.supported for lf in spec.goal_leaves], dtype=bool)
 
