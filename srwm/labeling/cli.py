@@ -2,6 +2,10 @@
 
     srwm-label parse FILE.bddl [--json]        BDDL -> TaskSpec
     srwm-label rollout FILE.bddl [...]         short scripted rollout, labels per frame
+    srwm-label build MANIFEST [--out DIR] [--workers N] [--resume]
+                                               labeled LeRobot v3 dataset from a data manifest
+    srwm-label inspect DATASET [--episode E --plot OUT.png]
+                                               episodes, coverage, phases, negatives; label plot
 """
 
 from __future__ import annotations
@@ -60,6 +64,33 @@ def _cmd_rollout(args) -> int:
     return 0
 
 
+def _cmd_build(args) -> int:
+    from pathlib import Path
+
+    from srwm.datasets.manifest import load_manifest
+    from srwm.datasets.writer import build_dataset, staging_dir
+
+    m = load_manifest(args.manifest)
+    out = Path(args.out) if args.out else Path("outputs") / "datasets" / m.name
+    try:
+        build_dataset(m, out, workers=args.workers, resume=args.resume)
+    except KeyboardInterrupt:
+        print(f"srwm-label: interrupted; nothing at {out}. Finish with: srwm-label build {args.manifest} "
+              f"--out {out} --resume (partial work in {staging_dir(out)})", file=sys.stderr)
+        return 130
+    print(f"srwm-label: wrote {out}")
+    return 0
+
+
+def _cmd_inspect(args) -> int:
+    from srwm.datasets.inspect import plot_episode, summary
+
+    print(summary(args.dataset))
+    if args.plot:
+        print(f"plot      {plot_episode(args.dataset, args.episode, args.plot)}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="srwm-label", description=__doc__.split("\n")[0])
     sub = p.add_subparsers(dest="cmd", required=True)
@@ -74,6 +105,17 @@ def build_parser() -> argparse.ArgumentParser:
     sr.add_argument("--init", type=int, default=0, help="official init-state index")
     sr.add_argument("--steps", type=int, default=60)
     sr.set_defaults(fn=_cmd_rollout)
+    sb = sub.add_parser("build", help="build a labeled LeRobot v3 dataset from a data manifest")
+    sb.add_argument("manifest")
+    sb.add_argument("--out", default=None, help="dataset folder (default outputs/datasets/<name>)")
+    sb.add_argument("--workers", type=int, default=1, help="processes generating tasks in parallel")
+    sb.add_argument("--resume", action="store_true", help="reuse the episodes of an interrupted build")
+    sb.set_defaults(fn=_cmd_build)
+    si = sub.add_parser("inspect", help="summarise a built dataset; --plot draws one episode's labels")
+    si.add_argument("dataset")
+    si.add_argument("--episode", type=int, default=0)
+    si.add_argument("--plot", default=None, help="PNG path for the episode's label timelines")
+    si.set_defaults(fn=_cmd_inspect)
     return p
 
 
@@ -84,6 +126,14 @@ def main(argv: list[str] | None = None) -> int:
     except BDDLError as e:
         print(f"srwm-label: error: {e}", file=sys.stderr)
         return 2
+    except Exception as e:
+        from srwm.datasets.manifest import ManifestError
+        from srwm.datasets.writer import BuildError
+
+        if isinstance(e, (ManifestError, BuildError, NotImplementedError)):
+            print(f"srwm-label: error: {e}", file=sys.stderr)
+            return 2
+        raise
 
 
 if __name__ == "__main__":

@@ -1,0 +1,124 @@
+"""`srwm-label inspect`: what a built dataset holds, read from its plain files."""
+
+from __future__ import annotations
+
+import json
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+
+from srwm.datasets import schema
+
+
+def _load(root: Path):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    meta = json.loads((root / "meta" / "srwm.json").read_text())
+    return LeRobotDataset(meta["repo_id"], root=root), meta
+
+
+def summary(root: str | Path) -> str:
+    import pyarrow.parquet as pq
+
+    root = Path(root)
+    ds, meta = _load(root)
+    hf = ds.hf_dataset.with_format("numpy")
+    eps = [json.loads(l) for l in (root / "meta" / "srwm_episodes.jsonl").read_text().splitlines()]
+    n_leaves = {e["dataset_episode"]: len(e["taskspec"]["goal_leaves"]) for e in eps}
+    ep_idx = np.asarray(hf["episode_index"])
+    lines = [f"dataset   {root}  ({meta['repo_id']}, schema {meta['label_schema_version']}, "
+             f"manifest {meta['manifest']} {meta['manifest_hash'][:12]})",
+             f"episodes  {ds.num_episodes}   frames {ds.num_frames}   fps {ds.fps}   "
+             f"cameras {', '.join(f'{k}={v}' for k, v in meta['cameras'].items())}",
+             "tasks"]
+    for ti, t in ds.meta.tasks.iterrows() if hasattr(ds.meta.tasks, "iterrows") else []:
+        n = sum(1 for e in eps if e["language"] == ti)
+        ok = sum(1 for e in eps if e["language"] == ti and e["success"])
+        lines.append(f"  [{t['task_index']}] {ti}   episodes {n}, success {ok}/{n}")
+    lines.append("coverage  (fraction of frames with mask 1; per-leaf labels over real leaves)")
+    leaf_ok = np.zeros((len(ep_idx), schema.MAX_LEAVES), bool)
+    for e, L in n_leaves.items():
+        leaf_ok[ep_idx == e, :L] = True
+    for k in [c for c in hf.column_names if c.startswith("mask.")]:
+        v = np.asarray(hf[k], dtype=np.float32)
+        if v.ndim == 2 and v.shape[1] == schema.MAX_LEAVES:
+            cov = v[leaf_ok].mean() if leaf_ok.any() else 0.0
+        else:
+            cov = v.mean()
+        lines.append(f"  {k[5:]:<24} {cov:6.3f}")
+    ph = np.asarray(hf["label.phase"]).reshape(-1)
+    pm = np.asarray(hf["mask.phase"]).reshape(-1) > 0
+    cnt = Counter(ph[pm].tolist())
+    lines.append(f"phases    (defined frames {pm.sum()}/{len(pm)})")
+    for i, name in enumerate(schema.PHASES):
+        if cnt.get(i):
+            lines.append(f"  {name:<12} {cnt[i]:6d}")
+    neg_p = root / "negatives.parquet"
+    if neg_p.exists():
+        t = pq.read_table(neg_p)
+        rows = t.to_pylist()
+        lines.append(f"negatives {len(rows)}")
+        by = Counter(r["type"] for r in rows)
+        for k in schema.NEGATIVE_TYPES:
+            same = sum(1 for r in rows if r["type"] == k and r.get("same_outcome"))
+            lines.append(f"  {k:<24} {by.get(k, 0):5d}   same outcome as positive: {same}")
+    return "\n".join(lines)
+
+
+def plot_episode(root: str | Path, episode: int, out: str | Path, n_strip: int = 8) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    root = Path(root)
+    ds, meta = _load(root)
+    hf = ds.hf_dataset.with_format("numpy")
+    ep_idx = np.asarray(hf["episode_index"])
+    rows = np.flatnonzero(ep_idx == episode)
+    if not len(rows):
+        raise ValueError(f"{root}: no episode {episode} (has {ds.num_episodes})")
+    eps = [json.loads(l) for l in (root / "meta" / "srwm_episodes.jsonl").read_text().splitlines()]
+    info = next(e for e in eps if e["dataset_episode"] == episode)
+    L = len(info["taskspec"]["goal_leaves"])
+    col = lambda k: np.asarray(hf[k])[rows]
+    picks = np.linspace(0, len(rows) - 1, n_strip).round().astype(int)
+    cam = "observation.images.image"
+    fig = plt.figure(figsize=(12, 9))
+    gs = fig.add_gridspec(6, n_strip, height_ratios=[1.3, 1, 1, 1, 1, 1])
+    for j, p in enumerate(picks):
+        ax = fig.add_subplot(gs[0, j])
+        img = ds[int(rows[p])][cam].numpy().transpose(1, 2, 0)
+        ax.imshow(img)
+        ax.set_title(f"t={p}", fontsize=8)
+        ax.axis("off")
+    t = np.arange(len(rows))
+
+    def timeline(r, keys, title):
+        ax = fig.add_subplot(gs[r, :])
+        for k, lab in keys:
+            v, m = col(f"label.{k}"), col(f"mask.{k}")
+            v = v.reshape(len(rows), -1).astype(float)
+            m = m.reshape(len(rows), -1)
+            for i in range(min(v.shape[1], L if v.shape[1] == schema.MAX_LEAVES else v.shape[1])):
+                y = np.where(m[:, i] > 0, v[:, i], np.nan)
+                ax.step(t, y, where="post", label=f"{lab}{i if v.shape[1] > 1 else ''}")
+        ax.set_ylabel(title, fontsize=8)
+        ax.legend(fontsize=7, loc="upper left", ncol=4)
+        return ax
+
+    timeline(1, [("contact", "contact"), ("grasp", "grasp")], "contact / grasp")
+    timeline(2, [("predicate", "pred")], "predicates")
+    timeline(3, [("establish", "est"), ("preserve", "pres")], "establish / preserve")
+    ax = timeline(4, [("phase", "phase")], "phase")
+    ax.set_yticks(range(len(schema.PHASES)), schema.PHASES, fontsize=7)
+    ax = timeline(5, [("fixture_state", "fx"), ("conjunction", "conj")], "fixture / conj")
+    ax.set_xlabel("frame")
+    fig.suptitle(f"episode {episode}: {info['language']} ({'success' if info['success'] else 'failure'})",
+                 fontsize=10)
+    fig.tight_layout()
+    out = Path(out)
+    fig.savefig(out, dpi=80)
+    plt.close(fig)
+    return out

@@ -1,0 +1,427 @@
+"""Build one LeRobot v3 dataset from a data manifest (DESIGN §5–§7).
+
+    plan_build(manifest)          every task resolved and parsed before anything is written
+    build_dataset(manifest, out)  staged build: generate -> write -> rename
+
+Stages, all under a staging folder beside the output (`.<name>.partial/`):
+1. generate (per task, optionally in worker processes): the source steps the physics,
+   the labels are computed at the 20 Hz control rate from the stored states, the
+   cameras are rendered only at the dataset fps from restored states, and hard
+   negatives are executed from stored states. Each episode lands atomically in
+   `cache/` as one .npz, each task's negatives as one .parquet: `--resume` reuses them.
+2. write: `LeRobotDataset.create / add_frame / save_episode / finalize` into
+   `staging/dataset`, plus `negatives.parquet`, `meta/srwm_*.json(l)` and
+   `provenance.mcap`.
+3. rename `staging/dataset` -> the output path. Until then nothing exists there.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from srwm.datasets import schema
+from srwm.datasets.manifest import Manifest
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+
+class BuildError(RuntimeError):
+    pass
+
+
+@dataclass
+class EpisodeJob:
+    index: int  # global, in manifest order
+    init_index: int
+    split: str
+    seed: int
+    k: int  # repeat of this init state
+
+
+@dataclass
+class TaskJob:
+    task_index: int
+    suite: str | None
+    task_id: int | None
+    bddl_path: str
+    init_states_path: str
+    language: str
+    spec_json: str
+    episodes: list[EpisodeJob] = field(default_factory=list)
+
+    @property
+    def spec(self):
+        from srwm.labeling.taskspec import TaskSpec
+
+        return TaskSpec.from_json(self.spec_json)
+
+
+def _load_init_states(path: str) -> np.ndarray:
+    if path.endswith(".npz"):
+        with np.load(path) as z:
+            return np.asarray(z["states"], dtype=np.float64)
+    from srwm.labeling.sim.env import TaskRef, load_init_states
+
+    return load_init_states(TaskRef("", 0, "", path, ""))
+
+
+def plan_build(m: Manifest) -> list[TaskJob]:
+    """Resolve and check every task (BDDL parse, fixture joints, init-state indices)."""
+    from srwm.labeling.bddl import parse_bddl
+    from srwm.labeling.fixtures import resolve_fixture_joints
+    from srwm.datasets.sources import make_source
+
+    make_source(m)  # an unavailable source fails here, before anything is written
+    refs = []
+    for sel in m.tasks:
+        if sel.suite is not None:
+            from srwm.labeling.sim.env import task_ref
+
+            for i in sel.indices:
+                try:
+                    r = task_ref(sel.suite, i)
+                except (KeyError, IndexError) as e:
+                    raise BuildError(f"{m.path}: no task {i} in suite {sel.suite!r} ({e})") from None
+                refs.append((sel.suite, i, r.bddl_path, r.init_states_path))
+        else:
+            from srwm.labeling.sim.env import init_states_for_bddl
+
+            bddl = m.resolve(sel.bddl)
+            init = m.resolve(sel.init_states) if sel.init_states else None
+            if init is None:
+                try:
+                    init = init_states_for_bddl(bddl)
+                except FileNotFoundError as e:
+                    raise BuildError(f"{m.path}: {e}; give tasks.init_states") from None
+            refs.append((None, None, bddl, init))
+    jobs, ep = [], 0
+    for ti, (suite, tid, bddl, init) in enumerate(refs):
+        spec = resolve_fixture_joints(parse_bddl(bddl))  # raises UnsupportedPredicate / BDDLError
+        if spec.n_leaves > schema.MAX_LEAVES:
+            raise BuildError(f"{bddl}: {spec.n_leaves} goal leaves > schema MAX_LEAVES={schema.MAX_LEAVES}")
+        n_init = len(_load_init_states(init))
+        job = TaskJob(ti, suite, tid, bddl, init, spec.language, spec.to_json())
+        for split, i in m.init_splits():
+            if not 0 <= i < n_init:
+                raise BuildError(f"{m.path}: init index {i} ({split}) out of range: {init} has {n_init}")
+            for k in range(m.episodes.per_init):
+                job.episodes.append(EpisodeJob(ep, i, split, m.seed + 1000 * ep + k, k))
+                ep += 1
+        jobs.append(job)
+    return jobs
+
+
+# ----------------------------------------------------------------------------- generate
+
+def _per_leaf(a: np.ndarray, L: int, fill=0) -> np.ndarray:
+    out = np.full((a.shape[0], schema.MAX_LEAVES), fill, dtype=a.dtype)
+    out[:, :L] = a
+    return out
+
+
+def frame_labels(labels, idx: np.ndarray, L: int) -> dict[str, np.ndarray]:
+    """EpisodeLabels at control rate -> `label.*` / `mask.*` rows of the frames `idx`.
+
+    States are sampled at the frames; `establish` is an event, so a frame's establish
+    covers the control steps since the previous frame (any event; defined where all are).
+    """
+    arr = labels.arrays()
+    out = {}
+    for name, (dtype, per_leaf) in schema.EVENT_LABELS.items():
+        full = arr[name]
+        mk_full = arr.get(f"{name}_mask")
+        mk_full = np.ones_like(full, dtype=bool) if mk_full is None else mk_full.astype(bool)
+        if name == "establish" and len(idx) > 1:
+            prev = np.r_[idx[0] - 1, idx[:-1]]
+            v = np.stack([full[max(a + 1, 0):b + 1].any(0) for a, b in zip(prev, idx)])
+            mk = np.stack([mk_full[max(a + 1, 0):b + 1].all(0) for a, b in zip(prev, idx)])
+        else:
+            v, mk = full[idx], mk_full[idx]
+        if per_leaf:
+            v, mk = _per_leaf(v, L), _per_leaf(mk.astype(bool), L, False)
+        else:
+            v, mk = v[:, None], mk[:, None]
+        out[f"label.{name}"] = v.astype(dtype)
+        out[f"mask.{name}"] = mk.astype(np.float32)
+    return out
+
+
+def generate_episode(env, reader, renderer, spec, source_ep, m: Manifest) -> dict[str, np.ndarray]:
+    """One source episode -> frame arrays keyed by feature name (+ control-rate arrays)."""
+    from srwm.labeling.events import label_episode
+    from srwm.labeling.sim.env import set_state
+
+    states, actions = source_ep.states, source_ep.actions
+    frames_sig = []
+    for s in states:
+        set_state(env, s)
+        frames_sig.append(reader.read())
+    from srwm.labeling.events import EpisodeSignals
+
+    sig = EpisodeSignals.stack(frames_sig)
+    labels = label_episode(spec, sig)
+    stride = m.stride
+    F = len(actions) // stride
+    idx = np.arange(F) * stride
+    out = frame_labels(labels, idx, spec.n_leaves)
+    cams = {c: [] for c in m.cameras}
+    robot, binds = [], []
+    for t in idx:
+        set_state(env, states[t])
+        for c in m.cameras:
+            cams[c].append(renderer.render(c))
+        robot.append(renderer.robot_state())
+        binds.append(renderer.bindings(schema.CAMERA_KEYS))
+    for c in m.cameras:
+        out[f"observation.images.{schema.CAMERA_KEYS[c]}"] = np.stack(cams[c]) if F else \
+            np.zeros((0, m.image_size, m.image_size, 3), np.uint8)
+    out["observation.state"] = np.stack(robot).astype(np.float32) if F else np.zeros((0, 8), np.float32)
+    out["action"] = actions[idx].astype(np.float32)
+    out["action.substeps"] = actions[: F * stride].reshape(F, stride, 7).astype(np.float32)
+    for k in (binds[0] if binds else {}):
+        out[k] = np.stack([b[k] for b in binds])
+    out["ctrl.states"] = states
+    out["ctrl.actions"] = actions
+    for k, v in vars(sig).items():
+        if v is not None:
+            out[f"sig.{k}"] = v
+    return out
+
+
+def _atomic_savez(path: Path, arrays: dict) -> None:
+    tmp = path.with_name(path.name + ".tmp.npz")
+    np.savez(tmp, **arrays)
+    os.replace(tmp, path)
+
+
+def generate_task(m: Manifest, job: TaskJob, cache: Path, progress=None) -> None:
+    """All episodes of one task, then its negatives; skips what `cache` already holds."""
+    from srwm.datasets.sources import make_source
+    from srwm.labeling.sim.render import FrameRenderer, make_build_env
+    from srwm.labeling.sim.signals import SignalReader
+
+    ep_paths = [cache / f"episode_{e.index:06d}.npz" for e in job.episodes]
+    neg_path = cache / f"negatives_task_{job.task_index:04d}.parquet"
+    todo = [(e, p) for e, p in zip(job.episodes, ep_paths) if not p.exists()]
+    if not todo and neg_path.exists():
+        if progress:
+            progress(len(job.episodes))
+        return
+    spec = job.spec
+    init_states = _load_init_states(job.init_states_path)
+    env = make_build_env(job.bddl_path, m.image_size, m.cameras, m.fast_render)
+    try:
+        source = make_source(m)
+        reader = SignalReader(env, spec)
+        renderer = FrameRenderer(env, spec, m.cameras, m.image_size, schema.MAX_LEAVES)
+        if progress:
+            progress(len(job.episodes) - len(todo))
+        for e, p in todo:
+            t0 = time.time()
+            for sep in source.episodes(env, spec, init_states[e.init_index], e.seed):
+                meta = dict(episode=asdict(e), task_index=job.task_index, suite=job.suite,
+                            task_id=job.task_id, language=job.language, success=sep.success,
+                            pool=sep.pool, steps=sep.length, source_info=sep.info)
+                if m.episodes.require_success and not sep.success:
+                    meta["dropped"] = "source episode failed (episodes.require_success)"
+                    arrays = {}
+                else:
+                    arrays = generate_episode(env, reader, renderer, spec, sep, m)
+                meta["seconds"] = round(time.time() - t0, 2)
+                arrays["meta"] = np.array(json.dumps(meta))
+                _atomic_savez(p, arrays)
+                break  # one episode per (init, seed) job
+            if progress:
+                progress(1)
+        if not neg_path.exists():
+            from srwm.labeling.negatives import make_task_negatives, write_table
+
+            eps = []
+            for e, p in zip(job.episodes, ep_paths):
+                with np.load(p) as z:
+                    if "ctrl.states" not in z:
+                        continue
+                    eps.append(dict(index=e.index, seed=e.seed, states=z["ctrl.states"], actions=z["ctrl.actions"],
+                                    signals={k[4:]: z[k] for k in z.files if k.startswith("sig.")}))
+            rows = make_task_negatives(env, spec, eps, m.negatives, m.stride, m.seed + job.task_index) \
+                if m.negatives.types and m.negatives.anchors_per_episode > 0 else []
+            write_table(rows, neg_path)
+    finally:
+        env.close()
+
+
+def _worker(args):
+    m, job, cache = args
+    generate_task(m, job, Path(cache))
+    return job.task_index
+
+
+# ----------------------------------------------------------------------------- write
+
+def _coverage(arrays: dict, L: int) -> dict[str, float]:
+    cov = {}
+    for k, v in arrays.items():
+        if not k.startswith("mask."):
+            continue
+        v = np.asarray(v)
+        if v.ndim >= 2 and v.shape[1] == schema.MAX_LEAVES:
+            v = v[:, :L]
+        cov[k[5:]] = float(v.mean()) if v.size else 0.0
+    return cov
+
+
+def write_dataset(m: Manifest, jobs: list[TaskJob], cache: Path, root: Path, repo_id: str) -> list[dict]:
+    """Cached episodes -> LeRobot v3 dataset at `root` (must not exist). Returns episode records."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from tqdm import tqdm
+
+    eps = [(job, e) for job in jobs for e in job.episodes]
+    dims = []
+    for job, e in eps:
+        with np.load(cache / f"episode_{e.index:06d}.npz") as z:
+            if "ctrl.states" in z:
+                dims.append(z["ctrl.states"].shape[1])
+    if not dims:
+        raise BuildError(f"{m.path}: no episode to write (all dropped?)")
+    S = max(dims)
+    feats = schema.features(list(m.cameras), m.image_size, S, m.stride, m.use_videos)
+    ds = LeRobotDataset.create(repo_id, m.fps, feats, root=root, robot_type="panda", use_videos=m.use_videos)
+    records = []
+    try:
+        for job, e in tqdm(eps, desc=f"write {m.name}", unit="ep", leave=False):
+            with np.load(cache / f"episode_{e.index:06d}.npz") as z:
+                meta = json.loads(str(z["meta"]))
+                if "dropped" in meta:
+                    records.append({**meta, "dataset_episode": None})
+                    continue
+                arrays = {k: z[k] for k in z.files}
+            F = len(arrays["action"])
+            states = arrays["ctrl.states"][np.arange(F) * m.stride]
+            pad = np.zeros((F, S), np.float64)
+            pad[:, : states.shape[1]] = states
+            arrays["observation.sim_state"] = pad
+            arrays["observation.sim_state_len"] = np.full((F, 1), states.shape[1], np.int64)
+            for t in range(F):
+                frame = {k: arrays[k][t] for k in feats}
+                frame["task"] = job.language
+                ds.add_frame(frame)
+            ds.save_episode(parallel_encoding=False)
+            spec_n = json.loads(job.spec_json)
+            records.append({**meta, "dataset_episode": len([r for r in records if r["dataset_episode"] is not None]),
+                            "frames": F, "stride": m.stride, "sim_state_len": int(states.shape[1]),
+                            "coverage": _coverage({k: v for k, v in arrays.items() if k in feats},
+                                                  len(spec_n["goal_leaves"]))})
+    finally:
+        ds.finalize()
+    return records
+
+
+def _write_meta(m: Manifest, jobs, records, root: Path, repo_id: str, hashes: dict) -> None:
+    meta = root / "meta"
+    (meta / "srwm.json").write_text(json.dumps(dict(
+        repo_id=repo_id, manifest=m.name, manifest_hash=m.hash(), label_schema_version=schema.SCHEMA_VERSION,
+        phases=list(schema.PHASES), max_leaves=schema.MAX_LEAVES, control_hz=schema.CONTROL_HZ,
+        stride=m.stride, cameras={schema.CAMERA_KEYS[c]: c for c in m.cameras}, input_hashes=hashes,
+        negatives="negatives.parquet", provenance="provenance.mcap",
+    ), indent=2))
+    (meta / "srwm_tasks.jsonl").write_text("".join(json.dumps(dict(
+        task_index=j.task_index, suite=j.suite, task_id=j.task_id, language=j.language,
+        bddl=os.path.basename(j.bddl_path), entities=json.loads(j.spec_json)["objects"] | json.loads(j.spec_json)["fixtures"],
+        taskspec=json.loads(j.spec_json))) + "\n" for j in jobs))
+    by_task = {j.task_index: json.loads(j.spec_json) for j in jobs}
+    with open(meta / "srwm_episodes.jsonl", "w") as f:
+        for r in records:
+            if r["dataset_episode"] is None:
+                continue
+            f.write(json.dumps({**r, "taskspec": by_task[r["task_index"]]}) + "\n")
+    # the schema version is in info.json as a feature note: features["label.phase"]["info"]
+    img = root / "images"  # LeRobot's frame staging folder, empty once videos are encoded
+    if img.is_dir() and not any(p.is_file() for p in img.rglob("*")):
+        shutil.rmtree(img)
+
+
+def _file_sha256(path: str) -> str:
+    import hashlib
+
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def input_hashes(m: Manifest, jobs) -> dict:
+    return dict(
+        manifest_file=_file_sha256(m.path) if m.path else None,
+        manifest=m.hash(),
+        bddl={os.path.basename(j.bddl_path): _file_sha256(j.bddl_path) for j in jobs},
+        init_states={os.path.basename(j.init_states_path): _file_sha256(j.init_states_path) for j in jobs},
+        hdf5={os.path.basename(p): _file_sha256(m.resolve(p)) for p in m.hdf5.paths},
+    )
+
+
+def staging_dir(out: Path) -> Path:
+    return out.parent / f".{out.name}.partial"
+
+
+def build_dataset(m: Manifest, out: str | Path, workers: int = 1, resume: bool = False, log=print) -> Path:
+    """Build `m` into `out` (see module docstring). Returns the output path."""
+    from tqdm import tqdm
+
+    out = Path(out)
+    if out.exists():
+        raise BuildError(f"{out} already exists; remove it or pass another --out")
+    jobs = plan_build(m)  # all validation before anything is written
+    stage = staging_dir(out)
+    stamp = stage / "manifest.json"
+    if stage.exists():
+        if not resume:
+            shutil.rmtree(stage)
+        elif not stamp.exists() or json.loads(stamp.read_text())["hash"] != m.hash():
+            raise BuildError(f"{stage}: a partial build of a different manifest; remove it or drop --resume")
+    elif resume:
+        log(f"srwm-label: nothing to resume at {stage}; building from scratch")
+    cache = stage / "cache"
+    cache.mkdir(parents=True, exist_ok=True)
+    stamp.write_text(json.dumps({"hash": m.hash(), "manifest": m.to_dict()}))
+    n_eps = sum(len(j.episodes) for j in jobs)
+    with tqdm(total=n_eps, desc=f"generate {m.name}", unit="ep") as bar:
+        if workers > 1 and len(jobs) > 1:
+            import multiprocessing as mp
+
+            with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=mp.get_context("spawn")) as ex:
+                for ti in ex.map(_worker, [(m, j, str(cache)) for j in jobs]):
+                    bar.update(len(jobs[ti].episodes))
+        else:
+            for j in jobs:
+                generate_task(m, j, cache, progress=bar.update)
+    repo_id = f"srwm/{m.name}"
+    root = stage / "dataset"
+    if root.exists():  # a write stage that was interrupted: redo it from the cache
+        shutil.rmtree(root)
+    records = write_dataset(m, jobs, cache, root, repo_id)
+    hashes = input_hashes(m, jobs)
+    _write_meta(m, jobs, records, root, repo_id, hashes)
+    from srwm.labeling.negatives import merge_tables
+
+    ep_map = {r["episode"]["index"]: r["dataset_episode"] for r in records}
+    merge_tables([cache / f"negatives_task_{j.task_index:04d}.parquet" for j in jobs], ep_map,
+                 root / "negatives.parquet")
+    from srwm.datasets.provenance import write_provenance
+
+    write_provenance(root / "provenance.mcap", m, records, hashes)
+    os.replace(root, out)
+    shutil.rmtree(stage)
+    return out
+
+
+__all__ = ["BuildError", "plan_build", "build_dataset", "generate_task", "write_dataset", "staging_dir",
+           "frame_labels"]

@@ -1,0 +1,180 @@
+"""`srwm-label build` on the smoke manifest, end to end through the simulator.
+
+One smoke build per session; a second, interrupted-then-resumed build checks that an
+interrupted build leaves nothing at the output path and that rebuilding is deterministic.
+"""
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from srwm.datasets import schema
+from srwm.datasets.manifest import load_manifest
+
+ROOT = Path(__file__).resolve().parents[1]
+SMOKE = ROOT / "data_manifests" / "smoke.toml"
+
+pytestmark = pytest.mark.sim
+
+
+@pytest.fixture(scope="module")
+def smoke(tmp_path_factory):
+    from srwm.datasets.writer import build_dataset
+
+    out = tmp_path_factory.mktemp("ds") / "smoke"
+    build_dataset(load_manifest(SMOKE), out)
+    return out
+
+
+def _load(root):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    return LeRobotDataset("srwm/smoke", root=root)
+
+
+def _label_arrays(root):
+    hf = _load(root).hf_dataset.with_format("numpy")
+    return {k: np.asarray(hf[k]) for k in hf.column_names if k.startswith(("label.", "mask."))}
+
+
+def test_loads_offline_and_frames_decode(smoke, monkeypatch):
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    ds = _load(smoke)
+    assert ds.num_episodes == 1 and ds.num_frames > 20
+    assert ds.fps == 10
+    for i in (0, ds.num_frames - 1):
+        x = ds[i]
+        for key in ("observation.images.image", "observation.images.image2"):
+            img = x[key]
+            assert tuple(img.shape) == (3, 64, 64)
+            assert float(img.std()) > 0.01  # a real picture, not a blank frame
+        assert x["observation.state"].shape == (8,) and x["action"].shape == (7,)
+    assert not (smoke.parent / f".{smoke.name}.partial").exists()
+
+
+def test_every_feature_label_and_mask_present(smoke):
+    ds = _load(smoke)
+    feats = schema.features(["agentview", "robot0_eye_in_hand"], 64, 1, 2)
+    for k in feats:
+        assert k in ds.meta.features, k
+    labels = [k for k in ds.meta.features if k.startswith("label.")]
+    assert labels and all(f"mask.{k[6:]}" in ds.meta.features for k in labels)
+    info = json.loads((smoke / "meta" / "info.json").read_text())
+    assert info["features"]["label.phase"]["info"]["label_schema_version"] == schema.SCHEMA_VERSION
+    arr = _label_arrays(smoke)
+    assert arr["mask.predicate"][:, 0].all() and not arr["mask.predicate"][:, 1:].any()
+    assert arr["label.conjunction"][-1] == 1  # the expert solved it
+    assert set(np.unique(arr["label.phase"])) <= set(range(len(schema.PHASES)))
+    assert (arr["mask.target_center.image"][:, 0] == 1).mean() > 0.9
+    eps = [json.loads(l) for l in (smoke / "meta" / "srwm_episodes.jsonl").read_text().splitlines()]
+    assert eps[0]["pool"] == "expert" and eps[0]["taskspec"]["goal_leaves"][0]["predicate"] == "on"
+
+
+def test_sim_state_replays_to_the_labels(smoke):
+    """observation.sim_state is stored float64 (padded, with its true length) in the plain parquet."""
+    import pyarrow.parquet as pq
+
+    hf = pq.read_table(sorted((smoke / "data").rglob("*.parquet"))[0]).to_pandas()
+    s = np.stack(hf["observation.sim_state"].to_numpy())
+    n = np.stack(hf["observation.sim_state_len"].to_numpy()).reshape(-1)
+    assert s.dtype == np.float64 and (n == n[0]).all() and n[0] <= s.shape[1]
+    assert np.isfinite(s[:, : n[0]]).all()
+    sub = np.stack([np.stack(x) for x in hf["action.substeps"]])
+    np.testing.assert_allclose(sub[:, 0], np.stack(hf["action"].to_numpy()))
+
+
+def test_provenance_lists_manifest_and_episodes(smoke):
+    from mcap.reader import make_reader
+
+    with open(smoke / "provenance.mcap", "rb") as f:
+        r = make_reader(f)
+        atts = {a.name: a.data for a in r.iter_attachments()}
+        meta = {m.name: dict(m.metadata) for m in r.iter_metadata()}
+        msgs = [json.loads(m.data) for _, _, m in r.iter_messages()]
+    m = load_manifest(SMOKE)
+    assert json.loads(atts["manifest.json"])["name"] == "smoke"
+    flat = meta["srwm.provenance"]
+    assert flat["manifest.hash"] == m.hash() and flat["label_schema_version"] == schema.SCHEMA_VERSION
+    assert any(k.startswith("hash.bddl.") for k in flat) and any(k.startswith("hash.init_states.") for k in flat)
+    assert len(msgs) == 1 and msgs[0]["success"] and msgs[0]["frames"] == _load(smoke).num_frames
+    assert 0 < msgs[0]["coverage"]["phase"] <= 1
+
+
+def test_negatives_table_executed(smoke):
+    import pyarrow.parquet as pq
+
+    rows = pq.read_table(smoke / "negatives.parquet").to_pylist()
+    types = {r["type"] for r in rows}
+    assert {"segment_shuffle", "reversed_approach_grasp", "cross_trajectory"} <= types
+    for r in rows:
+        assert len(r["actions"]) == r["chunk"] * 7 and r["episode_index"] == 0
+        assert len(r["neg_phase"]) == r["segments"] and len(r["neg_predicate"]) == r["segments"] * schema.MAX_LEAVES
+        assert r["executed"] and isinstance(r["same_outcome"], bool)
+        assert r["replay_error"] < 0.05  # stored states replay (qpos, metres / radians)
+
+
+def test_inspect_and_plot(smoke, tmp_path, capsys):
+    from srwm.labeling.cli import main
+
+    assert main(["inspect", str(smoke), "--episode", "0", "--plot", str(tmp_path / "ep.png")]) == 0
+    out = capsys.readouterr().out
+    assert "episodes  1" in out and "coverage" in out and "segment_shuffle" in out
+    assert (tmp_path / "ep.png").stat().st_size > 10_000
+
+
+def test_interrupted_build_leaves_nothing_then_resume_is_deterministic(smoke, tmp_path, monkeypatch):
+    from srwm.datasets import writer
+
+    m = load_manifest(SMOKE)
+    out = tmp_path / "smoke"
+    real_write = writer.write_dataset
+
+    def interrupted(*a, **k):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(writer, "write_dataset", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        writer.build_dataset(m, out)
+    assert not out.exists()
+    stage = writer.staging_dir(out)
+    assert list((stage / "cache").glob("episode_*.npz"))
+    # resume must reuse the cached episode: the source may not run again
+    monkeypatch.setattr(writer, "write_dataset", real_write)
+    monkeypatch.setattr(writer, "generate_episode", lambda *a, **k: pytest.fail("episode regenerated"))
+    writer.build_dataset(m, out, resume=True)
+    assert out.exists() and not stage.exists()
+    a, b = _label_arrays(smoke), _label_arrays(out)
+    assert a.keys() == b.keys()
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+    flat = lambda p: __import__("srwm.datasets.provenance", fromlist=["x"]).read_provenance(p / "provenance.mcap")
+    assert flat(smoke)["metadata"]["srwm.provenance"]["manifest.hash"] == \
+        flat(out)["metadata"]["srwm.provenance"]["manifest.hash"]
+
+
+def test_unsupported_predicate_fails_before_writing(tmp_path, bddl_root):
+    from srwm.labeling.bddl import UnsupportedPredicate
+    from srwm.labeling.sim.env import task_ref
+    from srwm.datasets.writer import build_dataset, staging_dir
+
+    ref = task_ref("libero_spatial", 0)
+    bad = tmp_path / "bad.bddl"
+    text = Path(ref.bddl_path).read_text()
+    assert "(On " in text
+    bad.write_text(text.replace("(On ", "(Above ", 1) if "(:goal" not in text else
+                   text[: text.index("(:goal")] + text[text.index("(:goal"):].replace("(On ", "(Above ", 1))
+    shutil.copy(ref.init_states_path, tmp_path / "init.npz")
+    man = tmp_path / "bad.toml"
+    man.write_text(SMOKE.read_text().replace('suite = "libero_spatial"\nindices = [0]',
+                                             'bddl = "bad.bddl"\ninit_states = "init.npz"'))
+    out = tmp_path / "out"
+    with pytest.raises(UnsupportedPredicate, match="bad.bddl"):
+        build_dataset(load_manifest(man), out)
+    assert not out.exists() and not staging_dir(out).exists()
+    from srwm.labeling.cli import main
+
+    assert main(["build", str(man), "--out", str(out)]) == 2
+    assert not out.exists() and not staging_dir(out).exists()
