@@ -182,3 +182,38 @@ def test_unsupported_leaf_recorded_with_mask_zero(tmp_path):
     assert not lab.predicate_mask[:, 0].any() and lab.predicate_mask[:, 1].all()
     assert not lab.conjunction_mask.any()
     env.close()
+
+
+def _phase_runs(phase):
+    return [int(p) for i, p in enumerate(phase) if i == 0 or p != phase[i - 1]]
+
+
+@pytest.mark.parametrize("suite,task,expected", [
+    ("libero_goal", 0, [ev.APPROACH, ev.INTERACT, ev.TRANSITION, ev.RELEASE, ev.COMPLETE]),  # open the drawer
+    ("libero_goal", 8, None),  # put the bowl on the plate
+])
+def test_expert_episode_labels_match_native_and_read_in_order(suite, task, expected):
+    """The shipped scripted expert acts; every stored frame is relabeled and checked against LIBERO."""
+    from srwm.labeling.sim.env import set_state
+    from srwm.labeling.sources.expert import solve_task
+
+    env, spec, _, episode = solve_task(suite, task, 0)
+    assert episode.success
+    sig, lab = label_states(env, spec, episode.states)
+    stride = max(1, len(episode.states) // 40)
+    for t in range(0, len(episode.states), stride):
+        set_state(env, episode.states[t])
+        truth, _ = _native(env, spec)
+        assert [bool(x) for x in sig.satisfied[t]] == truth, t
+    assert lab.conjunction[-1] and lab.phase[-1] == ev.COMPLETE
+    assert lab.phase_valid[lab.phase_valid_mask].all()
+    runs = _phase_runs(lab.phase)
+    if expected is not None:
+        assert runs == expected
+    else:
+        # pick-and-place: first grasp before any transport, align before release, release before complete
+        assert runs[0] == ev.APPROACH and runs[-2:] == [ev.RELEASE, ev.COMPLETE]
+        assert runs.index(ev.GRASP) < runs.index(ev.TRANSPORT) < runs.index(ev.ALIGN) < runs.index(ev.RELEASE)
+        assert lab.grasp[lab.phase == ev.TRANSPORT].all()
+    assert lab.establish.sum() == 1
+    env.close()

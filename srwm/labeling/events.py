@@ -53,6 +53,7 @@ class EventConfig:
     align_radius: float = 0.06  # m: target-goal xy distance that counts as "near the goal"
     joint_eps: float = 1e-3  # joint change per frame that counts as a state transition
     complete_window: int = 5  # frames all required predicates must hold before "complete"
+    release_window: int = 5  # frames off the target after opening before a release ends
     boundary_radius: int = 1  # frames on each side of a phase change that are masked
 
 
@@ -167,88 +168,98 @@ def establishment(sat: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, np.nda
     return est & est_m, est_m, sat & pres_m, pres_m
 
 
-def _active_leaf(sig: EpisodeSignals, sat: np.ndarray, spec: TaskSpec) -> np.ndarray:
-    """Which leaf the robot is working on at each frame (offline: may look ahead).
-
-    The leaf whose target the gripper touches; else the unsatisfied leaf whose target
-    is touched next; else the first unsatisfied leaf; else the last one established.
-    """
-    T, L = sat.shape
-    touch = sig.contact
-    nxt = np.full((T, L), T + 1, dtype=np.int64)  # next contact frame of each leaf target
+def _next_contact(touch: np.ndarray) -> np.ndarray:
+    """(T, L) bool -> (T, L) frame of the next contact at or after t (T + 1 if none)."""
+    T, L = touch.shape
+    nxt = np.full((T, L), T + 1, dtype=np.int64)
     last = np.full(L, T + 1, dtype=np.int64)
     for t in range(T - 1, -1, -1):
         last = np.where(touch[t], t, last)
         nxt[t] = last
-    order = np.arange(L)
-    active = np.zeros(T, dtype=np.int64)
-    last_est = 0
-    for t in range(T):
-        unsat = ~sat[t]
-        if t > 0:
-            newly = np.flatnonzero(sat[t] & ~sat[t - 1])
-            if len(newly):
-                last_est = int(newly[-1])
-        touching = np.flatnonzero(touch[t])
-        if len(touching):
-            un = [i for i in touching if unsat[i]]
-            active[t] = un[0] if un else (last_est if last_est in touching else touching[0])
-        elif unsat.any():
-            cand = order[unsat]
-            active[t] = cand[np.argmin(nxt[t, cand])] if (nxt[t, cand] <= T).any() else cand[0]
-        else:
-            active[t] = last_est
-    return active
+    return nxt
 
 
-def phase_readings(sig, spec, sat, grasp, grasp_m, active, cfg) -> tuple[np.ndarray, np.ndarray]:
-    """Raw per-frame phase reading and whether its inputs were defined. (T,), (T,)."""
+def _candidate_leaf(t: int, touch, sat, nxt, last_est: int) -> int:
+    """The leaf the robot works on at t, offline (may look ahead): the unsatisfied leaf
+    whose target the gripper touches; else the unsatisfied leaf touched next; else the
+    first unsatisfied leaf; else the last one established."""
+    unsat = np.flatnonzero(~sat[t])
+    touching = [i for i in np.flatnonzero(touch[t]) if not sat[t, i]]
+    if touching:
+        return int(touching[0])
+    if len(unsat):
+        future = nxt[t, unsat]
+        return int(unsat[np.argmin(future)]) if (future <= sat.shape[0]).any() else int(unsat[0])
+    return last_est
+
+
+def phase_fsm(sig: EpisodeSignals, spec: TaskSpec, sat, grasp, grasp_m, cfg: EventConfig):
+    """Event-driven phase reading, one pass over the episode.
+
+    -> phase (T,) int, defined (T,) bool (inputs of the reading were defined), active (T,) int.
+
+    Relation leaf: approach until a stable grasp; grasp until the target has moved
+    `lift_delta`; transport; align once within `align_radius` of the goal; release from
+    the moment the grasp ends near the goal (or the predicate holds while grasped) until
+    the gripper has been off the target for `release_window` frames; complete once the
+    whole goal has held for `complete_window` frames. A release that leaves the leaf
+    false goes back to approach. Fixture leaf: approach, interact (touching the part),
+    transition (its joint moving), release once the desired state holds.
+    """
     T = sig.T
+    touch = sig.contact & sig.contact_valid
+    nxt = _next_contact(touch)
     conj = np.array([spec.goal.evaluate(list(sat[t])) for t in range(T)])
     complete = _run_length(conj) >= cfg.complete_window
     phase = np.zeros(T, dtype=np.int64)
     defined = np.ones(T, dtype=bool)
-    grasp_pos = None
-    prev_leaf = -1
+    active = np.zeros(T, dtype=np.int64)
+    grasp_pos, last_est, off_target = None, 0, 0
+    prev_phase, prev_leaf = APPROACH, -1
     for t in range(T):
-        l = active[t]
-        leaf = spec.goal_leaves[l]
+        if t and (newly := np.flatnonzero(sat[t] & ~sat[t - 1])).size:
+            last_est = int(newly[-1])
+        releasing = prev_phase == RELEASE and prev_leaf >= 0 and off_target < cfg.release_window
+        l = prev_leaf if releasing else _candidate_leaf(t, touch, sat, nxt, last_est)
         if l != prev_leaf:
-            grasp_pos, prev_leaf = None, l
+            grasp_pos, off_target = None, 0
+        leaf = spec.goal_leaves[l]
+        off_target = 0 if touch[t, l] else off_target + 1
         if complete[t]:
-            phase[t] = COMPLETE
-            continue
-        if sat[t, l]:
-            phase[t] = RELEASE
-            continue
-        if leaf.kind == "fixture":
+            ph = COMPLETE
+        elif leaf.kind == "fixture":
             dq = abs(sig.fixture_joint[t, l] - sig.fixture_joint[t - 1, l]) if t else 0.0
-            if dq > cfg.joint_eps:
-                phase[t] = TRANSITION
-            elif sig.contact[t, l]:
-                phase[t] = INTERACT
+            if sat[t, l]:
+                ph = RELEASE
+            elif dq > cfg.joint_eps:
+                ph = TRANSITION
             else:
-                phase[t] = APPROACH
-            continue
-        if not grasp_m[t, l]:
-            defined[t] = False
-        if grasp[t, l]:
+                ph = INTERACT if touch[t, l] else APPROACH
+        elif not grasp_m[t, l]:
+            ph, defined[t] = prev_phase, False  # ambiguous contact: keep the reading, masked
+        elif grasp[t, l]:
             if grasp_pos is None:
                 grasp_pos = sig.target_pos[t, l].copy()
-            near = np.linalg.norm(sig.target_pos[t, l, :2] - sig.goal_pos[t, l, :2]) < cfg.align_radius \
-                if np.isfinite(sig.goal_pos[t, l]).all() else False
+            near = bool(np.isfinite(sig.goal_pos[t, l]).all()) and \
+                np.linalg.norm(sig.target_pos[t, l, :2] - sig.goal_pos[t, l, :2]) < cfg.align_radius
             moved = np.linalg.norm(sig.target_pos[t, l] - grasp_pos) > cfg.lift_delta
-            if near and moved:
-                phase[t] = ALIGN
-            elif moved:
-                phase[t] = TRANSPORT
+            if sat[t, l]:
+                ph = RELEASE
+            elif near and moved:
+                ph = ALIGN
             else:
-                phase[t] = GRASP
+                ph = TRANSPORT if moved else GRASP
         else:
             grasp_pos = None
-            # ambiguous contact (grasp mask 0) keeps the previous reading, masked
-            phase[t] = phase[t - 1] if (t and not grasp_m[t, l]) else APPROACH
-    return phase, defined
+            if prev_phase in (ALIGN, RELEASE) and prev_leaf == l and off_target < cfg.release_window:
+                ph = RELEASE
+            elif sat[t, l]:
+                ph = RELEASE  # established without a grasp (pushed, knocked): approach->release is flagged
+            else:
+                ph = APPROACH
+        phase[t], active[t] = ph, l
+        prev_phase, prev_leaf = ph, l
+    return phase, defined, active
 
 
 def label_episode(spec: TaskSpec, sig: EpisodeSignals, cfg: EventConfig | None = None) -> EpisodeLabels:
@@ -264,8 +275,7 @@ def label_episode(spec: TaskSpec, sig: EpisodeSignals, cfg: EventConfig | None =
     conj = np.array([spec.goal.evaluate(list(sat[t])) for t in range(T)])
     conj_m = pmask.all(axis=1)
 
-    active = _active_leaf(sig, sat, spec)
-    phase, defined = phase_readings(sig, spec, sat, grasp, grasp_m, active, cfg)
+    phase, defined, active = phase_fsm(sig, spec, sat, grasp, grasp_m, cfg)
     change = np.zeros(T, dtype=bool)
     change[1:] = phase[1:] != phase[:-1]
     near_change = np.zeros(T, dtype=bool)
