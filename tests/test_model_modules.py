@@ -6,6 +6,7 @@ import pytest
 import torch
 
 from srwm.model.backbone import LeWMBackbone
+from srwm.model.config import PHASES as CFG_PHASES
 from srwm.model.config import ROLES, cpu_config
 from srwm.model.dynamics import ActionEncoder, GatedStateDynamics
 from srwm.model.entities import GEOM_PER_VIEW, PatchTokenAugmenter, SoftEntities, SoftEntityEncoder
@@ -342,14 +343,41 @@ def test_selector_scores_uncertainty_and_violation():
     lm = torch.ones(2, CFG.max_leaves, dtype=torch.bool)
     lm[1, 0] = False
     assert earliest_violation(bad, leaf_mask=lm[:, None])[1, 0] == J
-    # grasp dropped while transporting (segment 3)
+    # a leaf held since before the chunk (preserved at 0..2) and lost at boundary 3 (segment 2):
+    # preserve alone marks it held, no establish event is needed
+    held = {k: v.clone() for k, v in clean.items()}
+    held["preserve"][0, 2, :3, 1] = big
+    assert earliest_violation(held)[0, 2] == 2
+    held["preserve"][0, 2, 3:, 1] = big  # preserved to the end: no violation
+    assert earliest_violation(held)[0, 2] == J
+    ph = {n: CFG_PHASES.index(n) for n in ("transport", "align", "release", "approach")}
+
+    def with_phases(d, b, k, seq):
+        d["phase"][b, k] = -big
+        for m, name in enumerate(seq):
+            d["phase"][b, k, m, ph[name]] = big
+
+    # grasp dropped while transporting (lost between boundaries 3 and 4: segment 3) ...
     drop = {k: v.clone() for k, v in clean.items()}
     drop["grasp"][0, 0, :4] = big
-    drop["phase"][0, 0, 4] = -big
-    drop["phase"][0, 0, 4, 2] = big  # 'transport'
+    with_phases(drop, 0, 0, ["transport"] * 4 + ["approach"])
     assert earliest_violation(drop)[0, 0] == 3
-    # uncertainty enters the score
-    assert sel.features(heads, s.uncertainty).shape[-1] == sel.mlp[0].normalized_shape[0]
+    # ... but opening the gripper into release after align is the intended release
+    with_phases(drop, 0, 0, ["transport", "transport", "align", "align", "release"])
+    assert earliest_violation(drop)[0, 0] == J
+    # a fixture flip that does not establish its leaf is a violation (segment 1) ...
+    fx = {k: v.clone() for k, v in clean.items()}
+    fx["fixture_state"][1, 1, :2, 0] = big  # open at 0, 1; closed from 2 on
+    assert earliest_violation(fx)[1, 1] == 1
+    # ... and progress when the same flip establishes the leaf (a "close the drawer" leaf)
+    fx["establish"][1, 1, 2, 0] = big
+    fx["preserve"][1, 1, 3:, 0] = big
+    assert earliest_violation(fx)[1, 1] == J
+    # uncertainty enters the score: the same semantics with another u_k score differently
+    f = sel.features(heads, s.uncertainty)
+    assert f.shape[-1] == sel.mlp[0].normalized_shape[0]
+    with torch.no_grad():
+        assert not torch.allclose(sel.mlp(f), sel.mlp(sel.features(heads, 1 - s.uncertainty)))
 
 
 def test_instruction_vocabulary_and_encoder():

@@ -182,6 +182,8 @@ def test_configs():
     assert ModelConfig.from_dict(cpu.to_dict()) == cpu
     with pytest.raises(ValueError):
         ModelConfig(chunk_len=10, num_segments=4)
+    with pytest.raises(ValueError):  # fixture labels are per goal leaf
+        ModelConfig(max_fixtures=3)
     with pytest.raises(KeyError):
         build_model(cpu, "nope")
 

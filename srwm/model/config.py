@@ -123,7 +123,7 @@ class ModelConfig:
     num_segments: int = 4
     history: int = 3
     max_leaves: int = 4
-    max_fixtures: int = 4
+    max_fixtures: int = 4  # fixture slots are the goal leaves' (labels are per leaf), so = max_leaves
     num_phases: int = 8
     backbone: BackboneConfig = field(default_factory=BackboneConfig)
     entity: EntityConfig = field(default_factory=EntityConfig)
@@ -137,6 +137,9 @@ class ModelConfig:
             raise ValueError(
                 f"chunk_len={self.chunk_len} must be divisible by num_segments={self.num_segments}"
             )
+        if self.max_fixtures != self.max_leaves:
+            # the label schema stores fixture_state / fixture_joint per goal leaf (DESIGN §5)
+            raise ValueError(f"max_fixtures={self.max_fixtures} must equal max_leaves={self.max_leaves}")
         if self.backbone.image_size % self.backbone.patch_size:
             raise ValueError("image_size must be a multiple of patch_size")
 

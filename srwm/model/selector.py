@@ -46,29 +46,42 @@ def earliest_violation(
 ) -> torch.Tensor:
     """0-based index of the first segment whose end boundary shows a violation; J where none.
 
-    A boundary j >= 1 is violated by: an invalid phase transition; a predicate
-    established at j-1 and not preserved at j; a grasp lost while the phase is
-    transport or align; a fixture state undone (true at j-1, false at j).
+    Label semantics (``srwm.labeling.events``): ``establish`` is the false -> true *event*,
+    ``preserve`` is "still holds", defined once a leaf was established; ``fixture_state``
+    is per goal leaf, 1 = open / on. A boundary j >= 1 is violated by
+
+    * phase: an invalid phase transition into j;
+    * preservation: a leaf held at j-1 (just established, or already preserved) that is
+      not preserved at j; this also catches predicates held long before the chunk;
+    * contact / grasp: the grasp lost between j-1 and j while carrying (transport or
+      align at j-1) without entering release at j;
+    * fixture: a leaf's fixture state flips between j-1 and j without that flip
+      establishing the leaf (closing a drawer is progress for a "close" leaf and a
+      violation for an "open" leaf).
+
     heads: logits with boundary axis M = J + 1 at dim -1 (scalars) / -2 (vectors);
-    leaf_mask: (..., L) bool. Returns (...) int64.
+    leaf_mask: (..., L) bool (real goal leaves; fixture slots follow the leaves). Returns (...) int64.
     """
     t = threshold
     inval = torch.sigmoid(heads["phase_valid"]) < t  # (..., J)
-    est = torch.sigmoid(heads["establish"])
-    pres = torch.sigmoid(heads["preserve"])
-    undone = (est[..., :-1, :] >= t) & (pres[..., 1:, :] < t)
+    est = torch.sigmoid(heads["establish"]) >= t  # (..., M, L)
+    pres = torch.sigmoid(heads["preserve"]) >= t
+    held_prev = est[..., :-1, :] | pres[..., :-1, :]
+    undone = held_prev & ~pres[..., 1:, :]  # (..., J, L)
+    fix = torch.sigmoid(heads["fixture_state"]) >= t  # (..., M, L): F = L, see ModelConfig
+    fix_flip = (fix[..., :-1, :] != fix[..., 1:, :]) & ~est[..., 1:, :]
     if leaf_mask is not None:
-        undone = undone & leaf_mask[..., None, :].bool()
-    grasp = torch.sigmoid(heads["grasp"])
-    phase = heads["phase"][..., 1:, :].argmax(-1)
-    carry_ids = [phases.index(p) for p in CARRY_PHASES if p in phases]
+        lm = leaf_mask[..., None, :].bool()
+        undone = undone & lm
+        fix_flip = fix_flip & lm
+    grasp = torch.sigmoid(heads["grasp"]) >= t
+    phase = heads["phase"].argmax(-1)  # (..., M)
     carrying = torch.zeros_like(phase, dtype=torch.bool)
-    for c in carry_ids:
+    for c in (phases.index(p) for p in CARRY_PHASES if p in phases):
         carrying |= phase == c
-    dropped = (grasp[..., :-1] >= t) & (grasp[..., 1:] < t) & carrying
-    fix = torch.sigmoid(heads["fixture_state"])
-    fix_undone = ((fix[..., :-1, :] >= t) & (fix[..., 1:, :] < t)).any(-1)
-    bad = inval | undone.any(-1) | dropped | fix_undone  # (..., J)
+    releasing = phase == phases.index("release") if "release" in phases else torch.zeros_like(carrying)
+    dropped = grasp[..., :-1] & ~grasp[..., 1:] & carrying[..., :-1] & ~releasing[..., 1:]
+    bad = inval | undone.any(-1) | dropped | fix_flip.any(-1)  # (..., J)
     j = bad.shape[-1]
     idx = torch.arange(j, device=bad.device).expand_as(bad)
     return torch.where(bad, idx, torch.full_like(idx, j)).min(-1).values
