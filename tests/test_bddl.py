@@ -154,6 +154,11 @@ def test_cli_parse_json_and_error_exit(bddl_root, tmp_path):
     d = json.loads(out)
     assert [lf["predicate"] for lf in d["goal_leaves"]] == ["turnon", "on"]
     assert d["goal_leaves"][0]["fixture"]["joints"][0] == "flat_stove_1_button"
+    every = [str(p) for suite in SUITES for p in _files(bddl_root, suite)]
+    out = subprocess.run([sys.executable, "-m", "srwm.labeling.cli", "parse", *every],
+                         capture_output=True, text=True, check=True).stdout
+    assert sum(line.startswith("task ") for line in out.splitlines()) == 130
+    assert out.count("turnoff(flat_stove_1)") >= 2  # libero_90's TurnOff, goal line + leaf line
     bad = tmp_path / "t.bddl"
     bad.write_text(f.read_text()[:300])
     r = subprocess.run([sys.executable, "-m", "srwm.labeling.cli", "parse", str(bad)], capture_output=True, text=True)

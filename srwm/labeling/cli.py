@@ -1,6 +1,6 @@
 """`srwm-label`: the labeling side's command line.
 
-    srwm-label parse FILE.bddl [--json]        BDDL -> TaskSpec
+    srwm-label parse FILE.bddl... [--json]     BDDL -> TaskSpec
     srwm-label rollout FILE.bddl [...]         short scripted rollout, labels per frame
     srwm-label build MANIFEST [--out DIR] [--workers N] [--resume]
                                                labeled LeRobot v3 dataset from a data manifest
@@ -48,12 +48,21 @@ def _format_node(spec: TaskSpec, node) -> str:
 
 
 def _cmd_parse(args) -> int:
-    spec = parse_bddl(args.file)
-    if not args.no_joints:
-        from srwm.labeling.fixtures import resolve_fixture_joints
+    specs = []
+    for f in args.files:
+        spec = parse_bddl(f)
+        if not args.no_joints:
+            from srwm.labeling.fixtures import resolve_fixture_joints
 
-        spec = resolve_fixture_joints(spec)
-    print(spec.to_json(indent=2) if args.json else format_taskspec(spec))
+            spec = resolve_fixture_joints(spec)
+        specs.append(spec)
+    if args.json:  # one file: its TaskSpec object; several: a list of them
+        import json
+
+        out = [s.to_dict() for s in specs]
+        print(json.dumps(out[0] if len(out) == 1 else out, indent=2))
+    else:
+        print("\n\n".join(format_taskspec(s) for s in specs))
     return 0
 
 
@@ -94,8 +103,8 @@ def _cmd_inspect(args) -> int:
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="srwm-label", description=__doc__.split("\n")[0])
     sub = p.add_subparsers(dest="cmd", required=True)
-    sp = sub.add_parser("parse", help="parse a LIBERO BDDL file into its TaskSpec")
-    sp.add_argument("file")
+    sp = sub.add_parser("parse", help="parse LIBERO BDDL files into their TaskSpecs")
+    sp.add_argument("files", nargs="+", metavar="FILE.bddl")
     sp.add_argument("--json", action="store_true", help="print the TaskSpec as JSON")
     sp.add_argument("--no-joints", action="store_true",
                     help="skip resolving fixture joints from the asset XML (no LIBERO import)")
