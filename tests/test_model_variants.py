@@ -9,7 +9,7 @@ from srwm.model.config import ModelConfig, cpu_config, get_config
 from srwm.model.factory import VARIANTS, build_model
 from srwm.model.flow_matching import default_seeds
 from srwm.model.inputs import ModelInputs, random_inputs
-from srwm.model.losses import srwm_objective
+from srwm.model.losses import TERMS, LossWeights, srwm_objective
 
 torch.set_num_threads(1)
 
@@ -132,10 +132,21 @@ def test_srwm_objective_backward_on_model_outputs():
         "goal_center": torch.rand(B, 2, 2),
     }
     total, terms = srwm_objective(out, labels, role_names=model.role_names)
-    assert set(terms) == {"lewm", "role", "dyn", "contact", "predicate", "preserve", "phase", "fixture", "act", "shuf", "suffix"}
+    eleven = {"lewm", "role", "dyn", "contact", "predicate", "preserve", "phase", "fixture", "act", "shuf", "suffix"}
+    assert set(TERMS) == eleven and set(terms) == eleven | {"group.rep", "group.sem", "group.policy"}
     for k, v in terms.items():
         assert torch.isfinite(v) and v.dim() == 0, k
     assert terms["role"] > 0 and terms["contact"] > 0
+    # eq. (total-loss): L = l_rep L_rep + l_sem L_sem + l_policy L_policy, each group a weighted sum of its terms
+    w = LossWeights(rep=0.5, sem=2.0, policy=3.0, dyn=0.25, phase=0.0)
+    t2, g = srwm_objective(out, labels, w, role_names=model.role_names)
+    rep = g["lewm"] + g["role"] + 0.25 * g["dyn"]
+    sem = g["contact"] + g["predicate"] + g["preserve"] + g["fixture"]
+    pol = g["act"] + g["shuf"] + g["suffix"]
+    torch.testing.assert_close(g["group.rep"], rep)
+    torch.testing.assert_close(g["group.sem"], sem)
+    torch.testing.assert_close(t2, 0.5 * rep + 2.0 * sem + 3.0 * pol)
+    torch.testing.assert_close(total, terms["group.rep"] + terms["group.sem"] + terms["group.policy"])
     total.backward()
     assert model.binder.to_k.weight.grad.abs().sum() > 0
 

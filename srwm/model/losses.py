@@ -5,8 +5,14 @@ the value *or* the gradient (their predictions and targets are replaced by safe
 constants before any arithmetic, so NaN/inf padding is harmless). Each loss is
 a masked mean: sum(mask * loss) / max(sum(mask), 1).
 
-``srwm_objective`` groups them as eq. (total-loss); ``TABLE4_VARIANTS`` are
-the Table 4 training variants as weight switches.
+``srwm_objective`` groups them as eq. (total-loss):
+L = lambda_rep L_rep + lambda_sem L_sem + lambda_policy L_policy, with
+L_rep = lambda_LeWM L_LeWM + lambda_role L_role + lambda_dyn L_dyn,
+L_sem = lambda_contact L_contact + lambda_pred L_predicate + lambda_pres L_preserve
++ lambda_phase L_phase + lambda_fixture L_fixture,
+L_policy = lambda_act L_act + lambda_shuf L_shuf + lambda_repair L_suffix
+(the appendix form is the group weights at 1). ``TABLE4_VARIANTS`` are the
+Table 4 training variants as weight switches.
 """
 
 from __future__ import annotations
@@ -208,8 +214,12 @@ def boxes_to_patch_distribution(boxes: torch.Tensor, valid: torch.Tensor, grid: 
 
 @dataclass
 class LossWeights:
-    """lambda_* group weights (eq. total-loss) and beta_* inner weights; 0 switches a term off."""
+    """lambda_* term weights, the three group weights rep / sem / policy (eq. total-loss) and the
+    beta_* weights inside a term; 0 switches a term (or a whole group) off."""
 
+    rep: float = 1.0
+    sem: float = 1.0
+    policy: float = 1.0
     lewm: float = 1.0
     sig: float = 0.09
     role: float = 1.0
@@ -229,6 +239,16 @@ class LossWeights:
     beta_f: float = 1.0
     margin: float = 0.5
 
+
+#: The three groups of eq. (total-loss) and the named terms in each (appendix "Grouped Objective").
+GROUPS = MappingProxyType(
+    {
+        "rep": ("lewm", "role", "dyn"),
+        "sem": ("contact", "predicate", "preserve", "phase", "fixture"),
+        "policy": ("act", "shuf", "suffix"),
+    }
+)
+TERMS = tuple(k for names in GROUPS.values() for k in names)
 
 #: Table 4 training variants as weight switches.
 TABLE4_VARIANTS = MappingProxyType(
@@ -251,7 +271,8 @@ def _label(labels, key):
 
 
 def srwm_objective(outputs: dict, labels: dict, weights: LossWeights | None = None, role_names=None) -> tuple[torch.Tensor, dict]:
-    """Total loss and its eleven named terms from ``WorldModel.forward`` outputs.
+    """Total loss and a dict of its eleven named terms (``TERMS``, unweighted) plus the three
+    weighted group sums ``group.rep`` / ``group.sem`` / ``group.policy``, from ``WorldModel.forward``.
 
     labels (boundaries j = 1..J, each with an optional ``mask.<key>`` twin): contact, grasp,
     conjunction, phase (int), phase_valid: (B, J); establish, preserve: (B, J, L);
@@ -318,6 +339,10 @@ def srwm_objective(outputs: dict, labels: dict, weights: LossWeights | None = No
         "lewm": w.lewm, "role": w.role, "dyn": w.dyn, "contact": w.contact, "predicate": w.predicate,
         "preserve": w.preserve, "phase": w.phase, "fixture": w.fixture, "act": w.act, "shuf": w.shuf, "suffix": w.repair,
     }
-    total = sum(lam[k] * v for k, v in terms.items() if lam[k] != 0.0)
+    groups = {}
+    for g, names in GROUPS.items():
+        groups[g] = sum((lam[k] * terms[k] for k in names if lam[k] != 0.0), zero)
+    total = sum((getattr(w, g) * v for g, v in groups.items() if getattr(w, g) != 0.0), zero)
+    terms.update({f"group.{g}": v for g, v in groups.items()})
     return total, terms
 
