@@ -13,6 +13,7 @@ import json
 import os
 import sys
 import time
+import traceback
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -46,15 +47,25 @@ def main(argv=None) -> int:
         succ, lengths = 0, []
         t0 = time.time()
         for k in range(args.first, args.first + args.inits):
-            reset_to(env, init_states[k])
-            ep = run_expert(env, spec, max_steps=args.max_steps, record_states=False)
-            succ += ep.success
-            lengths.append(ep.length)
-            records.append(dict(suite=args.suite, task=tid, init=k, success=ep.success,
-                                length=ep.length, log=ep.log))
-            if args.verbose:
-                print(f"  task {tid} init {k}: {'ok  ' if ep.success else 'FAIL'} len={ep.length} {ep.log if not ep.success else ''}",
-                      flush=True)
+            te = time.time()
+            try:
+                reset_to(env, init_states[k])
+                ep = run_expert(env, spec, max_steps=args.max_steps, record_states=False)
+                ok, length, log = bool(ep.success), ep.length, ep.log
+            except Exception as e:  # one broken episode is a failure with its reason, not the end of the run
+                ok, length, log = False, 0, [f"crashed: {type(e).__name__}: {e}", traceback.format_exc(limit=4)]
+                try:
+                    env.close()
+                except Exception:
+                    pass
+                env = make_env(path)  # the simulator may be left in any state
+            succ += ok
+            lengths.append(length)
+            records.append(dict(suite=args.suite, task=tid, init=k, success=ok, length=length, log=log,
+                                seconds=round(time.time() - te, 1)))
+            if args.verbose or not ok:
+                print(f"  task {tid} init {k}: {'ok  ' if ok else 'FAIL'} len={length} "
+                      f"{log[-3:] if not ok else ''}", flush=True)
         env.close()
         n = len(lengths)
         rows.append((tid, succ, n, sum(lengths) / n, max(lengths), task.language))

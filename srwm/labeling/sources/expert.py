@@ -144,13 +144,13 @@ class Expert:
         self.sim = self.inner.sim
         self.spec = spec
         self.cfg = config or ExpertConfig()
-        self.steps = plan_order(spec)
         self.robot = self.inner.robots[0]
+        self.log: list[str] = []
+        self.steps = self._resolve_implicit(plan_order(spec))
         self._prev = np.zeros(7)
         self._prev[6] = OPEN if self._gripper_opening() > 0.03 else CLOSE
         self._clouds: dict[int, geo.BodyCloud] = {}
         self._init_frames()
-        self.log: list[str] = []
         self.current: Step | None = None
         self.failed = False
         self._after_success = 0
@@ -522,21 +522,53 @@ class Expert:
         yield from self.place(name, step.leaf)
 
     # ----------------------------------------------------------------- fixtures
-    def articulation(self, entity: str, joints: tuple[str, ...] = ()):
-        """(joint name, fixture object) of the articulated part an entity (fixture or site) reads."""
+    def _movable_joints(self, joints) -> list[str]:
         import mujoco
 
         model, _ = geo.raw(self.sim)
-        if not joints:
-            obj = self.inner.get_object(entity)
-            joints = tuple(getattr(obj, "joints", ()) or ())
-        cands = []
-        for j in joints:
+        out = []
+        for j in joints or ():
             jid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, j)
             if jid >= 0 and int(model.jnt_type[jid]) in (int(mujoco.mjtJoint.mjJNT_SLIDE), int(mujoco.mjtJoint.mjJNT_HINGE)):
-                cands.append(j)
+                out.append(j)
+        return out
+
+    def _entity_joints(self, entity: str) -> list[str]:
+        return self._movable_joints(getattr(self.inner.get_object(entity), "joints", ()))
+
+    def articulated_entity(self, entity: str) -> str | None:
+        """The entity whose joints gate access to `entity` (a fixture site): the site itself
+        when LIBERO attaches joints to it (a drawer), else its parent fixture when that is
+        articulated (a microwave's heating region behind the door), else None (a caddy)."""
+        if self._entity_joints(entity):
+            return entity
+        site = self.inner.object_sites_dict.get(entity)
+        parent = getattr(site, "parent_name", None)
+        if parent and parent in self.inner.object_states_dict and self._entity_joints(parent):
+            return parent
+        return None
+
+    def _resolve_implicit(self, steps: list[Step]) -> list[Step]:
+        """Bind each implicit open to the articulated part in front of its container;
+        drop it where the container has none."""
+        out = []
+        for st in steps:
+            if st.implicit and st.kind == "open":
+                ent = self.articulated_entity(st.target)
+                if ent is None:
+                    continue
+                if ent != st.target:
+                    if any(s.kind == "open" and not s.implicit and s.target == ent for s in steps):
+                        continue
+                    st = Step(st.kind, st.leaf, ent, st.goal, implicit=True)
+            out.append(st)
+        return out
+
+    def articulation(self, entity: str, joints: tuple[str, ...] = ()):
+        """(joint name, fixture object) of the articulated part an entity (fixture or site) reads."""
+        cands = self._movable_joints(joints) if joints else self._entity_joints(entity)
         if not cands:
-            raise LeafFailed(f"no articulated joint for {entity} (joints {joints})")
+            raise LeafFailed(f"no articulated joint for {entity} (joints {tuple(joints)})")
         site = self.inner.object_sites_dict.get(entity)
         parent = site.parent_name if site is not None else entity
         return cands[0], self.inner.get_object(parent)
@@ -748,15 +780,13 @@ class Expert:
         for st in self.steps:
             self.current = st
             for attempt in range(self.cfg.max_attempts):
-                if self._step_satisfied(st):
-                    break
-                self.log.append(f"start {st.describe()} (attempt {attempt + 1})")
-                fn = getattr(self, "skill_" + st.kind, None)
-                if st.kind == "pick_place":
-                    fn = self.pick_place
-                if fn is None:
-                    raise LeafFailed(f"no skill for {st.kind}")
                 try:
+                    if self._step_satisfied(st):
+                        break
+                    self.log.append(f"start {st.describe()} (attempt {attempt + 1})")
+                    fn = self.pick_place if st.kind == "pick_place" else getattr(self, "skill_" + st.kind, None)
+                    if fn is None:
+                        raise LeafFailed(f"no skill for {st.kind}")
                     yield from fn(st)
                 except LeafFailed as e:
                     self.log.append(str(e))
