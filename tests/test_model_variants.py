@@ -24,7 +24,7 @@ CFG = _cfg()
 B, J, H, A = 2, CFG.num_segments, CFG.chunk_len, CFG.action_dim
 STATE_TOKENS = {
     "srwm": 5, "ladder_full": 5, "lewm_fm": 1, "instance_slots_fm": CFG.entity.num_entities,
-    "ladder_slots": 5, "ladder_slots_instruction": 5, "ladder_target_goal": 2, "ladder_target_goal_relation": 3,
+    "ladder_slots": 5, "ladder_slots_instruction": 6, "ladder_target_goal": 2, "ladder_target_goal_relation": 3,
 }
 
 
@@ -149,6 +149,21 @@ def test_srwm_objective_backward_on_model_outputs():
     torch.testing.assert_close(total, terms["group.rep"] + terms["group.sem"] + terms["group.policy"])
     total.backward()
     assert model.binder.to_k.weight.grad.abs().sum() > 0
+
+
+@pytest.mark.parametrize("variant", list(VARIANTS))
+def test_instruction_reaches_the_fm_head_of_every_variant_and_the_state_only_where_it_should(variant):
+    """Table 5 holds the FM / selector structure fixed: every variant's generator reads the
+    instruction; only role binding and the "+ instruction" slot rung put it into the state."""
+    torch.manual_seed(0)
+    model = build_model(CFG, variant).eval()
+    inp = random_inputs(CFG, B, training=False)
+    other = dataclasses.replace(inp, instruction_ids=inp.instruction_ids.flip(0), instruction_mask=inp.instruction_mask.flip(0))
+    a, b = model.encode(inp), model.encode(other)
+    seeds = default_seeds(B, 2)
+    assert not torch.allclose(model.generate(a, 2, seeds=seeds), model.generate(b, 2, seeds=seeds))
+    state_reads_instruction = variant not in ("lewm_fm", "instance_slots_fm", "ladder_slots")
+    assert torch.equal(a.z, b.z) != state_reads_instruction
 
 
 def test_model_encode_lambda_zero_equals_no_proposals():

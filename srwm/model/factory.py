@@ -1,5 +1,10 @@
 """``build_model(config, variant)``: SR-WM, its baselines and the Table 5 ladder.
 
+Every variant shares the backbone, FM head (conditioned on the state and the
+instruction), semantic heads and selector; the ladder changes only the state:
+5 slots -> 5 slots + a global instruction token -> target + goal roles ->
++ relation -> + gripper, phase (= SR-WM).
+
 The Table 4 training variants (no semantic heads, no shuffled negatives, no
 preservation loss, no phase loss) are loss switches, see ``losses.TABLE4_VARIANTS``.
 """
@@ -16,9 +21,9 @@ VARIANTS = MappingProxyType(
     {
         "srwm": "SR-WM role-conditioned FM (Tables 2, 7; Table 5 full row)",
         "lewm_fm": "LeWM latent + FM (monolithic latent, LeWM predictor rollout)",
-        "instance_slots_fm": "Instance slots + FM (N soft entities as exchangeable slots, with instruction)",
-        "ladder_slots": "Table 5: five instance slots (no instruction)",
-        "ladder_slots_instruction": "Table 5: object slots + instruction",
+        "instance_slots_fm": "Instance slots + FM (N soft entities as exchangeable slots; instruction only downstream)",
+        "ladder_slots": "Table 5: five instance slots (instruction only downstream: FM head, semantic heads)",
+        "ladder_slots_instruction": "Table 5: object slots + instruction (a global instruction token in the state)",
         "ladder_target_goal": "Table 5: target + goal roles",
         "ladder_target_goal_relation": "Table 5: target + goal + relation",
         "ladder_full": "Table 5: SR-WM (+ gripper, phase) = srwm",
@@ -33,7 +38,7 @@ def build_model(config: ModelConfig | str, variant: str = "srwm") -> WorldModel:
     if variant == "lewm_fm":
         return LatentStateModel(cfg)
     if variant == "instance_slots_fm":
-        return SlotStateModel(cfg, None, True, variant)
+        return SlotStateModel(cfg, None, False, variant)
     if variant == "ladder_slots":
         return SlotStateModel(cfg, 5, False, variant)
     if variant == "ladder_slots_instruction":

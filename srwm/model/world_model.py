@@ -5,7 +5,8 @@ the semantic heads and the selector; only the state construction differs:
 
 * ``RoleStateModel``: soft entities -> role binder -> typed gated dynamics (SR-WM and the
   Table 5 role rungs, which keep a subset of the five roles);
-* ``SlotStateModel``: soft entities used directly as exchangeable instance slots;
+* ``SlotStateModel``: soft entities used directly as exchangeable instance slots
+  (optionally with a global instruction token, Table 5 second rung);
 * ``LatentStateModel``: the monolithic LeWM latent, rolled out by the LeWM predictor.
 
 Inference per replan: ``encode`` -> ``generate`` (K candidates) -> ``score``
@@ -72,19 +73,17 @@ class WorldModel(nn.Module):
 
     variant: str = "base"
 
-    def __init__(self, config: ModelConfig, uses_instruction: bool, num_state_types: int | None):
+    def __init__(self, config: ModelConfig, num_state_types: int | None):
         super().__init__()
         self.config = config
         d = config.d_model
         bc = config.backbone
-        self.uses_instruction = uses_instruction
         self.backbone = LeWMBackbone(bc, config.segment_len, config.action_dim)
         self.latent_to_model = nn.Identity() if bc.embed_dim == d else nn.Linear(bc.embed_dim, d)
-        if uses_instruction:
-            self.instruction = InstructionEncoder(config.instruction, d)
-            self.instruction_type = nn.Parameter(torch.zeros(d))
+        self.instruction = InstructionEncoder(config.instruction, d)
+        self.instruction_type = nn.Parameter(torch.zeros(d))
         self.heads = SemanticHeads(
-            config.heads, d, num_state_types, config.max_leaves, config.max_fixtures, config.num_phases, uses_instruction
+            config.heads, d, num_state_types, config.max_leaves, config.max_fixtures, config.num_phases, True
         )
         self.selector = StageAwareSelector(
             config.heads, config.num_segments, config.max_leaves, config.max_fixtures, config.num_phases
@@ -105,8 +104,7 @@ class WorldModel(nn.Module):
 
     # ---- encoding ------------------------------------------------------------------------------
     def encode_instruction(self, ids, mask):
-        if not self.uses_instruction:
-            return None, None
+        """ids, mask (B, L) -> tokens (B, L, D), mask (B, L) bool."""
         return self.instruction(ids, mask), mask.bool()
 
     def embed_past_actions(self, past_actions: torch.Tensor | None, b: int, t: int, like: torch.Tensor) -> torch.Tensor:
@@ -306,7 +304,7 @@ class RoleStateModel(WorldModel):
 
     def __init__(self, config: ModelConfig, roles: tuple[str, ...] = ROLES, variant: str = "srwm"):
         self.role_names = tuple(r for r in ROLES if r in roles)
-        super().__init__(config, uses_instruction=True, num_state_types=len(self.role_names))
+        super().__init__(config, num_state_types=len(self.role_names))
         self.variant = variant
         d, bc = config.d_model, config.backbone
         grid = bc.image_size // bc.patch_size
@@ -356,30 +354,56 @@ class RoleStateModel(WorldModel):
 
 
 class SlotStateModel(WorldModel):
-    """Instance-slot baseline: the soft entities themselves are the (exchangeable) state."""
+    """Instance-slot baselines: the soft entities themselves are the (exchangeable) state.
 
-    def __init__(self, config: ModelConfig, num_slots: int | None = None, uses_instruction: bool = True, variant: str = "instance_slots_fm"):
+    As in every variant, the instruction conditions the FM head and the semantic heads
+    (the downstream FM / selector structure is held fixed, paper appendix
+    "Representation Comparisons"); only the state construction changes. With
+    ``state_instruction`` (Table 5 "instance slots + instruction") a global
+    instruction token (the encoder's CLS summary) is appended to the slots and the
+    slot dynamics cross-attend to the instruction; without it (Table 5 "five
+    instance slots", Table 1 "instance slots + FM") the state and its dynamics see
+    the image evidence and the actions only, like the LeWM latent baseline.
+    """
+
+    def __init__(
+        self,
+        config: ModelConfig,
+        num_slots: int | None = None,
+        state_instruction: bool = False,
+        variant: str = "instance_slots_fm",
+    ):
         if num_slots is not None:
             config = dataclasses.replace(config, entity=dataclasses.replace(config.entity, num_entities=num_slots))
-        super().__init__(config, uses_instruction=uses_instruction, num_state_types=None)
+        super().__init__(config, num_state_types=None)
         self.variant = variant
+        self.state_instruction = state_instruction
         d, bc = config.d_model, config.backbone
         grid = bc.image_size // bc.patch_size
         self.patch_proj = nn.Identity() if bc.embed_dim == d else nn.Linear(bc.embed_dim, d)
         self.augment = PatchTokenAugmenter(d, bc.num_views, grid)
         self.entities = SoftEntityEncoder(config.entity, d, bc.num_views, grid)
         self.slot_proj = nn.Sequential(nn.LayerNorm(self.entities.entity_dim), nn.Linear(self.entities.entity_dim, d))
+        if state_instruction:
+            self.instruction_slot = nn.Linear(d, d)
+            self.instruction_slot_embed = nn.Parameter(torch.randn(d) * 0.02)
         self.action_encoder = ActionEncoder(config.dynamics, d, config.action_dim, config.segment_len, config.num_segments)
         self.dynamics = GatedStateDynamics(config.dynamics, d, None)
 
     soft_entities = RoleStateModel.soft_entities
 
     def frame_states(self, bb, state, instruction, instruction_mask, proposals, proposal_mask, lambda_seg):
+        """-> tokens (B, T, N, D), or (B, T, N + 1, D) with the instruction token last."""
         ents = self.soft_entities(bb, proposals, proposal_mask, lambda_seg)
-        return FrameStates(tokens=self.slot_proj(ents.vector), extras={"entity_confidence": ents.confidence[..., 0]})
+        tokens = self.slot_proj(ents.vector)
+        if self.state_instruction:
+            tok = self.instruction_slot(instruction[:, 0]) + self.instruction_slot_embed  # (B, D)
+            tokens = torch.cat([tokens, repeat(tok, "b d -> b t 1 d", t=tokens.shape[1])], dim=2)
+        return FrameStates(tokens=tokens, extras={"entity_confidence": ents.confidence[..., 0]})
 
     def predict_states(self, enc, z0, actions):
-        out = self.dynamics(z0, self.action_encoder(actions), enc.instruction, enc.instruction_mask)
+        instr, imask = (enc.instruction, enc.instruction_mask) if self.state_instruction else (None, None)
+        out = self.dynamics(z0, self.action_encoder(actions), instr, imask)
         return out.states, out.gates
 
 
@@ -389,7 +413,7 @@ class LatentStateModel(WorldModel):
     variant = "lewm_fm"
 
     def __init__(self, config: ModelConfig):
-        super().__init__(config, uses_instruction=True, num_state_types=1)
+        super().__init__(config, num_state_types=1)
         self.history_embed = nn.Parameter(torch.randn(config.history, config.d_model) * 0.02)
 
     def frame_states(self, bb, state, instruction, instruction_mask, proposals, proposal_mask, lambda_seg):
