@@ -45,6 +45,22 @@ def test_backbone_shapes_and_zero_init_action_conditioning():
     assert roll.shape == (2, 3, CFG.backbone.embed_dim)
 
 
+def test_predictor_rollout_uses_the_teacher_forced_context():
+    """Step j of the rollout is the predictor on [history, predictions so far], as in training."""
+    torch.manual_seed(0)
+    bb = LeWMBackbone(CFG.backbone, CFG.segment_len, A).eval()
+    for p in bb.predictor.parameters():  # break zero-init so actions matter
+        p.data.add_(0.05 * torch.randn_like(p))
+    hist, hist_act, fut = torch.randn(2, 3, 64), torch.randn(2, 2, 64), torch.randn(2, 3, 64)
+    with torch.no_grad():
+        roll = bb.predictor.rollout(hist, hist_act, fut)
+        lat, acts = hist, hist_act
+        for j in range(3):
+            acts = torch.cat([acts, fut[:, j : j + 1]], 1)
+            torch.testing.assert_close(roll[:, j], bb.predictor(lat, acts)[:, -1])
+            lat = torch.cat([lat, roll[:, j : j + 1]], 1)
+
+
 def test_predictor_is_causal():
     torch.manual_seed(0)
     bb = LeWMBackbone(CFG.backbone, CFG.segment_len, A).eval()

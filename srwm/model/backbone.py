@@ -114,14 +114,20 @@ class LeWMPredictor(nn.Module):
     def rollout(self, history: torch.Tensor, history_act: torch.Tensor, future_act: torch.Tensor) -> torch.Tensor:
         """Autoregressive prediction over J segments.
 
-        history: (B, T, D) latents; history_act: (B, T-1, D) embeddings of the
-        segments between history frames; future_act: (B, J, D). Returns (B, J, D).
+        history: (B, T, D) latents; history_act: (B, T'-1, D) embeddings of the segments
+        between history frames (T' >= T; the last T-1 are used); future_act: (B, J, D).
+        Returns (B, J, D). The context grows with the predictions (history + predicted
+        latents, at most ``max_frames``), exactly the causal context the predictor is
+        trained on in the teacher-forced window of ``WorldModel.forward``; LeWM truncates
+        to its training history instead, which is the same rule for its training window.
         """
         t_hist = history.shape[1]
-        lat, acts, preds = history, history_act, []
+        lat, preds = history, []
+        acts = history_act[:, history_act.shape[1] - (t_hist - 1) :] if t_hist > 1 else history_act[:, :0]
+        max_frames = self.pos_embed.shape[1]
         for j in range(future_act.shape[1]):
             acts = torch.cat([acts, future_act[:, j : j + 1]], dim=1)
-            nxt = self(lat[:, -t_hist:], acts[:, -t_hist:])[:, -1:]
+            nxt = self(lat[:, -max_frames:], acts[:, -max_frames:])[:, -1:]
             preds.append(nxt)
             lat = torch.cat([lat, nxt], dim=1)
         return torch.cat(preds, dim=1)

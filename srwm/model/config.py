@@ -140,6 +140,8 @@ class ModelConfig:
         if self.max_fixtures != self.max_leaves:
             # the label schema stores fixture_state / fixture_joint per goal leaf (DESIGN §5)
             raise ValueError(f"max_fixtures={self.max_fixtures} must equal max_leaves={self.max_leaves}")
+        if self.history + self.num_segments - 1 > self.backbone.max_frames:
+            raise ValueError("the LeWM predictor's window history + num_segments - 1 exceeds backbone.max_frames")
         if self.backbone.image_size % self.backbone.patch_size:
             raise ValueError("image_size must be a multiple of patch_size")
 
