@@ -76,6 +76,18 @@ def test_predictor_is_causal():
     assert not torch.allclose(out[:, -1], out2[:, -1])
 
 
+def test_predictor_dropout_is_wired_from_the_config():
+    torch.manual_seed(0)
+    bb = LeWMBackbone(dataclasses.replace(CFG.backbone, dropout=0.5), CFG.segment_len, A)
+    for p in bb.predictor.parameters():
+        p.data.add_(0.05 * torch.randn_like(p))
+    lat, act = torch.randn(2, 4, 64), torch.randn(2, 4, 64)
+    bb.predictor.train()
+    assert not torch.allclose(bb.predictor(lat, act), bb.predictor(lat, act))
+    bb.predictor.eval()
+    assert torch.equal(bb.predictor(lat, act), bb.predictor(lat, act))
+
+
 def test_patch_augmenter():
     aug = PatchTokenAugmenter(D, V, GRID)
     x = torch.randn(2, 3, V, P, D)

@@ -95,7 +95,9 @@ class LeWMPredictor(nn.Module):
         self.pos_embed = nn.Parameter(torch.randn(1, cfg.max_frames, d) * 0.02)
         self.blocks = nn.ModuleList(
             [
-                AdaLNZeroBlock(d, cfg.predictor_heads, cfg.predictor_mlp_dim, d, dim_head=cfg.predictor_dim_head)
+                AdaLNZeroBlock(
+                    d, cfg.predictor_heads, cfg.predictor_mlp_dim, d, dim_head=cfg.predictor_dim_head, dropout=cfg.dropout
+                )
                 for _ in range(cfg.predictor_depth)
             ]
         )

@@ -36,7 +36,13 @@ ROLES: tuple[str, ...] = ("gripper", "target", "goal", "relation", "phase")
 
 @dataclass
 class BackboneConfig:
-    """LeWM backbone: ViT encoder, CLS projector, AdaLN-zero causal predictor."""
+    """LeWM backbone: ViT encoder, CLS projector, AdaLN-zero causal predictor.
+
+    Defaults follow LeWM's released config (``config/train/model/lewm.yaml``): ViT-Tiny
+    (192-d, 12 layers, 3 heads) at patch 14 / 224 px; predictor depth 6, 16 heads of 64,
+    MLP 2048, dropout 0.1; projector and predictor projection MLPs with hidden 2048 and
+    BatchNorm. The CLS projector here reads the concatenated CLS tokens of all views.
+    """
 
     image_size: int = 224
     patch_size: int = 14
@@ -51,7 +57,7 @@ class BackboneConfig:
     predictor_dim_head: int = 64
     predictor_mlp_dim: int = 2048
     max_frames: int = 16
-    dropout: float = 0.0
+    dropout: float = 0.1  # predictor dropout, as LeWM's ARPredictor
 
 
 @dataclass
@@ -199,6 +205,7 @@ def cpu_config() -> ModelConfig:
             predictor_heads=2,
             predictor_dim_head=32,
             predictor_mlp_dim=128,
+            dropout=0.0,
         ),
         entity=EntityConfig(num_entities=6, iterations=2, heads=2, mlp_ratio=2.0, motion_dim=16),
         instruction=InstructionConfig(vocab_size=256, max_tokens=16, depth=1, heads=2),

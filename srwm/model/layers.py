@@ -124,7 +124,8 @@ class AdaLNZeroBlock(nn.Module):
     x: (B, N, D); cond: (B, N, Dc) per token or (B, Dc) broadcast over tokens.
     The modulation layer starts at zero, so at initialisation the block is the
     identity and the condition cannot perturb the representation until trained.
-    Optional pre-LN cross-attention to context tokens (B, Nk, Dk).
+    Optional pre-LN cross-attention to context tokens (B, Nk, Dk); ``dropout`` on the
+    self-attention and MLP branches (LeWM's predictor uses 0.1).
     """
 
     def __init__(
@@ -136,8 +137,10 @@ class AdaLNZeroBlock(nn.Module):
         dim_head: int | None = None,
         cross: bool = False,
         context_dim: int | None = None,
+        dropout: float = 0.0,
     ):
         super().__init__()
+        self.drop = nn.Dropout(dropout)
         self.norm1 = nn.LayerNorm(dim, elementwise_affine=False)
         self.attn = Attention(dim, heads, dim_head=dim_head)
         self.cross = cross
@@ -166,12 +169,12 @@ class AdaLNZeroBlock(nn.Module):
         if mod is None:
             mod = self.modulation(cond)
         s1, sc1, g1, s2, sc2, g2 = mod.chunk(6, dim=-1)
-        x = x + g1 * self.attn(modulate(self.norm1(x), s1, sc1), causal=causal)
+        x = x + g1 * self.drop(self.attn(modulate(self.norm1(x), s1, sc1), causal=causal))
         if self.cross:
             x = x + self.cross_attn(
                 self.norm_c(x), context, bias=context_bias, key_mask=None if context_bias is not None else context_mask, kv=context_kv
             )
-        return x + g2 * self.mlp(modulate(self.norm2(x), s2, sc2))
+        return x + g2 * self.drop(self.mlp(modulate(self.norm2(x), s2, sc2)))
 
     def modulation(self, cond: torch.Tensor) -> torch.Tensor:
         """cond (B, Dc) or (B, N, Dc) -> (B, 1|N, 6D)."""

@@ -65,7 +65,7 @@ def masked_smooth_l1(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tenso
 # 1. retained LeWM objective
 def sigreg(
     embeddings: torch.Tensor,
-    num_projections: int = 256,
+    num_projections: int = 1024,
     knots: int = 17,
     t_max: float = 3.0,
     generator: torch.Generator | None = None,
@@ -92,8 +92,10 @@ def sigreg(
     return stat.mean()
 
 
-def lewm_loss(pred, target, latents, lambda_sig: float = 0.09, mask=None, num_projections: int = 256, generator=None):
+def lewm_loss(pred, target, latents, lambda_sig: float = 0.09, mask=None, num_projections: int = 1024, generator=None):
     """L_LeWM = MSE(pred, target) + lambda_SIG * SIGReg(latents per time step).
+
+    Defaults are LeWM's training config: lambda_SIG = 0.09, 1024 projections, 17 knots.
 
     pred, target: (B, T', D); latents: (B, T, D); mask: (B, T') over predicted steps.
     """
