@@ -1,4 +1,17 @@
-"""Patch-token augmentation, optional mask prior, and the soft entity encoder (paper §4.3)."""
+"""Patch-token augmentation, optional mask prior, and the soft entity encoder (paper §4.3).
+
+Entity vector e = [appearance, geometry, motion, confidence] (eq. entity):
+appearance = the query after the last iteration; geometry = per-view attention
+centre, spread and mass; motion = an MLP of the attention-weighted temporal
+feature differences of the patches the entity reads (a proxy for "temporal
+displacement": entities are re-inferred per frame and their order is not a
+persistent identity, so there is no per-entity centre track to difference);
+confidence = sigmoid of a linear read of the query.
+
+Mask prior (eq. mask-prior): alpha = softmax_i(q.k / sqrt(d) + lambda_seg M), M built
+by ``MaskPrior``. The three training dropouts act per sample: the whole proposal
+set, each proposal, and the bias coefficient (lambda_seg -> 0).
+"""
 
 from __future__ import annotations
 

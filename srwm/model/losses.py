@@ -108,6 +108,11 @@ def lewm_loss(pred, target, latents, lambda_sig: float = 0.09, mask=None, num_pr
 def role_binding_loss(patch_attention, target_distribution, geometry, target_geometry, mask, beta_geo: float = 1.0, eps: float = 1e-8):
     """sum_r m_r [CE(b_bar_r, b_r) + beta_geo SmoothL1(g_bar_r, g_r)].
 
+    Binding is supervised at the patch level: b_r is the role's patch attention
+    sum_n b_{r,n} alpha_{n,i} (entity order is not an identity, so there is no fixed
+    entity index to put a target on), b_bar_r the rendered footprint or box
+    distribution. With a soft b_bar_r the CE is minimised by the equally spread
+    attention, which is the entropy control of distributed goal regions.
     patch_attention, target_distribution: (B, R, P) (rows sum to 1; targets may be soft);
     geometry, target_geometry: (B, R, G); mask: (B, R).
     """

@@ -10,6 +10,13 @@ entities: b_{r,n} = softmax_n(q_r . k(e_n) / sqrt(d) + u_r . g_n), z_r = sum_n b
 * phase: query from the role history over the last ``history`` frames.
 
 Every role is a sum over entities, so permuting entities leaves roles unchanged.
+
+Deliberate departure from eq. (binding): the role state is
+z_r = sum_n b_{r,n} v(e_n) + W_r q_r, i.e. the binding readout plus a per-role
+projection of the query. Relation and phase are "abstract rather than physical
+slots" whose content is the interaction features / the role history carried by
+their queries, and the gripper state must carry proprioception (pose, aperture);
+a pure entity readout would drop all three. b_{r,n} itself is exactly eq. (binding).
 """
 
 from __future__ import annotations

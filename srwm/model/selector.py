@@ -25,7 +25,11 @@ def _binary_entropy(p: torch.Tensor) -> torch.Tensor:
 
 
 def predictive_uncertainty(heads: dict[str, torch.Tensor]) -> torch.Tensor:
-    """Mean normalised entropy of the predicted semantics over boundaries 1..J: (..., M, ...) -> (...), in [0, 1]."""
+    """u_k: mean normalised entropy of the predicted semantics over boundaries 1..J: (..., M, ...) -> (...), in [0, 1].
+
+    The paper names u_k "predictive uncertainty" without a formula; this is the
+    single-pass choice (no ensemble or sampling), so scoring costs one rollout per candidate.
+    """
     parts = []
     for key in ("contact", "grasp", "conjunction"):
         parts.append(_binary_entropy(torch.sigmoid(heads[key][..., 1:])).unsqueeze(-1))
@@ -98,6 +102,12 @@ class Selection:
 class StageAwareSelector(nn.Module):
     """MLP over [stage_t, stage_{t+H}, phase_t, phase_{t+H}, p_contact, p_grasp, p_establish,
     p_preserve, p_conjunction, p_fixture, p_phase_valid (all per boundary), u_k] -> S_k.
+
+    eq. (semantic-score) reads z^phase_t and its prediction at t+H; the stage vectors
+    are a learned projection of the heads' phase readout of Z_t / Z_{t+H}, so the
+    baselines without a phase role get the same selector. Grasp, conjunction and
+    phase validity are added to the paper's list (the appendix names grasp confidence
+    and phase validity among the selector's evidence).
 
     heads: dict of (B, K, M, ...) logits (M = J + 1) -> scores (B, K).
     """
