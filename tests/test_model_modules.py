@@ -157,6 +157,21 @@ def test_mask_prior_bias_and_dropouts():
     torch.testing.assert_close(a.attention, b.attention)
 
 
+@pytest.mark.parametrize("drop", ["drop_proposal", "drop_bias"])
+def test_mask_prior_single_proposal_and_bias_dropouts(drop):
+    """At rate 1 each of the other two dropouts also gives the patch-only output in training;
+    at rate 0 the prior acts in training."""
+    tokens, diff = torch.randn(2, V * P, D), torch.randn(2, V * P, D)
+    props = (torch.rand(2, V, 3, 16, 16, generator=torch.Generator().manual_seed(0)) > 0.5).float()
+    pmask = torch.ones(2, V, 3, dtype=torch.bool)
+    none = dict(drop_proposal_set=0.0, drop_proposal=0.0, drop_bias=0.0)
+    on = _entity_encoder(**none).train()
+    patch_only = on(tokens, diff)
+    assert not torch.allclose(on(tokens, diff, props, pmask, lambda_seg=5.0).attention, patch_only.attention)
+    off = _entity_encoder(**{**none, drop: 1.0}).train()
+    torch.testing.assert_close(off(tokens, diff, props, pmask, lambda_seg=5.0).attention, off(tokens, diff).attention)
+
+
 def _entities(b=2, t=3, n=6, seed=0):
     g = torch.Generator().manual_seed(seed)
     att = torch.rand(b, t, n, V * P, generator=g).softmax(-1)
@@ -201,6 +216,24 @@ def test_role_binder_shapes_and_entity_permutation_invariance():
     # gripper reads proprioception
     rs3 = binder(ents, q + 1.0, instr, imask)
     assert not torch.allclose(rs3.tokens[:, :, 0], rs.tokens[:, :, 0])
+
+
+def test_role_binder_geometry_bias_moves_binding_to_the_favoured_geometry():
+    """u_r . g: a bias on the first view's centre-x pulls the target binding to entities on the right."""
+    binder = _binder().eval()
+    ents = _entities()
+    args = (torch.randn(2, 3, CFG.state_dim), torch.randn(2, 5, D), None)
+    first = binder(ents, *args).binding
+    before = first[..., 1, :]
+    with torch.no_grad():
+        binder.geom_bias["target"][0] = 50.0  # geometry[0] = centre x in view 0
+    second = binder(ents, *args).binding
+    after = second[..., 1, :]
+    x = ents.geometry[..., 0]  # (B, T, N)
+    assert bool((after.argmax(-1) == x.argmax(-1)).all())
+    assert bool(((after * x).sum(-1) > (before * x).sum(-1)).all())
+    # u_r is per role: the goal binding does not move (the gripper's does not either)
+    torch.testing.assert_close(second[..., [0, 2], :], first[..., [0, 2], :])
 
 
 def test_role_binder_phase_reads_history_causally():

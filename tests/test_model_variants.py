@@ -214,6 +214,18 @@ def test_configs():
         build_model(cpu, "nope")
 
 
+def test_model_matches_the_label_schema():
+    """The model's phase vocabulary and head sizes are the dataset schema's (DESIGN §5)."""
+    from srwm.datasets import schema
+    from srwm.model.config import PHASES
+
+    assert PHASES == schema.PHASES
+    for cfg in (get_config("paper"), get_config("cpu")):
+        assert cfg.num_phases >= len(schema.PHASES)
+        assert cfg.max_leaves == cfg.max_fixtures == schema.MAX_LEAVES
+        assert (cfg.state_dim, cfg.action_dim) == (schema.STATE_DIM, schema.ACTION_DIM)
+
+
 def test_summary_cli_counts_modules_and_compares_with_table7(capsys):
     from srwm.model import summary
 

@@ -105,9 +105,9 @@ class StageAwareSelector(nn.Module):
 
     eq. (semantic-score) reads z^phase_t and its prediction at t+H; the stage vectors
     are a learned projection of the heads' phase readout of Z_t / Z_{t+H}, so the
-    baselines without a phase role get the same selector. Grasp, conjunction and
-    phase validity are added to the paper's list (the appendix names grasp confidence
-    and phase validity among the selector's evidence).
+    baselines without a phase role get the same selector. Added to eq. (semantic-score):
+    grasp (the appendix: "contact/grasp confidence"), conjunction and phase validity
+    (the other outputs of the predicate and phase heads).
 
     heads: dict of (B, K, M, ...) logits (M = J + 1) -> scores (B, K).
     """
