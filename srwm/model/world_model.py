@@ -27,7 +27,7 @@ from .backbone import BackboneOutput, LeWMBackbone
 from .config import ROLES, ModelConfig
 from .dynamics import ActionEncoder, GatedStateDynamics
 from .entities import GEOM_PER_VIEW, PatchTokenAugmenter, SoftEntities, SoftEntityEncoder
-from .flow_matching import FlowMatchingHead
+from .flow_matching import FlowMatchingHead, default_seeds
 from .heads import SemanticHeads
 from .inputs import ModelInputs
 from .instruction import InstructionEncoder
@@ -215,8 +215,6 @@ class WorldModel(nn.Module):
                "accepted": ~needs, "repaired": torch.zeros_like(needs)}
         if repair and bool(needs.any()):
             if repair_seeds is None:
-                from .flow_matching import default_seeds
-
                 repair_seeds = default_seeds(cands.shape[0], 1, base_seed=1_000_003)
             jstar = torch.where(jk < none, jk, torch.zeros_like(jk))
             rep = self.repair(enc, best, jstar, 1, steps, repair_seeds)
