@@ -35,10 +35,20 @@ def make_build_env(bddl_path: str, image_size: int, cameras, fast_render: bool =
 
 
 def disable_shadows_and_reflections(env) -> None:
-    """Shadows and reflections cost most of a software-EGL frame; no label depends on them."""
-    m = env.env.sim.model._model
+    """Shadows, reflections and multisampling cost most of a software-EGL frame; no label
+    depends on them. Multisampling is fixed when the GL context is made, so it is remade."""
+    import mujoco
+
+    sim = env.env.sim
+    m = sim.model._model
     m.light_castshadow[:] = 0
     m.mat_reflectance[:] = 0
+    ctx = sim._render_context_offscreen
+    if ctx is not None and m.vis.quality.offsamples:
+        m.vis.quality.offsamples = 0
+        ctx.gl_ctx.make_current()
+        ctx.con = mujoco.MjrContext(m, mujoco.mjtFontScale.mjFONTSCALE_150)
+        mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, ctx.con)
 
 
 def eef_axis_angle(quat_wxyz: np.ndarray) -> np.ndarray:
