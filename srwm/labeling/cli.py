@@ -1,7 +1,7 @@
 """`srwm-label`: the labeling side's command line.
 
     srwm-label parse FILE.bddl... [--json]     BDDL -> TaskSpec
-    srwm-label rollout FILE.bddl [...]         short scripted rollout, labels per frame
+    srwm-label rollout FILE.bddl [...]         scripted-expert rollout, labels per frame
     srwm-label build MANIFEST [--out DIR] [--workers N] [--resume]
                                                labeled LeRobot v3 dataset from a data manifest
     srwm-label inspect DATASET [--episode E --plot OUT.png]
@@ -69,7 +69,7 @@ def _cmd_parse(args) -> int:
 def _cmd_rollout(args) -> int:
     from srwm.labeling.rollout_demo import run_demo_rollout
 
-    run_demo_rollout(args.file, init_index=args.init, steps=args.steps)
+    run_demo_rollout(args.file, init_index=args.init, steps=args.steps, every=args.every)
     return 0
 
 
@@ -109,10 +109,11 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--no-joints", action="store_true",
                     help="skip resolving fixture joints from the asset XML (no LIBERO import)")
     sp.set_defaults(fn=_cmd_parse)
-    sr = sub.add_parser("rollout", help="run a short scripted rollout and print per-frame labels")
+    sr = sub.add_parser("rollout", help="run the scripted expert and print per-frame labels")
     sr.add_argument("file")
     sr.add_argument("--init", type=int, default=0, help="official init-state index")
-    sr.add_argument("--steps", type=int, default=60)
+    sr.add_argument("--steps", type=int, default=400, help="at most this many control steps")
+    sr.add_argument("--every", type=int, default=1, help="print every N-th frame")
     sr.set_defaults(fn=_cmd_rollout)
     sb = sub.add_parser("build", help="build a labeled LeRobot v3 dataset from a data manifest")
     sb.add_argument("manifest")
