@@ -410,23 +410,69 @@ class Expert:
             yield from self.move(self.eef_pos() + [0, 0, 0.06], yaw, OPEN, tol=0.01, max_steps=30)
         return False
 
+    def _robot_bodies(self) -> set[int]:
+        if not hasattr(self, "_robot_body_set"):
+            import mujoco
+
+            model, _ = geo.raw(self.sim)
+            self._robot_body_set = {
+                b for b in range(model.nbody)
+                if (mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_BODY, b) or "").startswith(("robot0_", "gripper0_", "mount0_"))
+            }
+        return self._robot_body_set
+
+    def surface_z(self, xys, z_from: float, skip=()) -> float | None:
+        """Highest collision surface met by vertical rays cast down from z_from at each xy,
+        looking through the robot and the bodies in `skip` (e.g. the carried object)."""
+        import mujoco
+
+        model, data = geo.raw(self.sim)
+        skip_b = set(self._robot_bodies())
+        for n in skip:
+            skip_b.update(geo.subtree(model, self.body_id(n)))
+        gid = np.zeros(1, np.int32)
+        best = None
+        for xy in xys:
+            z = float(z_from)
+            for _ in range(12):
+                d = mujoco.mj_ray(model, data, np.array([xy[0], xy[1], z]), np.array([0, 0, -1.0]), None, 1, -1, gid)
+                if d < 0:
+                    break
+                g = int(gid[0])
+                hit = z - d
+                if int(model.geom_bodyid[g]) in skip_b or (model.geom_contype[g] == 0 and model.geom_conaffinity[g] == 0):
+                    z = hit - 1e-4
+                    continue
+                best = hit if best is None else max(best, hit)
+                break
+        return best
+
+    def region_box(self, leaf_goal: str):
+        """(centre, horizontal unit axes (2, 2), horizontal half sizes (2,), z bottom, z top) of a site's box."""
+        model, data = geo.raw(self.sim)
+        site = self.inner.object_sites_dict[leaf_goal]
+        sid = model.site(site.name).id
+        M = data.site_xmat[sid].reshape(3, 3)
+        size = np.asarray(site.size, dtype=float)
+        half = np.abs(M @ size)  # LIBERO's own (axis-aligned) reading of the box
+        c = np.array(data.site_xpos[sid])
+        return c, np.eye(2), half[:2], float(c[2] - half[2]), float(c[2] + half[2])
+
     def place_target(self, name: str, leaf_goal: str, predicate: str):
-        """(xy where the object's body origin should go, floor z under the object, region kind)."""
-        spec = self.spec
+        """(xy where the object's body origin should go, floor z under the object, container box or None)."""
         model, data = geo.raw(self.sim)
         sh = self.shape(name)
         radius = 0.5 * max(sh.length, sh.width)
+        box = None
         if leaf_goal in self.inner.object_sites_dict:
             site = self.inner.object_sites_dict[leaf_goal]
-            site_name = site.name if hasattr(site, "name") else leaf_goal
-            sid = model.site(site_name).id if hasattr(model, "site") else None
+            sid = model.site(site.name).id
             xy = np.array(data.site_xpos[sid][:2])
-            body = int(model.site_bodyid[sid])
-            pts = self.cloud(body)
+            pts = self.cloud(int(model.site_bodyid[sid]))
             ztop = None
             if predicate == "in":
-                size = np.abs(data.site_xmat[sid].reshape(3, 3) @ np.asarray(site.size, dtype=float))
-                ztop = float(data.site_xpos[sid][2] + size[2])
+                box = self.region_box(leaf_goal)
+                ztop = box[4]
         else:
             xy = self.obj_pos(leaf_goal)[:2]
             pts = self.cloud(self.body_id(leaf_goal))
@@ -434,29 +480,62 @@ class Expert:
         near = pts[np.linalg.norm(pts[:, :2] - xy, axis=1) < radius]
         if ztop is not None:
             near = near[near[:, 2] < ztop]
-        floor = float(near[:, 2].max()) if len(near) else float(pts[:, 2].max())
-        return xy, floor
+        floor = float(near[:, 2].max()) if len(near) else None
+        # the supporting surface itself, by rays over the object's footprint at the goal
+        ring = [xy] + [xy + 0.5 * radius * np.array([np.cos(a), np.sin(a)]) for a in np.linspace(0, 2 * np.pi, 6, endpoint=False)]
+        z_from = ztop if ztop is not None else float(pts[:, 2].max()) + 0.05
+        hit = self.surface_z(ring, z_from, skip=(name,))
+        if hit is not None and (floor is None or ztop is not None or hit > floor):
+            floor = hit if floor is None or ztop is not None else max(floor, hit)
+        if floor is None:
+            floor = box[3] if box is not None else float(pts[:, 2].max())
+        return xy, floor, box
+
+    def place_yaw(self, name: str, yaw: float, box) -> float:
+        """Turn the carried object so its long side lies along the container's long side
+        when the opening is too narrow for it otherwise."""
+        if box is None:
+            return yaw
+        sh = self.shape(name)
+        _, axes, half, _, _ = box
+        if sh.length / 2 < min(half) - 0.005:
+            return yaw
+        long_box = axes[int(np.argmax(half))]
+        cur = np.arctan2(sh.long_axis[1], sh.long_axis[0])
+        want = np.arctan2(long_box[1], long_box[0])
+        return yaw + _wrap(2 * (want - cur)) / 2
 
     def place(self, name: str, leaf: GoalLeaf):
         cfg = self.cfg
         yaw = self._current_yaw()
-        xy, floor = self.place_target(name, leaf.goal, leaf.predicate)
+        xy, floor, box = self.place_target(name, leaf.goal, leaf.predicate)
+        yaw = self.place_yaw(name, yaw, box)
+        # the point brought over the goal: the body origin (what LIBERO tests), or for a
+        # container opening the footprint centre (what has to fit through it)
+        ref = (lambda: self.shape(name).center) if box is not None else (lambda: self.obj_pos(name)[:2])
         eef = self.eef_pos()
-        obj = self.obj_pos(name)
-        off = obj - eef  # object origin relative to the eef, held fixed while carried
+        off = ref() - eef[:2]  # held fixed while carried
         below = eef[2] - float(self.cloud(self.body_id(name))[:, 2].min())
-        goal_eef_xy = xy - off[:2]
+        goal_eef_xy = xy - off
         z_cruise = max(self.cruise_z(eef, goal_eef_xy, exclude=(name,)) + below, floor + below + 0.06)
         z_cruise = max(z_cruise, eef[2])
         yield from self.move([*eef[:2], z_cruise], yaw, CLOSE, tol=0.015, max_steps=80)
         yield from self.move([*goal_eef_xy, z_cruise], yaw, CLOSE, tol=0.01, max_steps=200)
-        # align: correct for the carried object's swing, then lower
+        # align: correct for the carried object's swing (and turn), then lower
         for _ in range(3):
-            off = self.obj_pos(name) - self.eef_pos()
-            goal_eef_xy = xy - off[:2]
+            goal_eef_xy = xy - (ref() - self.eef_pos()[:2])
             yield from self.move([*goal_eef_xy, z_cruise], yaw, CLOSE, tol=0.006, max_steps=40,
                                  v_max=cfg.v_fine)
         z_release = floor + below + 0.012
+        if box is not None:
+            # a tight opening: let go with the fingers still above its rim, the object part-way in
+            sh = self.shape(name)
+            gap = float(min(box[2])) - 0.5 * sh.width
+            if gap < 0.025:
+                rim = self.surface_z([xy + box[1][i] * s * (box[2][i] + 0.01) for i in (0, 1) for s in (-1, 1)],
+                                     box[4] + 0.1, skip=(name,))
+                if rim is not None:
+                    z_release = max(z_release, min(rim + 0.012, floor + below + 0.06))
         yield from self.move([*goal_eef_xy, z_release], yaw, CLOSE, tol=0.006, max_steps=120,
                              v_max=cfg.v_fine)
         yield from self.hold(cfg.release_steps, OPEN, yaw)
