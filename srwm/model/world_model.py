@@ -16,6 +16,7 @@ Inference per replan: ``encode`` -> ``generate`` (K candidates) -> ``score``
 
 from __future__ import annotations
 
+import abc
 import dataclasses
 from dataclasses import dataclass, field
 
@@ -68,7 +69,7 @@ class Encoding:
         )
 
 
-class WorldModel(nn.Module):
+class WorldModel(nn.Module, abc.ABC):
     """Shared skeleton; subclasses implement ``frame_states``, ``predict_states``, ``state_condition``."""
 
     variant: str = "base"
@@ -91,12 +92,13 @@ class WorldModel(nn.Module):
         self.fm_head = FlowMatchingHead(config.flow, config.action_dim, config.chunk_len, d)
 
     # ---- variant hooks -------------------------------------------------------------------------
+    @abc.abstractmethod
     def frame_states(self, bb: BackboneOutput, inputs_state, instruction, instruction_mask, proposals, proposal_mask, lambda_seg) -> FrameStates:
-        raise NotImplementedError
+        """Per-frame state tokens of the variant (roles, slots or the monolithic latent)."""
 
+    @abc.abstractmethod
     def predict_states(self, enc: Encoding, z0: torch.Tensor, actions: torch.Tensor):
         """z0 (B', S, D), actions (B', H, A), enc already expanded to B' -> ((B', J, S, D), gates or None)."""
-        raise NotImplementedError
 
     def state_condition(self, z: torch.Tensor, history_latents: torch.Tensor) -> torch.Tensor:
         """State part of the FM condition: (B, S', D)."""
