@@ -54,6 +54,7 @@ class ExpertConfig:
     post_success_steps: int = 10
     max_attempts: int = 3
     max_steps: int = 1500
+    stall_steps: int = 15  # a move that makes no progress for this many steps gives up
 
 
 def _rotz(a: float) -> np.ndarray:
@@ -310,11 +311,18 @@ class Expert:
         """Servo the eef to pos (and yaw); generator of actions; returns True on arrival."""
         grip = self._prev[6] if grip is None else grip
         v_max = self.cfg.v_max if v_max is None else v_max
+        hist = []
         for _ in range(max_steps):
             if stop is not None and stop():
                 return True
-            if np.linalg.norm(np.asarray(pos) - self.eef_pos()) < tol and self._ori_err(yaw) < rot_tol:
+            p, e = self.eef_pos(), self._ori_err(yaw)
+            if np.linalg.norm(np.asarray(pos) - p) < tol and e < rot_tol:
                 return True
+            hist.append((p, e))
+            if len(hist) > self.cfg.stall_steps:  # blocked: no progress in position or orientation
+                p0, e0 = hist.pop(0)
+                if np.linalg.norm(p - p0) < 0.002 and abs(e - e0) < 0.01:
+                    return False
             yield self._action(pos, yaw, grip, v_max)
         return False
 
@@ -811,8 +819,8 @@ class Expert:
         zc = zmax - min(0.03, 0.3 * hgt)
         r = 0.7 * float(rad.max())
         band = pts[(np.abs(rad - r) < 0.025) & (np.abs(pts[:, 2] - zc) < max(0.02, 0.2 * hgt))]
-        if len(band) == 0:
-            band = pts[np.abs(rad - r) < 0.03]
+        if len(band) < 3:  # sparse geometry: the points nearest the chosen radius and height
+            band = pts[np.argsort(np.abs(rad - r) + np.abs(pts[:, 2] - zc))[:8]]
         tang = np.cross(axis * sgn, band - anchor)
         tang /= np.linalg.norm(tang, axis=1, keepdims=True) + 1e-9
         t_mean = tang.mean(0)
@@ -855,7 +863,26 @@ class Expert:
         os_ = self.inner.object_states_dict[entity]
         return bool(os_.is_open() if state == "open" else os_.is_close())
 
+    def scene_speed(self) -> float:
+        """Fastest linear speed of any free-floating object (m/s)."""
+        import mujoco
+
+        model, data = geo.raw(self.sim)
+        v = 0.0
+        for j in np.flatnonzero(model.jnt_type == int(mujoco.mjtJoint.mjJNT_FREE)):
+            a = model.jnt_dofadr[j]
+            v = max(v, float(np.linalg.norm(data.qvel[a:a + 3])))
+        return v
+
+    def wait_still(self, max_steps: int = 60, v_tol: float = 0.02):
+        """Hold still until objects dropped by the init state have come to rest."""
+        for _ in range(max_steps):
+            if self.scene_speed() < v_tol:
+                return
+            yield from self.hold(1, self._prev[6])
+
     def _run(self):
+        yield from self.wait_still()
         for st in self.steps:
             self.current = st
             for attempt in range(self.cfg.max_attempts):

@@ -38,8 +38,10 @@ def _geom_local_points(model, g: int) -> np.ndarray | None:
         if len(v) > 400:  # subsample large meshes; extents barely change
             v = v[:: int(np.ceil(len(v) / 400))]
         return v
-    if t == mujoco.mjtGeom.mjGEOM_BOX:
-        return np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)]) * s
+    if t == mujoco.mjtGeom.mjGEOM_BOX:  # a grid over the faces: thin panels need interior points too
+        g = np.linspace(-1, 1, 5)
+        pts = np.array([[x, y, z] for x in g for y in g for z in g])
+        return pts[np.abs(pts).max(1) == 1] * s
     if t in (mujoco.mjtGeom.mjGEOM_CYLINDER, mujoco.mjtGeom.mjGEOM_CAPSULE):
         ang = np.linspace(0, 2 * np.pi, 16, endpoint=False)
         h = s[1] + (s[0] if t == mujoco.mjtGeom.mjGEOM_CAPSULE else 0.0)
