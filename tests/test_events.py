@@ -132,3 +132,16 @@ def test_unsupported_leaf_is_masked_everywhere():
     assert not lab.predicate_mask.any() and not lab.predicate.any()
     assert not lab.establish_mask.any() and not lab.preserve_mask.any()
     assert not lab.conjunction_mask.any() and not lab.phase_mask.any()
+
+
+def test_regrasp_near_goal_after_carrying_is_align_not_grasp():
+    """Predicate flickers and the grasp is re-established at the goal: align, never release->grasp."""
+    spec = spec_of(ON_PLATE)
+    sig = pick_place_signals(T=50, place_at=28, release_at=45)
+    sig.satisfied[30:41, 0] = False  # lifted off the plate again while still held
+    sig.pad_left[29:31, 0] = False  # the pads slip for two frames, then hold again
+    lab = label_episode(spec, sig)
+    assert lab.phase_valid[lab.phase_valid_mask].all()
+    assert lab.grasp[36:41].all()
+    assert ev.GRASP not in lab.phase[28:45]
+    assert (lab.phase[36:41] == ev.ALIGN).all()

@@ -199,7 +199,8 @@ def phase_fsm(sig: EpisodeSignals, spec: TaskSpec, sat, grasp, grasp_m, cfg: Eve
     -> phase (T,) int, defined (T,) bool (inputs of the reading were defined), active (T,) int.
 
     Relation leaf: approach until a stable grasp; grasp until the target has moved
-    `lift_delta`; transport; align once within `align_radius` of the goal; release from
+    `lift_delta`; transport; align once within `align_radius` of the goal (a regrasp there,
+    after carrying, stays align); release from
     the moment the grasp ends near the goal (or the predicate holds while grasped) until
     the gripper has been off the target for `release_window` frames; complete once the
     whole goal has held for `complete_window` frames. A release that leaves the leaf
@@ -214,7 +215,7 @@ def phase_fsm(sig: EpisodeSignals, spec: TaskSpec, sat, grasp, grasp_m, cfg: Eve
     phase = np.zeros(T, dtype=np.int64)
     defined = np.ones(T, dtype=bool)
     active = np.zeros(T, dtype=np.int64)
-    grasp_pos, last_est, off_target = None, 0, 0
+    grasp_pos, last_est, off_target, carried = None, 0, 0, False
     prev_phase, prev_leaf = APPROACH, -1
     for t in range(T):
         if t and (newly := np.flatnonzero(sat[t] & ~sat[t - 1])).size:
@@ -222,7 +223,7 @@ def phase_fsm(sig: EpisodeSignals, spec: TaskSpec, sat, grasp, grasp_m, cfg: Eve
         releasing = prev_phase == RELEASE and prev_leaf >= 0 and off_target < cfg.release_window
         l = prev_leaf if releasing else _candidate_leaf(t, touch, sat, nxt, last_est)
         if l != prev_leaf:
-            grasp_pos, off_target = None, 0
+            grasp_pos, off_target, carried = None, 0, False
         leaf = spec.goal_leaves[l]
         off_target = 0 if touch[t, l] else off_target + 1
         if complete[t]:
@@ -243,9 +244,10 @@ def phase_fsm(sig: EpisodeSignals, spec: TaskSpec, sat, grasp, grasp_m, cfg: Eve
             near = bool(np.isfinite(sig.goal_pos[t, l]).all()) and \
                 np.linalg.norm(sig.target_pos[t, l, :2] - sig.goal_pos[t, l, :2]) < cfg.align_radius
             moved = np.linalg.norm(sig.target_pos[t, l] - grasp_pos) > cfg.lift_delta
+            carried |= bool(moved)
             if sat[t, l]:
                 ph = RELEASE
-            elif near and moved:
+            elif near and carried:  # a regrasp near the goal after carrying is still aligning
                 ph = ALIGN
             else:
                 ph = TRANSPORT if moved else GRASP
