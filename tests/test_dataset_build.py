@@ -68,7 +68,7 @@ def test_every_feature_label_and_mask_present(smoke):
     assert arr["mask.predicate"][:, 0].all() and not arr["mask.predicate"][:, 1:].any()
     assert arr["label.conjunction"][-1] == 1  # the expert solved it
     assert set(np.unique(arr["label.phase"])) <= set(range(len(schema.PHASES)))
-    assert (arr["mask.target_center.image"][:, 0] == 1).mean() > 0.9
+    assert (arr["mask.target_center.agentview"][:, 0] == 1).mean() > 0.9
     eps = [json.loads(l) for l in (smoke / "meta" / "srwm_episodes.jsonl").read_text().splitlines()]
     assert eps[0]["pool"] == "expert" and eps[0]["taskspec"]["goal_leaves"][0]["predicate"] == "on"
 
@@ -108,7 +108,9 @@ def test_negatives_table_executed(smoke):
 
     rows = pq.read_table(smoke / "negatives.parquet").to_pylist()
     types = {r["type"] for r in rows}
-    assert {"segment_shuffle", "reversed_approach_grasp", "cross_trajectory"} <= types
+    # release_timing needs a release: the expert episode ends with the gripper opening
+    # (the source's release tail after LIBERO's success, which counts a still-gripped object)
+    assert set(schema.NEGATIVE_TYPES) == types
     for r in rows:
         assert len(r["actions"]) == r["chunk"] * 7 and r["episode_index"] == 0
         assert len(r["neg_phase"]) == r["segments"] and len(r["neg_predicate"]) == r["segments"] * schema.MAX_LEAVES

@@ -43,7 +43,7 @@ def test_unknown_nested_key_names_table(tmp_path):
 def test_bad_values(tmp_path):
     for old, new, msg in [("fps = 10", "fps = 7", "fps 7"), ('source = "expert"', 'source = "magic"', "source"),
                           ("seed = 0", 'seed = "zero"', "seed must be int"),
-                          ('label_schema_version = "1.0"', 'label_schema_version = "0.1"', "label_schema_version"),
+                          ('label_schema_version = "1.1"', 'label_schema_version = "0.1"', "label_schema_version"),
                           ("test = []", "test = [0]", "both split")]:
         with pytest.raises(ManifestError, match=msg):
             load_manifest(_write(tmp_path, SMOKE.replace(old, new)))

@@ -49,6 +49,7 @@ class EpisodeConfig:
     max_steps: int = 600  # control steps per episode at most
     action_noise: float = 0.0  # std of Gaussian noise on executed expert actions (seeded)
     require_success: bool = False  # drop (and report) episodes whose source failed
+    release_tail: int = 20  # expert / deviation: steps to open and lift after a success with the gripper closed
 
 
 @dataclass(frozen=True)
@@ -62,7 +63,21 @@ class NegativeConfig:
 
 @dataclass(frozen=True)
 class HDF5Config:
+    """Stored demos. Each file's BDDL (its `bddl_file_name`) selects the [[tasks]] entry it
+    belongs to; for this source the split indices are demo indices (demo_<i>) per file."""
+
     paths: tuple[str, ...] = ()
+
+
+@dataclass(frozen=True)
+class DeviationConfig:
+    """`source = "deviation"`: one rollout per episode, its kind cycling through `kinds`."""
+
+    kinds: tuple[str, ...] = ("noise", "early_release", "detour", "pause")
+    start: int = 40  # expert steps before the deviation (early_release: earliest step)
+    duration: int = 20
+    scale: float = 0.5  # noise std (action units)
+    repair_prefix: int = 10  # valid steps kept before the violation in the repair window
 
 
 @dataclass(frozen=True)
@@ -82,6 +97,7 @@ class Manifest:
     episodes: EpisodeConfig = field(default_factory=EpisodeConfig)
     negatives: NegativeConfig = field(default_factory=NegativeConfig)
     hdf5: HDF5Config = field(default_factory=HDF5Config)
+    deviation: DeviationConfig = field(default_factory=DeviationConfig)
     path: str = ""  # where it was loaded from (not part of the hash)
     root: str = ""  # what relative file paths are relative to (not part of the hash)
 
@@ -192,6 +208,20 @@ def _validate(m: Manifest, file: str) -> None:
         for p in map(m.resolve, m.hdf5.paths):
             if not Path(p).is_file():
                 bad(f"hdf5.paths: file not found: {p}")
+        if m.episodes.per_init != 1:
+            bad("source 'hdf5' replays each stored demo once: episodes.per_init must be 1")
+    elif m.hdf5.paths:
+        bad(f"[hdf5] paths given but source is {m.source!r}")
+    if m.source == "deviation":
+        from srwm.labeling.sources.deviation import DEVIATION_KINDS
+
+        if not m.deviation.kinds:
+            bad("deviation.kinds is empty")
+        for k in m.deviation.kinds:
+            if k not in DEVIATION_KINDS:
+                bad(f"deviation.kinds: unknown kind {k!r} (known: {DEVIATION_KINDS})")
+    if m.episodes.release_tail < 0:
+        bad("episodes.release_tail must be >= 0")
 
 
 def load_manifest(path: str | Path) -> Manifest:
@@ -214,4 +244,4 @@ def load_manifest(path: str | Path) -> Manifest:
 
 
 __all__ = ["Manifest", "ManifestError", "TaskSelection", "Splits", "EpisodeConfig", "NegativeConfig",
-           "HDF5Config", "load_manifest"]
+           "HDF5Config", "DeviationConfig", "load_manifest"]

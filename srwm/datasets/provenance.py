@@ -65,7 +65,10 @@ def episode_message(r: dict) -> dict:
     return dict(dataset_episode=r["dataset_episode"], task_index=r["task_index"], suite=r["suite"],
                 task_id=r["task_id"], language=r["language"], init_index=e["init_index"], split=e["split"],
                 seed=e["seed"], repeat=e["k"], pool=r["pool"], frames=r.get("frames", 0), steps=r["steps"],
-                success=r["success"], dropped=r.get("dropped"), coverage=r.get("coverage", {}))
+                success=r["success"], dropped=r.get("dropped"), coverage=r.get("coverage", {}),
+                source_episode=r.get("source_episode"), window=r.get("window"),
+                hdf5=({k: r["source_info"][k] for k in ("file", "demo")} if "demo" in r.get("source_info", {})
+                      else None))
 
 
 def write_provenance(path: Path, manifest, records: list[dict], hashes: dict) -> None:

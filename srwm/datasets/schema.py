@@ -15,14 +15,17 @@ Conventions
 - Every `label.X` has a `mask.X` of the same shape (1 = defined). Per-leaf labels have
   `MAX_LEAVES` columns; columns past the task's leaf count are masked.
 - Image-space coordinates are continuous pixels of the stored image: (x = column,
-  y = row), origin at the top-left corner; boxes are (x0, y0, x1, y1).
+  y = row), origin at the top-left corner; boxes are (x0, y0, x1, y1). Binding
+  features are keyed by the simulator camera name (`label.target_center.agentview`),
+  not the LeRobot image key: LeRobot treats any feature whose name contains "image"
+  as a picture when it aggregates statistics across episodes.
 """
 
 from __future__ import annotations
 
 from srwm.labeling.events import PHASES
 
-SCHEMA_VERSION = "1.0"
+SCHEMA_VERSION = "1.1"  # 1.1: binding targets keyed by simulator camera name
 CONTROL_HZ = 20  # LIBERO's OSC_POSE control rate
 MAX_LEAVES = 4  # goal leaves per task (LIBERO's most is 3)
 STATE_DIM = 8
@@ -48,11 +51,11 @@ EVENT_LABELS = {**{k: (v, False) for k, v in _SCALAR_LABELS.items()},
                 **{k: (v, True) for k, v in _LEAF_LABELS.items()}}
 
 
-def binding_names(camera_keys: list[str]) -> dict[str, tuple[str, tuple[int, ...], tuple[int, ...]]]:
+def binding_names(cameras: list[str]) -> dict[str, tuple[str, tuple[int, ...], tuple[int, ...]]]:
     """Role-binding label name -> (dtype, label shape, mask shape)."""
     L = MAX_LEAVES
     out = {"target_id": ("int64", (L,), (L,)), "goal_id": ("int64", (L,), (L,))}
-    for cam in camera_keys:
+    for cam in cameras:
         for role in ("target", "goal"):
             out[f"{role}_center.{cam}"] = ("float32", (L, 2), (L,))
             out[f"{role}_box.{cam}"] = ("float32", (L, 4), (L,))
@@ -81,7 +84,7 @@ def features(cameras: list[str], image_size: int, sim_state_dim: int, stride: in
         f[f"label.{name}"] = {"dtype": dtype, "shape": shape, "names": names}
         f[f"mask.{name}"] = {"dtype": "float32", "shape": shape, "names": names}
     f["label.phase"]["info"] = {"label_schema_version": SCHEMA_VERSION, "vocabulary": list(PHASES)}
-    for name, (dtype, shape, mshape) in binding_names([CAMERA_KEYS[c] for c in cameras]).items():
+    for name, (dtype, shape, mshape) in binding_names(list(cameras)).items():
         f[f"label.{name}"] = {"dtype": dtype, "shape": shape, "names": None}
         f[f"mask.{name}"] = {"dtype": "float32", "shape": mshape, "names": None}
     return f

@@ -1,13 +1,20 @@
 """Demonstration sources as the dataset builder sees them.
 
-A `Source` is given a live env (already built for the task), the TaskSpec, one init
-state and a seed; it steps the env and yields `SourceEpisode`s: the executed control
-actions, the flattened simulator state before each action and after the last, whether
-the task succeeded, and the pool the episode belongs to. The builder renders and labels
+A `Source` is given a live env (already built for the task), the TaskSpec, the
+episode's official init state and its `EpisodeJob` (seed, index, demo reference); it
+steps or restores the env and yields `SourceEpisode`s: the control actions, the
+flattened simulator state before each action and after the last, whether the task
+succeeded, the pool, and optionally provenance windows. The builder renders and labels
 from the states afterwards, so a source never renders.
 
-Sources here are thin adapters over `srwm.labeling.sources` (issue 3's scripted expert,
-HDF5 replay, deviations); the adapters only add the common interface.
+    expert     the privileged-state scripted expert, optionally with seeded action noise
+    hdf5       stored LIBERO / robomimic demos: the stored states are restored, not the
+               actions re-simulated (T stored states -> T - 1 actions between them)
+    deviation  expert prefix -> injected deviation -> re-planned repair suffix, one
+               rollout cut into windows with pools expert / deviation / repair
+
+Sources here are thin adapters over `srwm.labeling.sources` (scripted expert, HDF5
+replay, deviations); the adapters only add the common interface.
 """
 
 from __future__ import annotations
@@ -19,14 +26,32 @@ import numpy as np
 
 from srwm.labeling.taskspec import TaskSpec
 
+OPEN = -1.0
+
+
+@dataclass
+class SourceWindow:
+    """A provenance window of a source episode: control steps [start, end)."""
+
+    pool: str
+    source_episode: str
+    start: int
+    end: int
+    info: dict = field(default_factory=dict)
+
 
 @dataclass
 class SourceEpisode:
     actions: np.ndarray  # (T, 7) float64, as executed
     states: np.ndarray  # (T + 1, S) float64
     success: bool
-    pool: str  # "expert" | "hdf5" | "deviation" | "repair"
+    pool: str  # "expert" | "hdf5" | "deviation" (the rollout's; windows carry their own)
     info: dict = field(default_factory=dict)
+    windows: list[SourceWindow] | None = None  # None: one window, the whole episode
+    # (T + 1, 2) the gripper controller's own state beside each sim state (robosuite's
+    # Panda gripper ramps its command 0.01 per step, kept outside MuJoCo's state): what
+    # executing from a stored state needs to reproduce it. None: not recorded (HDF5).
+    gripper: np.ndarray | None = None
 
     @property
     def length(self) -> int:
@@ -36,16 +61,29 @@ class SourceEpisode:
 class Source(Protocol):
     name: str
 
-    def episodes(self, env, spec: TaskSpec, init_state: np.ndarray, seed: int) -> Iterator[SourceEpisode]: ...
+    def episodes(self, env, spec: TaskSpec, init_state: np.ndarray, job) -> Iterator[SourceEpisode]: ...
+
+
+def gripper_ctrl(env) -> np.ndarray:
+    """The gripper controller's state (robosuite `gripper.current_action`), a copy."""
+    inner = env.env if hasattr(env, "env") else env
+    return np.array(inner.robots[0].gripper.current_action, dtype=np.float64)
+
+
+def set_gripper_ctrl(env, value: np.ndarray) -> None:
+    inner = env.env if hasattr(env, "env") else env
+    inner.robots[0].gripper.current_action = np.array(value, dtype=np.float64)
 
 
 class _ExecutedActions:
     """Env proxy for the expert: adds seeded Gaussian noise to each action it executes and
-    keeps what was executed (the expert stays closed loop and corrects the noise)."""
+    keeps what was executed (the expert stays closed loop and corrects the noise), with
+    the gripper controller state before each action."""
 
     def __init__(self, env, noise: float, rng: np.random.Generator):
         self._env, self._noise, self._rng = env, noise, rng
         self.executed: list[np.ndarray] = []
+        self.gripper: list[np.ndarray] = []
 
     def __getattr__(self, name):
         return getattr(self._env, name)
@@ -55,7 +93,45 @@ class _ExecutedActions:
         if self._noise > 0:
             a[:6] = np.clip(a[:6] + self._rng.normal(0, self._noise, 6), -1, 1)
         self.executed.append(a)
+        self.gripper.append(gripper_ctrl(self._env))
         return self._env.step(a)
+
+
+def release_tail(env, n: int) -> tuple[list[np.ndarray], list[np.ndarray], list[np.ndarray]]:
+    """Open the gripper in place for n // 2 steps, then lift for the rest.
+
+    The scripted expert stops `post_success_steps` after LIBERO reports success, and a
+    placed object counts as placed while still gripped, so a pick-and-place episode ends
+    with the gripper closed: the release the labels' release / complete phases describe
+    never happens. The tail is what the expert's own place skill does next.
+    Returns (actions, states after each action, gripper controller state after each).
+    """
+    from srwm.labeling.sim.env import flat_state
+
+    acts, states, grips = [], [], []
+    for i in range(n):
+        a = np.zeros(7)
+        a[6] = OPEN
+        if i >= n // 2:
+            a[2] = 0.3  # upward, 1.5 cm per step at most (OSC_POSE output_max 0.05 m)
+        env.step(a)
+        acts.append(a)
+        states.append(flat_state(env))
+        grips.append(gripper_ctrl(env))
+    return acts, states, grips
+
+
+def _with_tail(env, actions, states, grips, n: int):
+    """(actions, states, gripper states, whether a tail was added)."""
+    if n <= 0 or not len(actions) or actions[-1, 6] <= 0:
+        return actions, states, grips, False
+    ta, ts, tg = release_tail(env, n)
+    return np.r_[actions, np.array(ta)], np.r_[states, np.array(ts)], np.r_[grips, np.array(tg)], True
+
+
+def _success(env) -> bool:
+    inner = env.env if hasattr(env, "env") else env
+    return bool(inner._check_success())
 
 
 @dataclass
@@ -64,29 +140,115 @@ class ExpertSource:
 
     max_steps: int = 600
     action_noise: float = 0.0
+    release_tail: int = 20
     name: str = "expert"
 
-    def episodes(self, env, spec, init_state, seed):
+    def episodes(self, env, spec, init_state, job):
         from srwm.labeling.sim.env import reset_to
         from srwm.labeling.sources.expert import run_expert
 
         env.reset()
         reset_to(env, init_state)
-        proxy = _ExecutedActions(env, self.action_noise, np.random.default_rng(seed))
+        proxy = _ExecutedActions(env, self.action_noise, np.random.default_rng(job.seed))
         ep = run_expert(proxy, spec, max_steps=self.max_steps)
         actions = np.asarray(proxy.executed, dtype=np.float64).reshape(-1, 7)
-        yield SourceEpisode(actions=actions, states=np.asarray(ep.states, dtype=np.float64),
-                            success=bool(ep.success), pool="expert", info={"log": list(ep.log)})
+        states = np.asarray(ep.states, dtype=np.float64)
+        grips = np.array(proxy.gripper + [gripper_ctrl(env)], dtype=np.float64)
+        tail = False
+        if ep.success:
+            actions, states, grips, tail = _with_tail(env, actions, states, grips, self.release_tail)
+        yield SourceEpisode(actions=actions, states=states, success=_success(env) if tail else bool(ep.success),
+                            pool="expert", gripper=grips, info={"log": list(ep.log), "release_tail": tail,
+                                                 "expert_success": bool(ep.success)})
+
+
+@dataclass
+class HDF5Source:
+    """Stored demos: `job.demo = (path, demo name)`. The stored states are restored one by
+    one (the actions are not re-simulated); labels see exactly what was recorded."""
+
+    name: str = "hdf5"
+
+    def episodes(self, env, spec, init_state, job):
+        from srwm.labeling.sim.env import set_state
+        from srwm.labeling.sources.hdf5 import DemoFormatError, read_demo_file
+
+        path, demo = job.demo
+        f = read_demo_file(path, load_obs=False)
+        ep = next((e for e in f.episodes if e.name == demo), None)
+        if ep is None:
+            raise DemoFormatError(path, f"data/{demo}", "missing demo group")
+        inner = env.env if hasattr(env, "env") else env
+        S = inner.sim.get_state().flatten().shape[0]
+        if ep.states.shape[1] != S:
+            raise DemoFormatError(path, f"data/{demo}/states",
+                                  f"{ep.states.shape[1]} columns, the env of {spec.bddl_path} has {S}")
+        if ep.length < 2:
+            raise DemoFormatError(path, f"data/{demo}", f"{ep.length} frame(s): nothing to replay")
+        set_state(env, ep.states[-1])
+        attrs = {k: v for k, v in ep.attrs.items() if isinstance(v, (str, int, float, bool))}
+        yield SourceEpisode(actions=ep.actions[:-1].copy(), states=ep.states.copy(), success=_success(env),
+                            pool=str(ep.attrs.get("pool", "hdf5")),
+                            info={"file": str(path), "demo": demo, "attrs": attrs,
+                                  "source_episode": str(ep.attrs.get("source_episode", f"{path}:{demo}"))})
+
+
+@dataclass
+class DeviationSource:
+    """`srwm.labeling.sources.deviation.run_deviation` from the official init state; the
+    deviation kind cycles through `kinds` by episode index. Windows keep their pools."""
+
+    kinds: tuple[str, ...]
+    start: int = 40
+    duration: int = 20
+    scale: float = 0.5
+    repair_prefix: int = 10
+    max_steps: int = 1200
+    release_tail: int = 20
+    name: str = "deviation"
+
+    def episodes(self, env, spec, init_state, job):
+        from srwm.labeling.sim.env import reset_to
+        from srwm.labeling.sources.deviation import Deviation, run_deviation
+
+        env.reset()
+        reset_to(env, init_state)
+        kind = self.kinds[job.index % len(self.kinds)]
+        dev = Deviation(kind, start=self.start, duration=self.duration, scale=self.scale)
+        src = f"episode{job.index}/init{job.init_index}/seed{job.seed}/{kind}"
+        ep = run_deviation(env, spec, dev, source_episode=src, rng=np.random.default_rng(job.seed),
+                           max_steps=self.max_steps, repair_prefix=self.repair_prefix)
+        actions, states, tail = np.asarray(ep.actions, np.float64), np.asarray(ep.states, np.float64), False
+        grips = np.asarray(ep.gripper_state, np.float64)
+        if ep.success:
+            actions, states, grips, tail = _with_tail(env, actions, states, grips, self.release_tail)
+        T = len(actions)
+        windows = []
+        for w in ep.windows:
+            end = T if w.pool == "repair" else w.end  # the tail belongs to the repair suffix
+            windows.append(SourceWindow(w.pool, w.source_episode, w.start, end, info=dict(
+                violation_frame=w.violation_frame, suffix_start=w.suffix_start)))
+        yield SourceEpisode(actions=actions, states=states, success=_success(env) if tail else bool(ep.success),
+                            pool="deviation", windows=windows, gripper=grips,
+                            info={"deviation": dict(kind=kind, start=dev.start, duration=dev.duration,
+                                                    scale=dev.scale),
+                                  "violation": ep.violation, "violation_frame": int(ep.violation_frame),
+                                  "dev_start": int(ep.dev_start), "dev_end": int(ep.dev_end),
+                                  "source_episode": src, "release_tail": tail, "log": list(ep.log)})
 
 
 def make_source(manifest) -> Source:
+    e = manifest.episodes
     if manifest.source == "expert":
-        return ExpertSource(max_steps=manifest.episodes.max_steps, action_noise=manifest.episodes.action_noise)
-    # hdf5 replay and deviation / repair windows come from issue 3's sources; until those
-    # modules exist the builder says so rather than substituting anything
-    raise NotImplementedError(
-        f"{manifest.path}: source {manifest.source!r} is not available yet "
-        "(needs srwm.labeling.sources.hdf5 / deviation from issue 3)")
+        return ExpertSource(max_steps=e.max_steps, action_noise=e.action_noise, release_tail=e.release_tail)
+    if manifest.source == "hdf5":
+        return HDF5Source()
+    if manifest.source == "deviation":
+        d = manifest.deviation
+        return DeviationSource(kinds=d.kinds, start=d.start, duration=d.duration, scale=d.scale,
+                               repair_prefix=d.repair_prefix, max_steps=e.max_steps, release_tail=e.release_tail)
+    raise NotImplementedError(f"{manifest.path}: source {manifest.source!r} has no adapter")
 
 
-__all__ = ["SourceEpisode", "Source", "ExpertSource", "make_source"]
+__all__ = ["SourceEpisode", "SourceWindow", "Source", "ExpertSource", "HDF5Source", "DeviationSource",
+           "make_source", "release_tail", "gripper_ctrl", "set_gripper_ctrl"]

@@ -21,6 +21,7 @@ import json
 import os
 import shutil
 import time
+from contextlib import contextmanager
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -44,6 +45,7 @@ class EpisodeJob:
     split: str
     seed: int
     k: int  # repeat of this init state
+    demo: tuple[str, str] | None = None  # source "hdf5": (file, demo group name)
 
 
 @dataclass
@@ -100,15 +102,28 @@ def plan_build(m: Manifest) -> list[TaskJob]:
                 try:
                     init = init_states_for_bddl(bddl)
                 except FileNotFoundError as e:
-                    raise BuildError(f"{m.path}: {e}; give tasks.init_states") from None
+                    if m.source != "hdf5":  # replayed demos carry their own states
+                        raise BuildError(f"{m.path}: {e}; give tasks.init_states") from None
+                    init = ""
             refs.append((None, None, bddl, init))
+    demos = _demo_files(m, [r[2] for r in refs]) if m.source == "hdf5" else {}
     jobs, ep = [], 0
     for ti, (suite, tid, bddl, init) in enumerate(refs):
         spec = resolve_fixture_joints(parse_bddl(bddl))  # raises UnsupportedPredicate / BDDLError
         if spec.n_leaves > schema.MAX_LEAVES:
             raise BuildError(f"{bddl}: {spec.n_leaves} goal leaves > schema MAX_LEAVES={schema.MAX_LEAVES}")
-        n_init = len(_load_init_states(init))
         job = TaskJob(ti, suite, tid, bddl, init, spec.language, spec.to_json())
+        if m.source == "hdf5":
+            for path, names in demos.get(ti, []):
+                for split, i in m.init_splits():
+                    if not 0 <= i < len(names):
+                        raise BuildError(f"{m.path}: demo index {i} ({split}) out of range: {path} has "
+                                         f"{len(names)} demos")
+                    job.episodes.append(EpisodeJob(ep, i, split, m.seed + 1000 * ep, 0, demo=(path, names[i])))
+                    ep += 1
+            jobs.append(job)
+            continue
+        n_init = len(_load_init_states(init))
         for split, i in m.init_splits():
             if not 0 <= i < n_init:
                 raise BuildError(f"{m.path}: init index {i} ({split}) out of range: {init} has {n_init}")
@@ -117,6 +132,30 @@ def plan_build(m: Manifest) -> list[TaskJob]:
                 ep += 1
         jobs.append(job)
     return jobs
+
+
+def _demo_files(m: Manifest, bddls: list[str]) -> dict[int, list[tuple[str, list[str]]]]:
+    """task index -> [(hdf5 path, demo names in order)], matched by the file's BDDL name."""
+    from srwm.labeling.sources.hdf5 import DemoFormatError, read_demo_file
+
+    by_name = {}
+    for ti, b in enumerate(bddls):
+        by_name.setdefault(os.path.basename(b), ti)
+    out: dict[int, list] = {}
+    for p in map(m.resolve, m.hdf5.paths):
+        try:
+            f = read_demo_file(p, load_obs=False)
+        except DemoFormatError as e:
+            raise BuildError(f"{m.path}: {e}") from None
+        name = os.path.basename(f.bddl_file_name or "")
+        if name not in by_name:
+            raise BuildError(f"{m.path}: {p} records BDDL {name or '(none)'!r}, which is no task of the "
+                             f"manifest ({', '.join(sorted(by_name))})")
+        out.setdefault(by_name[name], []).append((p, [e.name for e in f.episodes]))
+    for ti, b in enumerate(bddls):
+        if ti not in out:
+            raise BuildError(f"{m.path}: no [hdf5] file records the BDDL of task {ti} ({os.path.basename(b)})")
+    return out
 
 
 # ----------------------------------------------------------------------------- generate
@@ -179,7 +218,7 @@ def generate_episode(env, reader, renderer, spec, source_ep, m: Manifest) -> dic
         for c in m.cameras:
             cams[c].append(renderer.render(c))
         robot.append(renderer.robot_state())
-        binds.append(renderer.bindings(schema.CAMERA_KEYS))
+        binds.append(renderer.bindings())
     for c in m.cameras:
         out[f"observation.images.{schema.CAMERA_KEYS[c]}"] = np.stack(cams[c]) if F else \
             np.zeros((0, m.image_size, m.image_size, 3), np.uint8)
@@ -190,6 +229,8 @@ def generate_episode(env, reader, renderer, spec, source_ep, m: Manifest) -> dic
         out[k] = np.stack([b[k] for b in binds])
     out["ctrl.states"] = states
     out["ctrl.actions"] = actions
+    if source_ep.gripper is not None:
+        out["ctrl.gripper"] = source_ep.gripper
     for k, v in vars(sig).items():
         if v is not None:
             out[f"sig.{k}"] = v
@@ -200,6 +241,32 @@ def _atomic_savez(path: Path, arrays: dict) -> None:
     tmp = path.with_name(path.name + ".tmp.npz")
     np.savez(tmp, **arrays)
     os.replace(tmp, path)
+
+
+def episode_windows(sep, stride: int) -> list[dict]:
+    """The source episode's provenance windows on the dataset's frame grid.
+
+    A window of control steps [s, e) holds the frames f with floor(s / stride) <= f and
+    (f + 1) * stride <= e: every substep of its frames ends inside the window, and
+    adjacent windows stay adjacent on the frame grid (when s is not a frame step, the
+    window's first frame starts at the step before s)."""
+    T = sep.length
+    F = T // stride
+    src = sep.windows
+    if src is None:
+        from srwm.datasets.sources import SourceWindow
+
+        src = [SourceWindow(sep.pool, str(sep.info.get("source_episode", "")), 0, T)]
+    out = []
+    for w in src:
+        fs, fe = w.start // stride, min(w.end // stride, F)
+        out.append(dict(pool=w.pool, source_episode=w.source_episode, step_start=int(w.start),
+                        step_end=int(w.end), frame_start=int(fs), frame_end=int(max(fe, fs)),
+                        **{k: (None if v is None else int(v)) for k, v in w.info.items()}))
+    return out
+
+
+MIN_WINDOW_FRAMES = 2
 
 
 def generate_task(m: Manifest, job: TaskJob, cache: Path, progress=None) -> None:
@@ -216,7 +283,7 @@ def generate_task(m: Manifest, job: TaskJob, cache: Path, progress=None) -> None
             progress(len(job.episodes))
         return
     spec = job.spec
-    init_states = _load_init_states(job.init_states_path)
+    init_states = _load_init_states(job.init_states_path) if job.init_states_path else None
     env = make_build_env(job.bddl_path, m.image_size, m.cameras, m.fast_render)
     try:
         source = make_source(m)
@@ -226,10 +293,12 @@ def generate_task(m: Manifest, job: TaskJob, cache: Path, progress=None) -> None
             progress(len(job.episodes) - len(todo))
         for e, p in todo:
             t0 = time.time()
-            for sep in source.episodes(env, spec, init_states[e.init_index], e.seed):
+            init = None if init_states is None else init_states[e.init_index]
+            for sep in source.episodes(env, spec, init, e):
                 meta = dict(episode=asdict(e), task_index=job.task_index, suite=job.suite,
                             task_id=job.task_id, language=job.language, success=sep.success,
-                            pool=sep.pool, steps=sep.length, source_info=sep.info)
+                            pool=sep.pool, steps=sep.length, source_info=sep.info,
+                            windows=episode_windows(sep, m.stride))
                 if m.episodes.require_success and not sep.success:
                     meta["dropped"] = "source episode failed (episodes.require_success)"
                     arrays = {}
@@ -238,7 +307,7 @@ def generate_task(m: Manifest, job: TaskJob, cache: Path, progress=None) -> None
                 meta["seconds"] = round(time.time() - t0, 2)
                 arrays["meta"] = np.array(json.dumps(meta))
                 _atomic_savez(p, arrays)
-                break  # one episode per (init, seed) job
+                break  # one source episode per (init, seed) job
             if progress:
                 progress(1)
         if not neg_path.exists():
@@ -249,9 +318,16 @@ def generate_task(m: Manifest, job: TaskJob, cache: Path, progress=None) -> None
                 with np.load(p) as z:
                     if "ctrl.states" not in z:
                         continue
+                    wins = json.loads(str(z["meta"]))["windows"]
                     eps.append(dict(index=e.index, seed=e.seed, states=z["ctrl.states"], actions=z["ctrl.actions"],
-                                    signals={k[4:]: z[k] for k in z.files if k.startswith("sig.")}))
-            rows = make_task_negatives(env, spec, eps, m.negatives, m.stride, m.seed + job.task_index) \
+                                    gripper=z["ctrl.gripper"] if "ctrl.gripper" in z else None,
+                                    signals={k[4:]: z[k] for k in z.files if k.startswith("sig.")},
+                                    # anchors only in windows of valid behaviour (not the injected deviation)
+                                    windows=[(wi, w["step_start"], w["step_end"]) for wi, w in enumerate(wins)
+                                             if w["pool"] != "deviation"
+                                             and w["frame_end"] - w["frame_start"] >= MIN_WINDOW_FRAMES]))
+            rows = make_task_negatives(env, spec, eps, m.negatives, m.stride, m.seed + job.task_index,
+                                       reader=reader) \
                 if m.negatives.types and m.negatives.anchors_per_episode > 0 else []
             write_table(rows, neg_path)
     finally:
@@ -278,6 +354,26 @@ def _coverage(arrays: dict, L: int) -> dict[str, float]:
     return cov
 
 
+@contextmanager
+def _no_image_embedding(features: dict):
+    """LeRobot's `save_episode` maps `datasets.embed_table_storage` over every row to
+    inline image files into the parquet. A dataset with videos has no image feature, so
+    the map is an identity -- but row by row over ~60 features it costs ~30 ms a frame,
+    about half the cost of rendering both cameras. Skip it then: the written table is
+    equal (data, schema and HF feature metadata; checked by hand on the smoke build)."""
+    if any(f["dtype"] == "image" for f in features.values()):
+        yield
+        return
+    import lerobot.datasets.dataset_writer as dw
+
+    orig = dw.embed_images
+    dw.embed_images = lambda ds: ds
+    try:
+        yield
+    finally:
+        dw.embed_images = orig
+
+
 def write_dataset(m: Manifest, jobs: list[TaskJob], cache: Path, root: Path, repo_id: str) -> list[dict]:
     """Cached episodes -> LeRobot v3 dataset at `root` (must not exist). Returns episode records."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
@@ -295,6 +391,7 @@ def write_dataset(m: Manifest, jobs: list[TaskJob], cache: Path, root: Path, rep
     feats = schema.features(list(m.cameras), m.image_size, S, m.stride, m.use_videos)
     ds = LeRobotDataset.create(repo_id, m.fps, feats, root=root, robot_type="panda", use_videos=m.use_videos)
     records = []
+    n_written = 0
     try:
         for job, e in tqdm(eps, desc=f"write {m.name}", unit="ep", leave=False):
             with np.load(cache / f"episode_{e.index:06d}.npz") as z:
@@ -309,16 +406,26 @@ def write_dataset(m: Manifest, jobs: list[TaskJob], cache: Path, root: Path, rep
             pad[:, : states.shape[1]] = states
             arrays["observation.sim_state"] = pad
             arrays["observation.sim_state_len"] = np.full((F, 1), states.shape[1], np.int64)
-            for t in range(F):
-                frame = {k: arrays[k][t] for k in feats}
-                frame["task"] = job.language
-                ds.add_frame(frame)
-            ds.save_episode(parallel_encoding=False)
-            spec_n = json.loads(job.spec_json)
-            records.append({**meta, "dataset_episode": len([r for r in records if r["dataset_episode"] is not None]),
-                            "frames": F, "stride": m.stride, "sim_state_len": int(states.shape[1]),
-                            "coverage": _coverage({k: v for k, v in arrays.items() if k in feats},
-                                                  len(spec_n["goal_leaves"]))})
+            n_leaves = len(json.loads(job.spec_json)["goal_leaves"])
+            windows = meta.pop("windows")
+            for wi, w in enumerate(windows):
+                fs, fe = w["frame_start"], w["frame_end"]
+                rec = {**meta, "pool": w["pool"], "source_episode": w["source_episode"], "window_index": wi,
+                       "window": w, "windows_of_source": len(windows)}
+                if fe - fs < MIN_WINDOW_FRAMES:
+                    records.append({**rec, "dataset_episode": None,
+                                    "dropped": f"window of {fe - fs} frame(s) < {MIN_WINDOW_FRAMES}"})
+                    continue
+                for t in range(fs, fe):
+                    frame = {k: arrays[k][t] for k in feats}
+                    frame["task"] = job.language
+                    ds.add_frame(frame)
+                with _no_image_embedding(feats):
+                    ds.save_episode(parallel_encoding=False)
+                cov = _coverage({k: v[fs:fe] for k, v in arrays.items() if k in feats}, n_leaves)
+                records.append({**rec, "dataset_episode": n_written, "frames": fe - fs, "stride": m.stride,
+                                "sim_state_len": int(states.shape[1]), "coverage": cov})
+                n_written += 1
     finally:
         ds.finalize()
     return records
@@ -363,7 +470,8 @@ def input_hashes(m: Manifest, jobs) -> dict:
         manifest_file=_file_sha256(m.path) if m.path else None,
         manifest=m.hash(),
         bddl={os.path.basename(j.bddl_path): _file_sha256(j.bddl_path) for j in jobs},
-        init_states={os.path.basename(j.init_states_path): _file_sha256(j.init_states_path) for j in jobs},
+        init_states={os.path.basename(j.init_states_path): _file_sha256(j.init_states_path) for j in jobs
+                     if j.init_states_path},
         hdf5={os.path.basename(p): _file_sha256(m.resolve(p)) for p in m.hdf5.paths},
     )
 
@@ -412,7 +520,8 @@ def build_dataset(m: Manifest, out: str | Path, workers: int = 1, resume: bool =
     _write_meta(m, jobs, records, root, repo_id, hashes)
     from srwm.labeling.negatives import merge_tables
 
-    ep_map = {r["episode"]["index"]: r["dataset_episode"] for r in records}
+    ep_map = {(r["episode"]["index"], r.get("window_index", 0)): (r["dataset_episode"], r["window"]["frame_start"])
+              for r in records if r["dataset_episode"] is not None}
     merge_tables([cache / f"negatives_task_{j.task_index:04d}.parquet" for j in jobs], ep_map,
                  root / "negatives.parquet")
     from srwm.datasets.provenance import write_provenance
@@ -423,5 +532,5 @@ def build_dataset(m: Manifest, out: str | Path, workers: int = 1, resume: bool =
     return out
 
 
-__all__ = ["BuildError", "plan_build", "build_dataset", "generate_task", "write_dataset", "staging_dir",
+__all__ = ["BuildError", "episode_windows", "plan_build", "build_dataset", "generate_task", "write_dataset", "staging_dir",
            "frame_labels"]

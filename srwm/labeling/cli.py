@@ -139,8 +139,9 @@ def main(argv: list[str] | None = None) -> int:
     except Exception as e:
         from srwm.datasets.manifest import ManifestError
         from srwm.datasets.writer import BuildError
+        from srwm.labeling.sources.hdf5 import DemoFormatError
 
-        if isinstance(e, (ManifestError, BuildError, NotImplementedError)):
+        if isinstance(e, (ManifestError, BuildError, DemoFormatError, NotImplementedError)):
             print(f"srwm-label: error: {e}", file=sys.stderr)
             return 2
         raise

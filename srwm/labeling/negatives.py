@@ -104,8 +104,11 @@ def _perturb(kind: str, ep: dict, others: list[dict], a: int, H: int, J: int, st
     raise ValueError(f"unknown negative type {kind!r}")
 
 
-def _execute(env, reader: SignalReader, state: np.ndarray, actions: np.ndarray):
+def _execute(env, reader: SignalReader, state: np.ndarray, actions: np.ndarray, gripper=None):
     set_state(env, state)
+    if gripper is not None:  # robosuite's gripper controller state lives outside MuJoCo's
+        inner = env.env if hasattr(env, "env") else env
+        inner.robots[0].gripper.current_action = np.array(gripper, dtype=np.float64)
     frames, states = [], []
     for act in actions:
         env.step(act)
@@ -130,21 +133,32 @@ def _outcome(spec, prefix: dict, frames, a: int, bounds: list[int]) -> dict:
     )
 
 
+def _window_of(windows, a: int, H: int):
+    """The first window (index, start, end) holding the whole chunk [a, a + H)."""
+    return next((w for w in windows if w[1] <= a and a + H <= w[2]), None)
+
+
 def make_task_negatives(env, spec: TaskSpec, episodes: list[dict], cfg, stride: int, seed: int,
-                        max_leaves: int = 4) -> list[dict]:
+                        max_leaves: int = 4, reader: SignalReader | None = None) -> list[dict]:
     """Negatives of every episode of one task.
 
     episodes: dicts with index, seed, states (T+1, S), actions (T, 7), signals (the
-    EpisodeSignals fields at control rate, T+1 rows). cfg: manifest NegativeConfig.
+    EpisodeSignals fields at control rate, T+1 rows), optionally gripper (T+1, 2)
+    controller states (restored with each stored state) and windows [(window
+    index, start step, end step)] where anchors may lie (default: the whole episode,
+    window 0); a chunk must lie inside one window. cfg: manifest NegativeConfig.
     """
     H, J = cfg.chunk, cfg.segments
     bounds = [int(round(H * (j + 1) / J)) for j in range(J)]
-    reader = SignalReader(env, spec)
+    reader = reader or SignalReader(env, spec)
     L = spec.n_leaves
     rows = []
     for ep in episodes:
         T = len(ep["actions"])
-        frames_ok = [f * stride for f in range(T // stride + 1) if f * stride + H <= T]
+        windows = ep.get("windows")
+        windows = [(0, 0, T)] if windows is None else windows
+        frames_ok = [f * stride for f in range(T // stride + 1)
+                     if f * stride + H <= T and _window_of(windows, f * stride, H)]
         if not frames_ok:
             continue
         others = [o for o in episodes if o is not ep]
@@ -156,14 +170,19 @@ def make_task_negatives(env, spec: TaskSpec, episodes: list[dict], cfg, stride: 
                 if got is None:
                     break
                 a, neg, params = got
+                win = _window_of(windows, a, H)
+                if win is None or a % stride:
+                    continue  # the perturbation's own anchor left the valid windows
                 pos = ep["actions"][a:a + H]
-                row = dict(episode=int(ep["index"]), type=kind, anchor_step=int(a), anchor_frame=int(a // stride),
+                row = dict(episode=int(ep["index"]), window=int(win[0]), type=kind, anchor_step=int(a),
+                           anchor_frame=int(a // stride), stride=int(stride),
                            chunk=H, segments=J, boundaries=bounds, params=json.dumps(params),
                            actions=neg.astype(np.float32).reshape(-1).tolist(),
                            positive_actions=pos.astype(np.float32).reshape(-1).tolist(), executed=bool(cfg.execute))
                 if cfg.execute:
-                    pf, ps = _execute(env, reader, ep["states"][a], pos)
-                    nf, _ = _execute(env, reader, ep["states"][a], neg)
+                    g = None if ep.get("gripper") is None else ep["gripper"][a]
+                    pf, ps = _execute(env, reader, ep["states"][a], pos, g)
+                    nf, _ = _execute(env, reader, ep["states"][a], neg, g)
                     po = _outcome(spec, ep["signals"], pf, a, bounds)
                     no = _outcome(spec, ep["signals"], nf, a, bounds)
                     for k, v in po.items():
@@ -202,17 +221,26 @@ def write_table(rows: list[dict], path: Path) -> None:
 
 
 def merge_tables(paths, episode_map: dict, out: Path) -> int:
-    """Concatenate per-task tables, map builder episode ids to dataset episode indices."""
-    import pyarrow as pa
+    """Concatenate per-task tables, mapping (builder episode, window) to the dataset episode
+    and making anchors relative to it.
+
+    episode_map: (builder episode, window index) -> (dataset episode, its first frame in
+    the source episode). `source_anchor_step` keeps the step in the source rollout."""
     import pyarrow.parquet as pq
 
     rows = []
     for p in paths:
         for r in pq.read_table(p).to_pylist():
-            de = episode_map.get(r["episode"])
-            if de is None:
+            got = episode_map.get((r["episode"], r.get("window", 0)))
+            if got is None:
                 continue
-            rows.append({"episode_index": de, **{k: v for k, v in r.items() if k != "episode"}})
+            de, fs = got
+            rel = {k: v for k, v in r.items() if k != "episode"}
+            rel["source_anchor_step"] = r["anchor_step"]
+            rel["anchor_frame"] = r["anchor_frame"] - fs
+            if fs:
+                rel["anchor_step"] = r["anchor_step"] - fs * r["stride"]
+            rows.append({"episode_index": de, **rel})
     write_table(rows, out)
     return len(rows)
 

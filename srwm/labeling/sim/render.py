@@ -62,6 +62,20 @@ def eef_axis_angle(quat_wxyz: np.ndarray) -> np.ndarray:
     return v / s * 2.0 * np.arccos(w)
 
 
+def fixture_part_body(model, leaf) -> int:
+    """The body the first articulated (slide / hinge) joint of a fixture leaf moves: the
+    same rule as `SignalReader` (commit 05a9d71)."""
+    for j in leaf.fixture.joints:
+        try:
+            jt = model.joint(j)
+        except KeyError:
+            continue
+        if int(jt.type[0]) in (2, 3):  # mjJNT_SLIDE, mjJNT_HINGE
+            return int(jt.bodyid[0])
+    raise ValueError(f"leaf {leaf.index} ({leaf.predicate} {leaf.args}): no articulated joint among "
+                     f"{list(leaf.fixture.joints)} in the simulator model")
+
+
 def _site_corners(model, data, sid: int) -> np.ndarray:
     size = np.asarray(model.site_size[sid], dtype=np.float64)
     if model.site_type[sid] != 6:  # not a box: use the radius on every axis
@@ -74,8 +88,10 @@ class FrameRenderer:
     """Per-frame observation of `env` for the dataset (see module docstring).
 
     Binding targets per goal leaf l (padded to `max_leaves`):
-      target: the body the leaf moves or acts on; goal: the receptacle body or region
-      site (none for fixture leaves, whose goal is a joint state).
+      target: the body the leaf moves or acts on -- for a fixture leaf the part its
+      joint moves (drawer, door, knob), the body `SignalReader` reads contact and grasp
+      on, while `target_id` stays the fixture entity; goal: the receptacle body or
+      region site (none for fixture leaves, whose goal is a joint state).
     Centre = projection of the body origin / site centre; box = bounds of the projected
     collision geometry (or site box) clipped to the image. Masks: centre inside the
     image in front of the camera; box non-empty after clipping. No occlusion test.
@@ -101,7 +117,7 @@ class FrameRenderer:
             body = lf.fixture.body if lf.fixture else lf.target
             if body not in self.inner.obj_body_id:  # a site key: its owning entity
                 body = spec.regions[body].target
-            b = self.inner.obj_body_id[body]
+            b = fixture_part_body(m, lf) if lf.fixture else self.inner.obj_body_id[body]
             self.target_id[lf.index] = names.index(body) if body in names else -1
             self._target.append(("body", b, BodyCloud(self.sim, b)))
             if lf.kind == "relation":
@@ -162,14 +178,14 @@ class FrameRenderer:
             box, b_ok = np.zeros(4), False
         return c, c_ok, box, b_ok
 
-    def bindings(self, camera_keys: dict[str, str]) -> dict[str, np.ndarray]:
-        """label./mask. arrays of the role bindings for the current state."""
+    def bindings(self) -> dict[str, np.ndarray]:
+        """label./mask. arrays of the role bindings for the current state, keyed by camera name."""
         L = self.L
         out = {"label.target_id": self.target_id.copy(), "mask.target_id": (self.target_id >= 0).astype(np.float32),
                "label.goal_id": self.goal_id.copy(), "mask.goal_id": (self.goal_id >= 0).astype(np.float32)}
         for cam in self.cameras:
             M = self._camera_matrix(cam)
-            key = camera_keys[cam]
+            key = cam
             for role, ents in (("target", self._target), ("goal", self._goal)):
                 cen = np.zeros((L, 2), np.float32); cen_m = np.zeros(L, np.float32)
                 box = np.zeros((L, 4), np.float32); box_m = np.zeros(L, np.float32)
