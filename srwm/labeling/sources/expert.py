@@ -342,6 +342,9 @@ class Expert:
             if sh.height > 0.12:
                 p[2] = sh.top - 0.05
             yaw = self.yaw_for_closing(sh.short_axis)
+        elif not self.hollow(name) and (sec := self.section_grasp(name)) is not None:
+            p, d = sec  # a solid object too wide overall: pinch a narrow part (a handle, a neck)
+            yaw = self.yaw_for_closing(d)
         else:
             # wide hollow object (bowl, plate): pinch the rim where the fingers and hand
             # are clear of the other objects, preferring the side facing the gripper
@@ -364,6 +367,60 @@ class Expert:
             _, p, d = best
             yaw = self.yaw_for_closing(d)
         return p, yaw
+
+    def hollow(self, name: str) -> bool:
+        """Open on top (bowl, plate, basket): the middle of the footprint is low."""
+        sh = self.shape(name)
+        pts = self.cloud(self.body_id(name))
+        mid = pts[np.linalg.norm(pts[:, :2] - sh.center, axis=1) < 0.2 * min(sh.length, sh.width) + 0.005]
+        return len(mid) == 0 or float(mid[:, 2].max()) < sh.bottom + 0.5 * sh.height
+
+    def section_grasp(self, name: str, open_half: float = 0.04):
+        """(grasp point, closing axis xy) pinching the part of a wide solid object that fits
+        between the fingers, with the open fingers and the hand clear of the rest of it and of
+        the scene; nearest the centre of mass first. None when no part fits."""
+        model, data = geo.raw(self.sim)
+        pts = self.cloud(self.body_id(name))
+        com = np.array(data.xipos[self.body_id(name)][:2])
+        others = self.obstacle_points(exclude=(name,))
+        sh = self.shape(name)
+        xy = pts[:, :2]
+        lo, hi = xy.min(0), xy.max(0)
+        best = None
+        for ang in np.linspace(0, np.pi, 12, endpoint=False):
+            d = np.array([np.cos(ang), np.sin(ang)])
+            n = np.array([-d[1], d[0]])
+            for cx in np.arange(lo[0], hi[0] + 1e-9, 0.01):
+                for cy in np.arange(lo[1], hi[1] + 1e-9, 0.01):
+                    c = np.array([cx, cy])
+                    rel = xy - c
+                    u, v = rel @ d, rel @ n
+                    band = np.abs(v) < 0.012
+                    inner = band & (np.abs(u) < open_half + 0.015)
+                    if not inner.any():
+                        continue
+                    ztop = float(pts[inner, 2].max())
+                    zg = ztop - 0.022
+                    zr = (pts[:, 2] > zg - 0.012) & band
+                    sec = zr & (np.abs(u) < open_half)
+                    if sec.sum() < 3:
+                        continue
+                    us = u[sec]
+                    if us.max() - us.min() > 2 * open_half - 0.014:
+                        continue
+                    # nothing of the object where the open fingers come down, nor under the hand
+                    fing = zr & (np.abs(u) >= open_half - 0.004) & (np.abs(u) < open_half + 0.02)
+                    hand = (np.abs(u) < 0.11) & (np.abs(v) < 0.035) & (pts[:, 2] > zg + 0.035)
+                    if fing.any() or hand.any():
+                        continue
+                    g = c + d * (us.max() + us.min()) / 2
+                    q = np.array([*g, zg])
+                    if self.gripper_hits(q, d, others):
+                        continue
+                    cost = float(np.linalg.norm(g - com))
+                    if best is None or cost < best[0]:
+                        best = (cost, q, d)
+        return None if best is None else (best[1], best[2])
 
     def obstacle_points(self, exclude=()) -> np.ndarray:
         ex = {self.body_id(n) for n in exclude}
@@ -485,6 +542,8 @@ class Expert:
             xy = self.obj_pos(leaf_goal)[:2]
             pts = self.cloud(self.body_id(leaf_goal))
             ztop = None
+        if leaf_goal in self.inner.object_sites_dict:
+            xy = self.free_spot(name, leaf_goal, xy)
         near = pts[np.linalg.norm(pts[:, :2] - xy, axis=1) < radius]
         if ztop is not None:
             near = near[near[:, 2] < ztop]
@@ -498,6 +557,37 @@ class Expert:
         if floor is None:
             floor = box[3] if box is not None else float(pts[:, 2].max())
         return xy, floor, box
+
+    def free_spot(self, name: str, leaf_goal: str, xy: np.ndarray, margin: float = 0.012) -> np.ndarray:
+        """Where in a site region to put the object's origin so that its footprint keeps clear
+        of the objects already there (a second pot on a cook region); the centre when free."""
+        c, _, half, _, _ = self.region_box(leaf_goal)
+        objs = [n for n in self.inner.objects_dict if n != name]
+        if not objs:
+            return xy
+        other = np.concatenate([self.cloud(self.body_id(n)) for n in objs])[:, :2]
+        foot = self.cloud(self.body_id(name))[:, :2] - self.obj_pos(name)[:2]
+        r = float(np.linalg.norm(foot, axis=1).max()) + margin
+        other = other[np.linalg.norm(other - xy, axis=1) < r + float(np.linalg.norm(half)) + 0.02]
+        if len(other) == 0:
+            return xy
+        foot = foot[:: max(1, len(foot) // 150)]
+
+        def clash(q):
+            d = np.linalg.norm((q + foot)[:, None, :] - other[None], axis=2)
+            return int((d.min(1) < margin).sum())
+
+        if clash(xy) == 0:
+            return xy
+        lim = np.maximum(half - 0.01, 0.0)
+        best = None
+        for dx in np.arange(-lim[0], lim[0] + 1e-9, 0.01):
+            for dy in np.arange(-lim[1], lim[1] + 1e-9, 0.01):
+                q = np.array([c[0] + dx, c[1] + dy])
+                cost = clash(q) + float(np.linalg.norm(q - xy))
+                if best is None or cost < best[0]:
+                    best = (cost, q)
+        return best[1]
 
     def place_yaw(self, name: str, yaw: float, box) -> float:
         """Turn the carried object so its long side lies along the container's long side
