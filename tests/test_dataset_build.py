@@ -108,8 +108,8 @@ def test_negatives_table_executed(smoke):
 
     rows = pq.read_table(smoke / "negatives.parquet").to_pylist()
     types = {r["type"] for r in rows}
-    # release_timing needs a release: the expert episode ends with the gripper opening
-    # (the source's release tail after LIBERO's success, which counts a still-gripped object)
+    # release_timing needs a release: the episode ends with the gripper opening (the
+    # expert's own release, else the source's release tail after LIBERO's success)
     assert set(schema.NEGATIVE_TYPES) == types
     for r in rows:
         assert len(r["actions"]) == r["chunk"] * 7 and r["episode_index"] == 0
