@@ -13,6 +13,7 @@ import pytest
 
 from srwm.datasets import schema
 from srwm.datasets.manifest import load_manifest
+from srwm.datasets.provenance import read_provenance
 
 ROOT = Path(__file__).resolve().parents[1]
 SMOKE = ROOT / "data_manifests" / "smoke.toml"
@@ -152,9 +153,8 @@ def test_interrupted_build_leaves_nothing_then_resume_is_deterministic(smoke, tm
     assert a.keys() == b.keys()
     for k in a:
         np.testing.assert_array_equal(a[k], b[k], err_msg=k)
-    flat = lambda p: __import__("srwm.datasets.provenance", fromlist=["x"]).read_provenance(p / "provenance.mcap")
-    assert flat(smoke)["metadata"]["srwm.provenance"]["manifest.hash"] == \
-        flat(out)["metadata"]["srwm.provenance"]["manifest.hash"]
+    manifest_hash = lambda p: read_provenance(p / "provenance.mcap")["metadata"]["srwm.provenance"]["manifest.hash"]
+    assert manifest_hash(smoke) == manifest_hash(out)
 
 
 def test_unsupported_predicate_fails_before_writing(tmp_path, bddl_root):
