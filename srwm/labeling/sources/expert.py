@@ -263,6 +263,13 @@ class Expert:
             return yaw
         return _rotz(yaw) @ self.R_down
 
+    def frame_for_near(self, approach: np.ndarray, closing: np.ndarray) -> np.ndarray:
+        """`frame_for`, with the closing axis signed (the two grasps are alike) for the smaller
+        turn from the current hand orientation, which keeps the wrist off its joint limits."""
+        cands = [self.frame_for(approach, closing), self.frame_for(approach, -np.asarray(closing))]
+        R = self.eef_mat()
+        return min(cands, key=lambda W: float(np.linalg.norm(_axis_angle(W @ R.T))))
+
     def frame_for(self, approach: np.ndarray, closing: np.ndarray) -> np.ndarray:
         """eef orientation whose approach (z) axis is `approach` and fingers close along `closing`."""
         e3 = np.array([0, 0, 1.0])
@@ -524,49 +531,65 @@ class Expert:
         return c, np.eye(2), half[:2], float(c[2] - half[2]), float(c[2] + half[2])
 
     def place_target(self, name: str, leaf_goal: str, predicate: str):
-        """(xy where the object's body origin should go, floor z under the object, container box or None)."""
+        """(goal xy, floor z under the object, container box or None). The goal xy is for the
+        body origin (what LIBERO tests), or for the footprint centre when going into a box."""
         model, data = geo.raw(self.sim)
-        sh = self.shape(name)
-        radius = 0.5 * max(sh.length, sh.width)
         box = None
         if leaf_goal in self.inner.object_sites_dict:
             site = self.inner.object_sites_dict[leaf_goal]
             sid = model.site(site.name).id
             xy = np.array(data.site_xpos[sid][:2])
             pts = self.cloud(int(model.site_bodyid[sid]))
-            ztop = None
             if predicate == "in":
                 box = self.region_box(leaf_goal)
-                ztop = box[4]
+            floor = self._floor(name, xy, pts, box)
+            xy2 = self.free_spot(name, leaf_goal, xy, floor, box)
+            if np.linalg.norm(xy2 - xy) > 1e-6:
+                xy, floor = xy2, self._floor(name, xy2, pts, box)
         else:
             xy = self.obj_pos(leaf_goal)[:2]
-            pts = self.cloud(self.body_id(leaf_goal))
-            ztop = None
-        if leaf_goal in self.inner.object_sites_dict:
-            xy = self.free_spot(name, leaf_goal, xy)
+            floor = self._floor(name, xy, self.cloud(self.body_id(leaf_goal)), None)
+        return xy, floor, box
+
+    def _floor(self, name, xy, pts, box) -> float:
+        """Height the object's bottom rests at when placed at xy on / in the receptacle."""
+        sh = self.shape(name)
+        radius = 0.5 * max(sh.length, sh.width)
+        ztop = box[4] if box is not None else None
         near = pts[np.linalg.norm(pts[:, :2] - xy, axis=1) < radius]
         if ztop is not None:
             near = near[near[:, 2] < ztop]
         floor = float(near[:, 2].max()) if len(near) else None
         # the supporting surface itself, by rays over the object's footprint at the goal
-        ring = [xy] + [xy + 0.5 * radius * np.array([np.cos(a), np.sin(a)]) for a in np.linspace(0, 2 * np.pi, 6, endpoint=False)]
+        ring = [xy] + [xy + 0.5 * radius * np.array([np.cos(a), np.sin(a)])
+                       for a in np.linspace(0, 2 * np.pi, 6, endpoint=False)]
         z_from = ztop if ztop is not None else float(pts[:, 2].max()) + 0.05
         hit = self.surface_z(ring, z_from, skip=(name,))
-        if hit is not None and (floor is None or ztop is not None or hit > floor):
+        if hit is not None:
             floor = hit if floor is None or ztop is not None else max(floor, hit)
         if floor is None:
             floor = box[3] if box is not None else float(pts[:, 2].max())
-        return xy, floor, box
+        return floor
 
-    def free_spot(self, name: str, leaf_goal: str, xy: np.ndarray, margin: float = 0.012) -> np.ndarray:
-        """Where in a site region to put the object's origin so that its footprint keeps clear
-        of the objects already there (a second pot on a cook region); the centre when free."""
+    def free_spot(self, name: str, leaf_goal: str, xy: np.ndarray, floor: float, box,
+                  margin: float = 0.01) -> np.ndarray:
+        """Where in a site region to put the object so that its footprint keeps clear of the
+        objects already there (a second pot on a cook region) and, going into a box, of
+        everything standing above its floor (walls, a cabinet frame over a half-open drawer);
+        the centre when that is free."""
         c, _, half, _, _ = self.region_box(leaf_goal)
-        objs = [n for n in self.inner.objects_dict if n != name]
-        if not objs:
+        names = [n for n in self.inner.objects_dict if n != name]
+        if box is not None:
+            names += [n for n in self.inner.fixtures_dict if "table" not in n and n != "floor"]
+        clouds = [self.cloud(self.body_id(n)) for n in names]
+        if not clouds:
             return xy
-        other = np.concatenate([self.cloud(self.body_id(n)) for n in objs])[:, :2]
-        foot = self.cloud(self.body_id(name))[:, :2] - self.obj_pos(name)[:2]
+        other = np.concatenate(clouds)
+        if box is not None:
+            other = other[other[:, 2] > floor + 0.008]
+        other = other[:, :2]
+        ref = self.shape(name).center if box is not None else self.obj_pos(name)[:2]
+        foot = self.cloud(self.body_id(name))[:, :2] - ref
         r = float(np.linalg.norm(foot, axis=1).max()) + margin
         other = other[np.linalg.norm(other - xy, axis=1) < r + float(np.linalg.norm(half)) + 0.02]
         if len(other) == 0:
@@ -625,15 +648,6 @@ class Expert:
             yield from self.move([*goal_eef_xy, z_cruise], yaw, CLOSE, tol=0.006, max_steps=40,
                                  v_max=cfg.v_fine)
         z_release = floor + below + 0.012
-        if box is not None:
-            # a tight opening: let go with the fingers still above its rim, the object part-way in
-            sh = self.shape(name)
-            gap = float(min(box[2])) - 0.5 * sh.width
-            if gap < 0.025:
-                rim = self.surface_z([xy + box[1][i] * s * (box[2][i] + 0.01) for i in (0, 1) for s in (-1, 1)],
-                                     box[4] + 0.1, skip=(name,))
-                if rim is not None:
-                    z_release = max(z_release, min(rim + 0.012, floor + below + 0.06))
         yield from self.move([*goal_eef_xy, z_release], yaw, CLOSE, tol=0.006, max_steps=120,
                              v_max=cfg.v_fine)
         yield from self.hold(cfg.release_steps, OPEN, yaw)
@@ -843,7 +857,7 @@ class Expert:
         u[2] = 0
         u /= np.linalg.norm(u)
         hc, t = self._handle(jname, u)
-        R = self.frame_for(-u, np.array([0, 0, 1.0]))
+        R = self.frame_for_near(-u, np.array([0, 0, 1.0]))
         if self._gripper_opening() < 0.06:
             yield from self.hold(8, OPEN)
         front = hc + u * 0.12
@@ -874,27 +888,36 @@ class Expert:
         return _wrap(2 * (np.arctan2(c[1], c[0]) - self._yaw0)) / 2
 
     def _push_slide(self, st, jname, qg, sgn):
-        """Drawer: with the gripper closed, push the handle along the slide until shut."""
+        """Drawer: with the gripper closed and the hand pitched 45 degrees toward the slide (the
+        forearm up and back, clear of the cabinet above and of the scene behind), push the front
+        in until shut."""
         anchor, axis = geo.joint_axis_world(self.sim, jname)
         u = sgn * axis  # direction the part must move
         u[2] = 0
         u /= np.linalg.norm(u)
         hc, t = self._handle(jname, -u)
-        yaw = self.yaw_for_closing(np.array([-u[1], u[0]]))  # fingers side by side across the bar
-        p = hc - u * (t / 2 + 0.03)
+        a = u - np.array([0, 0, 1.0])
+        R = self.frame_for_near(a / np.linalg.norm(a), np.array([-u[1], u[0], 0.0]))
         if self._prev[6] < 0:
             yield from self.hold(8, CLOSE)
-        yield from self._approach_from_above(p, yaw, CLOSE)
-        for _ in range(200):
+        front = hc - u * 0.08
+        eef = self.eef_pos()
+        z_cruise = max(self.cruise_z(eef, front), front[2] + 0.05)
+        yield from self.move([*eef[:2], max(eef[2], z_cruise)], None, CLOSE, tol=0.02, max_steps=60)
+        yield from self.move([*front[:2], max(eef[2], z_cruise)], R, CLOSE, tol=0.015, rot_tol=0.1, max_steps=150)
+        yield from self.move(front, R, CLOSE, tol=0.008, rot_tol=0.06, max_steps=100)
+        z = front[2]
+        for _ in range(250):
             q = geo.joint_qpos(self.sim, jname)
             if sgn * (q - qg) > 0:
                 break
             hc, t = self._handle(jname, -u)
-            tgt = hc - u * (t / 2 + 0.005) + u * min(0.04, abs(qg - q) + 0.015)
-            tgt[2] = p[2]
-            yield self._action(tgt, yaw, CLOSE, self.cfg.v_fine)
-        yield from self.move(self.eef_pos() - u * 0.05, yaw, CLOSE, tol=0.01, max_steps=40)
-        yield from self.move(self.eef_pos() + [0, 0, 0.1], yaw, CLOSE, tol=0.015, max_steps=40)
+            tgt = hc - u * (t / 2 + 0.012) + u * min(0.04, abs(qg - q) + 0.015)
+            tgt[2] = z
+            yield self._action(tgt, R, CLOSE, self.cfg.v_fine)
+        yield from self.move(self.eef_pos() - u * 0.08, R, CLOSE, tol=0.015, max_steps=50)
+        yield from self.move(self.eef_pos() + [0, 0, 0.08], self._current_yaw_safe(), CLOSE, tol=0.02,
+                             rot_tol=0.15, max_steps=60)
 
     def _sweep_hinge(self, st, jname, qg, sgn):
         """Door / knob: push the part's trailing face along its arc about the hinge axis."""
