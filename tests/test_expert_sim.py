@@ -43,7 +43,8 @@ def test_plan_order_opens_before_in_and_closes_last():
 
     steps = plan_order(load_spec(task_bddl("libero_goal", 3)[0]))
     assert [s.kind for s in steps] == ["open", "pick_place"] and steps[0].implicit
+    # the microwave's heating region: an implicit open (bound to the door by the Expert)
     steps = plan_order(load_spec(task_bddl("libero_10", 9)[0]))
-    assert [s.kind for s in steps] == ["pick_place", "close"]
+    assert [s.kind for s in steps] == ["open", "pick_place", "close"] and steps[0].implicit
     steps = plan_order(load_spec(task_bddl("libero_10", 8)[0]))
     assert steps[0].kind == "turnon" and [s.kind for s in steps[1:]] == ["pick_place", "pick_place"]
