@@ -367,7 +367,7 @@ class Expert:
                 rim = pts[proj > r - 0.02]
                 q = np.array([*(sh.center + d * (r - 0.012)), float(rim[:, 2].max()) - 0.022])
                 q[2] = max(q[2], sh.bottom + 0.008)
-                hits = self.gripper_hits(q, d, others)
+                hits = self.gripper_hits(q, d, others) + 10 * self.overhead_blocked(q, d, skip=(name,))
                 cost = hits * 10.0 + abs(_wrap(ang - ang_eef))
                 if best is None or cost < best[0]:
                     best = (cost, q, d)
@@ -438,6 +438,37 @@ class Expert:
                 continue
             out.append(self.cloud(bid))
         return np.concatenate(out) if out else np.zeros((0, 3))
+
+    def overhead_blocked(self, p, closing_xy, skip=(), height: float = 0.4) -> int:
+        """How many vertical rays over the hand's footprint at p meet something (an open drawer
+        over the object) on the way up: the hand could not come down there."""
+        import mujoco
+
+        model, data = geo.raw(self.sim)
+        d = np.asarray(closing_xy, dtype=float) / np.linalg.norm(closing_xy)
+        n = np.array([-d[1], d[0]])
+        skip_b = set(self._robot_bodies())
+        for nm in skip:
+            skip_b.update(geo.subtree(model, self.body_id(nm)))
+        gid = np.zeros(1, np.int32)
+        count = 0
+        # the wide hand just above the fingers, then the narrow wrist and forearm column
+        rays = [(a, b, 0.12) for a in (-0.09, -0.06, 0.06, 0.09) for b in (-0.03, 0.0, 0.03)]
+        rays += [(a, b, height) for a in (-0.035, 0.0, 0.035) for b in (-0.035, 0.0, 0.035)]
+        for a, b, top in rays:
+            z = float(p[2]) + 0.03
+            xy = p[:2] + a * d + b * n
+            for _ in range(6):
+                dist = mujoco.mj_ray(model, data, np.array([xy[0], xy[1], z]), np.array([0, 0, 1.0]), None, 1, -1, gid)
+                if dist < 0 or z + dist > p[2] + top:
+                    break
+                g = int(gid[0])
+                if int(model.geom_bodyid[g]) in skip_b or (model.geom_contype[g] == 0 and model.geom_conaffinity[g] == 0):
+                    z = z + dist + 1e-4
+                    continue
+                count += 1
+                break
+        return count
 
     @staticmethod
     def gripper_hits(p, closing_xy, pts, margin=0.008) -> int:
