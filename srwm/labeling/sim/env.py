@@ -60,23 +60,44 @@ def load_init_states(ref: TaskRef) -> np.ndarray:
     return np.asarray(load_initial_states(ref.init_states_path), dtype=np.float64)
 
 
-def make_env(bddl_path: str, camera_size: int = 128, render: bool = True, cameras=("agentview", "robot0_eye_in_hand")):
-    """OffScreenRenderEnv for a BDDL file; `render=False` skips all rendering (physics only)."""
+def make_env(bddl_path: str, camera_size: int = 128, render: bool = True,
+             cameras=("agentview", "robot0_eye_in_hand"), horizon: int = 2000, seed: int = 0):
+    """A LIBERO env (OSC_POSE, 20 Hz) for a BDDL file.
+
+    render=True: OffScreenRenderEnv with camera observations. render=False: the plain
+    ControlEnv with no renderer at all (physics only; OffScreenRenderEnv would force
+    an offscreen GL context). Episodes are not cut at `horizon` (ignore_done): the
+    sources decide when an episode ends.
+
+    robosuite draws the robot's initialization noise from numpy's global RNG at every
+    reset, and the OSC controller keeps the noisy joints as its nullspace target even
+    after an init state is set; so the RNG is seeded here (what LIBERO's `env.seed`
+    does) and again in `reset_to(..., reset=True)`, which makes rollouts reproducible.
+    """
     from libero.libero.envs import OffScreenRenderEnv
+    from libero.libero.envs.env_wrapper import ControlEnv
 
-    kw = dict(bddl_file_name=bddl_path, camera_heights=camera_size, camera_widths=camera_size,
-              camera_names=list(cameras))
-    if not render:
-        kw.update(has_offscreen_renderer=False, use_camera_obs=False)
-    env = OffScreenRenderEnv(**kw)
-    env.seed(0)
-    env.reset()
-    return env
+    kw = dict(bddl_file_name=bddl_path, horizon=horizon, ignore_done=True)
+    np.random.seed(seed)
+    if render:
+        env = OffScreenRenderEnv(camera_heights=camera_size, camera_widths=camera_size,
+                                 camera_names=list(cameras), **kw)
+    else:
+        env = ControlEnv(has_renderer=False, has_offscreen_renderer=False, use_camera_obs=False, **kw)
+    return env  # the constructor has already reset the scene; init states set it from here
 
 
-def reset_to(env, state: np.ndarray, settle: int = SETTLE_STEPS):
-    """Set an official init state and let it settle; returns the last observation."""
-    obs = env.set_init_state(state)
+def reset_to(env, state: np.ndarray | None = None, settle: int = SETTLE_STEPS, reset: bool = False,
+             seed: int = 0):
+    """Optionally `env.seed(seed); env.reset()` first (fresh, reproducible controller state
+    between episodes in one env), set an official init state, let it settle; returns the
+    last observation."""
+    obs = None
+    if reset:
+        env.seed(seed)
+        obs = env.reset()
+    if state is not None:
+        obs = env.set_init_state(np.asarray(state, dtype=np.float64))
     for _ in range(settle):
         obs, *_ = env.step(NOOP_ACTION)
     return obs
