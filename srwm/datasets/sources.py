@@ -247,7 +247,8 @@ def make_source(manifest) -> Source:
         d = manifest.deviation
         return DeviationSource(kinds=d.kinds, start=d.start, duration=d.duration, scale=d.scale,
                                repair_prefix=d.repair_prefix, max_steps=e.max_steps, release_tail=e.release_tail)
-    raise NotImplementedError(f"{manifest.path}: source {manifest.source!r} has no adapter")
+    # load_manifest already rejects unknown sources; this is SOURCES and make_source out of sync
+    raise ValueError(f"{manifest.path}: source {manifest.source!r} has no adapter")
 
 
 __all__ = ["SourceEpisode", "SourceWindow", "Source", "ExpertSource", "HDF5Source", "DeviationSource",

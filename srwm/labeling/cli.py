@@ -141,7 +141,7 @@ def main(argv: list[str] | None = None) -> int:
         from srwm.datasets.writer import BuildError
         from srwm.labeling.sources.hdf5 import DemoFormatError
 
-        if isinstance(e, (ManifestError, BuildError, DemoFormatError, NotImplementedError)):
+        if isinstance(e, (ManifestError, BuildError, DemoFormatError)):
             print(f"srwm-label: error: {e}", file=sys.stderr)
             return 2
         raise
