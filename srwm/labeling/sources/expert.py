@@ -355,18 +355,11 @@ class Expert:
         else:
             # wide hollow object (bowl, plate): pinch the rim where the fingers and hand
             # are clear of the other objects, preferring the side facing the gripper
-            pts = self.cloud(self.body_id(name))
             others = self.obstacle_points(exclude=(name,))
             d_eef = eef[:2] - sh.center
             ang_eef = np.arctan2(d_eef[1], d_eef[0])
             best = None
-            for ang in ang_eef + np.linspace(-np.pi, np.pi, 24, endpoint=False):
-                d = np.array([np.cos(ang), np.sin(ang)])
-                proj = (pts[:, :2] - sh.center) @ d
-                r = float(proj.max())
-                rim = pts[proj > r - 0.02]
-                q = np.array([*(sh.center + d * (r - 0.012)), float(rim[:, 2].max()) - 0.022])
-                q[2] = max(q[2], sh.bottom + 0.008)
+            for ang, q, d in self.rim_sides(name, ang_eef):
                 hits = self.gripper_hits(q, d, others) + 10 * self.overhead_blocked(q, d, skip=(name,))
                 cost = hits * 10.0 + abs(_wrap(ang - ang_eef))
                 if best is None or cost < best[0]:
@@ -374,6 +367,75 @@ class Expert:
             _, p, d = best
             yaw = self.yaw_for_closing(d)
         return p, yaw
+
+    def rim_sides(self, name: str, ang0: float = 0.0, shift=(0.0, 0.0), n: int = 24):
+        """(angle, rim grasp point, closing axis xy) around a hollow object, its cloud moved by
+        `shift` (xy), angles starting at ang0."""
+        sh = self.shape(name)
+        pts = self.cloud(self.body_id(name))
+        c = sh.center + np.asarray(shift)
+        for ang in ang0 + np.linspace(-np.pi, np.pi, n, endpoint=False):
+            d = np.array([np.cos(ang), np.sin(ang)])
+            proj = (pts[:, :2] - sh.center) @ d
+            r = float(proj.max())
+            rim = pts[proj > r - 0.02]
+            q = np.array([*(c + d * (r - 0.012)), max(float(rim[:, 2].max()) - 0.022, sh.bottom + 0.008)])
+            yield ang, q, d
+
+    def rim_reachable(self, name: str, shift=(0.0, 0.0), others=None) -> bool:
+        """Some rim side (object moved by `shift`) where the fingers are clear and the hand can come
+        straight down: nothing over its whole footprint column (an open drawer over the bowl)."""
+        others = self.obstacle_points(exclude=(name,)) if others is None else others
+        return any(self.gripper_hits(q, d, others) == 0
+                   and self.overhead_blocked(q, d, skip=(name,), hand_top=0.4) == 0
+                   for _, q, d in self.rim_sides(name, shift=shift, n=12))
+
+    def slide_clear(self, name: str):
+        """A hollow object whose rim the hand cannot come down to (something over it): hook the
+        closed fingers inside it against the wall ahead and drag it out, the shortest way that
+        leaves a rim side clear. Returns False when no such drag is found."""
+        sh = self.shape(name)
+        pts = self.cloud(self.body_id(name))
+        others = self.obstacle_points(exclude=(name,))
+        d_eef = self.eef_pos()[:2] - sh.center
+        ang_eef = np.arctan2(d_eef[1], d_eef[0])
+        best = None
+        for ang in ang_eef + np.linspace(-np.pi, np.pi, 12, endpoint=False):
+            e = np.array([np.cos(ang), np.sin(ang)])
+            r = float(((pts[:, :2] - sh.center) @ e).max())
+            hook = sh.center + e * (r - 0.026)
+            # the floor under the finger tips there, and the rim to keep them well below
+            under = pts[np.linalg.norm(pts[:, :2] - hook, axis=1) < 0.008]
+            zf = max((float(under[:, 2].max()) if len(under) else sh.bottom) + 0.006, sh.top - 0.02)
+            if zf > sh.top - 0.012:
+                continue
+            q = np.array([*hook, zf])
+            side = np.array([-e[1], e[0]])  # closing axis across the drag: hand long side across it
+            if self.gripper_hits(q, side, others) or self.overhead_blocked(q, side, skip=(name,), hand_top=0.4):
+                continue
+            for s in (0.03, 0.05, 0.07, 0.09, 0.11):
+                # dragged 2 cm past the first clear spot (friction, slip), and not into anything
+                near = others[(np.linalg.norm(others[:, :2] - (sh.center + (s + 0.02) * e), axis=1) < r + 0.015)
+                              & (others[:, 2] < sh.top + 0.01)] if len(others) else others
+                if len(near):
+                    break
+                if self.rim_reachable(name, shift=s * e, others=others):
+                    cost = s + 0.01 * abs(_wrap(ang - ang_eef))
+                    if best is None or cost < best[0]:
+                        best = (cost, q, e, s, side)
+                    break
+        if best is None:
+            return False
+        _, q, e, s, side = best
+        self.log.append(f"slide {name} {s:.2f} m out from under an overhang")
+        yaw = self.yaw_for_closing(side)
+        if self._gripper_opening() > 0.01:
+            yield from self.hold(self.cfg.grip_steps, CLOSE)
+        yield from self._approach_from_above(q, yaw, CLOSE)
+        yield from self.move(self.eef_pos() + [*(e * (s + 0.02)), 0.0], yaw, CLOSE, tol=0.006, max_steps=120,
+                             v_max=self.cfg.v_fine)
+        yield from self.move(self.eef_pos() + [0, 0, 0.08], yaw, CLOSE, tol=0.015, max_steps=50)
+        return True
 
     def hollow(self, name: str) -> bool:
         """Open on top (bowl, plate, basket): the middle of the footprint is low."""
@@ -439,9 +501,10 @@ class Expert:
             out.append(self.cloud(bid))
         return np.concatenate(out) if out else np.zeros((0, 3))
 
-    def overhead_blocked(self, p, closing_xy, skip=(), height: float = 0.4) -> int:
+    def overhead_blocked(self, p, closing_xy, skip=(), height: float = 0.4, hand_top: float = 0.12) -> int:
         """How many vertical rays over the hand's footprint at p meet something (an open drawer
-        over the object) on the way up: the hand could not come down there."""
+        over the object) on the way up: the hand could not come down there. The wide hand's
+        footprint is looked up to `hand_top` above p, the narrow wrist column to `height`."""
         import mujoco
 
         model, data = geo.raw(self.sim)
@@ -453,7 +516,7 @@ class Expert:
         gid = np.zeros(1, np.int32)
         count = 0
         # the wide hand just above the fingers, then the narrow wrist and forearm column
-        rays = [(a, b, 0.12) for a in (-0.09, -0.06, 0.06, 0.09) for b in (-0.03, 0.0, 0.03)]
+        rays = [(a, b, hand_top) for a in (-0.09, -0.06, 0.06, 0.09) for b in (-0.03, 0.0, 0.03)]
         rays += [(a, b, height) for a in (-0.035, 0.0, 0.035) for b in (-0.035, 0.0, 0.035)]
         for a, b, top in rays:
             z = float(p[2]) + 0.03
@@ -492,6 +555,9 @@ class Expert:
         for attempt in range(cfg.max_attempts):
             if self.holding(name):
                 return True
+            if (self.shape(name).width > GRIPPER_MAX_OPENING - 0.012 and self.hollow(name)
+                    and not self.rim_reachable(name)):
+                yield from self.slide_clear(name)
             gp, yaw = self.grasp_plan(name)
             eef = self.eef_pos()
             z_cruise = max(self.cruise_z(eef, gp, exclude=()), gp[2] + 0.08)
