@@ -5,7 +5,9 @@ import pytest
 
 from srwm.labeling.sources.expert import solve_task as expert_episode
 
-# (suite, task id, goal form)
+# (suite, task id, goal form). Not yet solved by the expert, so claimed by no test (issue 3):
+# the wine-rack top slot (libero_goal 9) and the microwave's closed-above heating region
+# (libero_10 9, needs a side entry through the door).
 GOAL_FORMS = [
     ("libero_spatial", 0, "on object (bowl on plate)"),
     ("libero_object", 1, "in basket"),
@@ -15,21 +17,13 @@ GOAL_FORMS = [
     ("libero_goal", 3, "open drawer then in drawer"),
     ("libero_goal", 7, "turn on stove"),
     ("libero_goal", 6, "on object (cream cheese in bowl)"),
-    pytest.param("libero_goal", 9, "on wine rack", marks=pytest.mark.xfail(
-        strict=True, reason="the bottle has to go into the rack's top slot; no skill for it yet")),
     ("libero_10", 3, "in drawer then close drawer"),
-    pytest.param("libero_10", 9, "in microwave then close microwave", marks=pytest.mark.xfail(
-        strict=True, reason="the heating region is closed above: needs a side entry through the door")),
     ("libero_10", 5, "in desk caddy"),
 ]
 
 
-def _form_id(f):
-    return f.values[2] if hasattr(f, "values") else f[2]
-
-
 @pytest.mark.sim
-@pytest.mark.parametrize("suite,task_id,form", GOAL_FORMS, ids=[_form_id(f) for f in GOAL_FORMS])
+@pytest.mark.parametrize("suite,task_id,form", GOAL_FORMS, ids=[f[2] for f in GOAL_FORMS])
 def test_expert_goal_form(suite, task_id, form):
     env, spec, _, ep = expert_episode(suite, task_id)
     try:
