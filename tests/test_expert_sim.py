@@ -17,6 +17,7 @@ GOAL_FORMS = [
     ("libero_goal", 3, "open drawer then in drawer"),
     ("libero_goal", 7, "turn on stove"),
     ("libero_goal", 6, "on object (cream cheese in bowl)"),
+    ("libero_goal", 5, "push plate to a table zone"),
     ("libero_10", 3, "in drawer then close drawer"),
     ("libero_10", 5, "in desk caddy"),
 ]
