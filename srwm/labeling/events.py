@@ -193,9 +193,10 @@ def _candidate_leaf(t: int, touch, sat, nxt, last_est: int) -> int:
     return last_est
 
 
-def phase_fsm(sig: EpisodeSignals, spec: TaskSpec, sat, grasp, grasp_m, cfg: EventConfig):
+def phase_fsm(sig: EpisodeSignals, spec: TaskSpec, sat, conj, grasp, grasp_m, cfg: EventConfig):
     """Event-driven phase reading, one pass over the episode.
 
+    conj: (T,) bool, the goal tree on `sat` (computed once by the caller).
     -> phase (T,) int, defined (T,) bool (inputs of the reading were defined), active (T,) int.
 
     Relation leaf: approach until a stable grasp; grasp until the target has moved
@@ -210,7 +211,6 @@ def phase_fsm(sig: EpisodeSignals, spec: TaskSpec, sat, grasp, grasp_m, cfg: Eve
     T = sig.T
     touch = sig.contact & sig.contact_valid
     nxt = _next_contact(touch)
-    conj = np.array([spec.goal.evaluate(list(sat[t])) for t in range(T)])
     complete = _run_length(conj) >= cfg.complete_window
     phase = np.zeros(T, dtype=np.int64)
     defined = np.ones(T, dtype=bool)
@@ -277,7 +277,7 @@ def label_episode(spec: TaskSpec, sig: EpisodeSignals, cfg: EventConfig | None =
     conj = np.array([spec.goal.evaluate(list(sat[t])) for t in range(T)])
     conj_m = pmask.all(axis=1)
 
-    phase, defined, active = phase_fsm(sig, spec, sat, grasp, grasp_m, cfg)
+    phase, defined, active = phase_fsm(sig, spec, sat, conj, grasp, grasp_m, cfg)
     change = np.zeros(T, dtype=bool)
     change[1:] = phase[1:] != phase[:-1]
     near_change = np.zeros(T, dtype=bool)
