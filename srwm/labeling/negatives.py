@@ -49,6 +49,16 @@ def _anchor_near(onset: int, H: int, T: int, stride: int, rng) -> int | None:
     return int(rng.choice(cand)) if cand else None
 
 
+def _onset_anchor(acts, closing: bool, H: int, stride: int, rng) -> tuple[int, int] | None:
+    """A random gripper closing (or opening) onset and a chunk anchor around it, or None."""
+    ons = _onsets(acts, closing=closing)
+    if not len(ons):
+        return None
+    onset = int(rng.choice(ons))
+    a = _anchor_near(onset, H, len(acts), stride, rng)
+    return None if a is None else (onset, a)
+
+
 def _perturb(kind: str, ep: dict, others: list[dict], a: int, H: int, J: int, stride: int, rng):
     """-> (anchor, negative actions (H, 7), params) or None when this episode admits none."""
     acts = ep["actions"]
@@ -63,23 +73,17 @@ def _perturb(kind: str, ep: dict, others: list[dict], a: int, H: int, J: int, st
         order = np.concatenate([segs[i] for i in perm])
         return a, acts[a:a + H][order], {"permutation": perm.tolist()}
     if kind == "reversed_approach_grasp":
-        ons = _onsets(acts, closing=True)
-        if not len(ons):
+        hit = _onset_anchor(acts, True, H, stride, rng)
+        if hit is None:
             return None
-        g = int(rng.choice(ons))
-        a = _anchor_near(g, H, T, stride, rng)
-        if a is None:
-            return None
+        g, a = hit
         neg = np.concatenate([acts[g:a + H], acts[a:g]])
         return a, neg, {"grasp_onset": g}
     if kind == "release_timing":
-        ons = _onsets(acts, closing=False)
-        if not len(ons):
+        hit = _onset_anchor(acts, False, H, stride, rng)
+        if hit is None:
             return None
-        r = int(rng.choice(ons))
-        a = _anchor_near(r, H, T, stride, rng)
-        if a is None:
-            return None
+        r, a = hit
         span = [d for d in range(-(H // 2), H // 2 + 1) if abs(d) >= 2 and a <= r + d < a + H]
         if not span:
             return None
