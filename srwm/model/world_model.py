@@ -91,6 +91,16 @@ class WorldModel(nn.Module, abc.ABC):
         )
         self.fm_head = FlowMatchingHead(config.flow, config.action_dim, config.chunk_len, d)
 
+    def _init_entity_encoder(self, config: ModelConfig):
+        """Patch projection, token augmentation and soft entity encoder shared by the
+        role and slot variants. -> (d_model, backbone config)."""
+        d, bc = config.d_model, config.backbone
+        grid = bc.image_size // bc.patch_size
+        self.patch_proj = nn.Identity() if bc.embed_dim == d else nn.Linear(bc.embed_dim, d)
+        self.augment = PatchTokenAugmenter(d, bc.num_views, grid)
+        self.entities = SoftEntityEncoder(config.entity, d, bc.num_views, grid)
+        return d, bc
+
     # ---- variant hooks -------------------------------------------------------------------------
     @abc.abstractmethod
     def frame_states(self, bb: BackboneOutput, inputs_state, instruction, instruction_mask, proposals, proposal_mask, lambda_seg) -> FrameStates:
@@ -306,11 +316,7 @@ class RoleStateModel(WorldModel):
         self.role_names = tuple(r for r in ROLES if r in roles)
         super().__init__(config, num_state_types=len(self.role_names))
         self.variant = variant
-        d, bc = config.d_model, config.backbone
-        grid = bc.image_size // bc.patch_size
-        self.patch_proj = nn.Identity() if bc.embed_dim == d else nn.Linear(bc.embed_dim, d)
-        self.augment = PatchTokenAugmenter(d, bc.num_views, grid)
-        self.entities = SoftEntityEncoder(config.entity, d, bc.num_views, grid)
+        d, bc = self._init_entity_encoder(config)
         self.binder = RoleBinder(
             d,
             self.entities.entity_dim,
@@ -378,11 +384,7 @@ class SlotStateModel(WorldModel):
         super().__init__(config, num_state_types=None)
         self.variant = variant
         self.state_instruction = state_instruction
-        d, bc = config.d_model, config.backbone
-        grid = bc.image_size // bc.patch_size
-        self.patch_proj = nn.Identity() if bc.embed_dim == d else nn.Linear(bc.embed_dim, d)
-        self.augment = PatchTokenAugmenter(d, bc.num_views, grid)
-        self.entities = SoftEntityEncoder(config.entity, d, bc.num_views, grid)
+        d, bc = self._init_entity_encoder(config)
         self.slot_proj = nn.Sequential(nn.LayerNorm(self.entities.entity_dim), nn.Linear(self.entities.entity_dim, d))
         if state_instruction:
             self.instruction_slot = nn.Linear(d, d)
