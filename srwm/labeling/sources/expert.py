@@ -360,7 +360,7 @@ class Expert:
             ang_eef = np.arctan2(d_eef[1], d_eef[0])
             best = None
             for ang, q, d in self.rim_sides(name, ang_eef):
-                hits = self.gripper_hits(q, d, others) + 10 * self.overhead_blocked(q, d, skip=(name,))
+                hits = self.gripper_hits(q, d, others) + 10 * self.overhead_blocked(q, d, skip=(name,), hand_top=0.4)
                 cost = hits * 10.0 + abs(_wrap(ang - ang_eef))
                 if best is None or cost < best[0]:
                     best = (cost, q, d)
@@ -640,7 +640,9 @@ class Expert:
             if predicate == "in":
                 box = self.region_box(leaf_goal)
             floor = self._floor(name, xy, pts, box)
-            xy2 = self.free_spot(name, leaf_goal, xy, floor, box)
+            # the footprint as it will be once `place` has turned it to fit the opening
+            turn = self.place_yaw(name, 0.0, box)
+            xy2 = self.free_spot(name, leaf_goal, xy, floor, box, turn=turn)
             if np.linalg.norm(xy2 - xy) > 1e-6:
                 xy, floor = xy2, self._floor(name, xy2, pts, box)
         else:
@@ -669,41 +671,47 @@ class Expert:
         return floor
 
     def free_spot(self, name: str, leaf_goal: str, xy: np.ndarray, floor: float, box,
-                  margin: float = 0.01) -> np.ndarray:
+                  margin: float = 0.01, turn: float = 0.0) -> np.ndarray:
         """Where in a site region to put the object so that its footprint keeps clear of the
         objects already there (a second pot on a cook region) and, going into a box, of
         everything standing above its floor (walls, a cabinet frame over a half-open drawer);
-        the centre when that is free."""
+        the centre when that is free. `turn` (rad about z) is how far the object will have been
+        turned by then."""
         c, _, half, _, _ = self.region_box(leaf_goal)
         names = [n for n in self.inner.objects_dict if n != name]
         if box is not None:
             names += [n for n in self.inner.fixtures_dict if "table" not in n and n != "floor"]
         clouds = [self.cloud(self.body_id(n)) for n in names]
-        if not clouds:
-            return xy
-        other = np.concatenate(clouds)
+        other = np.concatenate(clouds) if clouds else np.zeros((0, 3))
         if box is not None:
             other = other[other[:, 2] > floor + 0.008]
         other = other[:, :2]
         ref = self.shape(name).center if box is not None else self.obj_pos(name)[:2]
-        foot = self.cloud(self.body_id(name))[:, :2] - ref
+        foot = (self.cloud(self.body_id(name))[:, :2] - ref) @ _rotz(turn)[:2, :2].T
         r = float(np.linalg.norm(foot, axis=1).max()) + margin
         other = other[np.linalg.norm(other - xy, axis=1) < r + float(np.linalg.norm(half)) + 0.02]
-        if len(other) == 0:
-            return xy
         foot = foot[:: max(1, len(foot) // 150)]
 
         def clash(q):
+            if len(other) == 0:
+                return 0
             d = np.linalg.norm((q + foot)[:, None, :] - other[None], axis=2)
             return int((d.min(1) < margin).sum())
 
+        if box is not None:
+            # into an opening: the whole footprint inside the box (where it fits), not just its centre
+            lo, hi = c[:2] - half - foot.min(0) + 0.004, c[:2] + half - foot.max(0) - 0.004
+            mid = c[:2] - (foot.min(0) + foot.max(0)) / 2
+            lo, hi = np.where(lo <= hi, lo, mid), np.where(lo <= hi, hi, mid)
+            xy = np.clip(xy, lo, hi)
+        else:  # onto a region: the body origin inside it
+            lo, hi = c[:2] - np.maximum(half - 0.01, 0.0), c[:2] + np.maximum(half - 0.01, 0.0)
         if clash(xy) == 0:
             return xy
-        lim = np.maximum(half - 0.01, 0.0)
         best = None
-        for dx in np.arange(-lim[0], lim[0] + 1e-9, 0.01):
-            for dy in np.arange(-lim[1], lim[1] + 1e-9, 0.01):
-                q = np.array([c[0] + dx, c[1] + dy])
+        for qx in np.arange(lo[0], hi[0] + 1e-9, 0.01):
+            for qy in np.arange(lo[1], hi[1] + 1e-9, 0.01):
+                q = np.array([qx, qy])
                 cost = clash(q) + float(np.linalg.norm(q - xy))
                 if best is None or cost < best[0]:
                     best = (cost, q)
@@ -724,10 +732,14 @@ class Expert:
         return yaw + _wrap(2 * (want - cur)) / 2
 
     def place(self, name: str, leaf: GoalLeaf):
-        cfg = self.cfg
-        yaw = self._current_yaw()
         xy, floor, box = self.place_target(name, leaf.goal, leaf.predicate)
-        yaw = self.place_yaw(name, yaw, box)
+        yield from self.put_down(name, xy, floor, box)
+
+    def put_down(self, name: str, xy, floor: float, box=None):
+        """Carry the held object over xy, lower it until its bottom is at `floor`, release, retreat.
+        xy is for the body origin, or with a container `box` for the footprint centre."""
+        cfg = self.cfg
+        yaw = self.place_yaw(name, self._current_yaw(), box)
         # the point brought over the goal: the body origin (what LIBERO tests), or for a
         # container opening the footprint centre (what has to fit through it)
         ref = (lambda: self.shape(name).center) if box is not None else (lambda: self.obj_pos(name)[:2])
@@ -982,7 +994,68 @@ class Expert:
         return self._step_satisfied(st)
 
     def skill_open(self, st: Step):
+        yield from self.make_room(st)
         yield from self._actuate(st)
+
+    def make_room(self, st: Step):
+        """Before pulling a part out (a drawer), move each object a later step must pick up from
+        under the part's path to a free spot on the table: once open, the part would hang over
+        it and leave the hand no way down to it (the bowl in front of the cabinet)."""
+        import mujoco
+
+        jname, fobj, state = self._fixture_step(st)
+        model, _ = geo.raw(self.sim)
+        if int(model.jnt_type[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, jname)]) != int(mujoco.mjtJoint.mjJNT_SLIDE):
+            return
+        q = geo.joint_qpos(self.sim, jname)
+        _, axis = geo.joint_axis_world(self.sim, jname)
+        part = self._part_cloud(jname)
+        shift = axis * (self.q_goal(fobj, state, q) - q)
+        swept = np.concatenate([part + f * shift for f in np.linspace(0, 1, 6)])
+        z_part = float(part[:, 2].min())
+        later = self.steps[self.steps.index(st) + 1:] if st in self.steps else []
+        for nxt in later:
+            if nxt.kind != "pick_place" or self._step_satisfied(nxt):
+                continue
+            name = nxt.target
+            sh = self.shape(name)
+            R = 0.5 * max(sh.length, sh.width)
+            if sh.top > z_part or np.linalg.norm(swept[:, :2] - sh.center, axis=1).min() > R + 0.05:
+                continue
+            spot = self.room_spot(name, swept, R)
+            if spot is None:
+                self.log.append(f"no free spot to move {name} out from under {st.target}")
+                continue
+            self.log.append(f"move {name} out from under {st.target}")
+            ok = yield from self.pick(name)
+            if not ok:
+                continue
+            origin = spot + (self.obj_pos(name)[:2] - self.shape(name).center)
+            yield from self.put_down(name, origin, sh.bottom)
+
+    def room_spot(self, name: str, swept: np.ndarray, R: float):
+        """Nearest table spot (footprint centre xy) for object `name` that is clear of the swept
+        part by a hand's width and of every other object, on the same table surface; or None."""
+        sh = self.shape(name)
+        others = self.obstacle_points(exclude=(name,))
+        others = others[others[:, 2] < sh.top + 0.12] if len(others) else others
+        for r in np.arange(0.04, 0.30, 0.02):
+            best = None
+            for ang in np.linspace(-np.pi, np.pi, 24, endpoint=False):
+                c = sh.center + r * np.array([np.cos(ang), np.sin(ang)])
+                if np.linalg.norm(swept[:, :2] - c, axis=1).min() < R + 0.08:
+                    continue
+                if len(others) and np.linalg.norm(others[:, :2] - c, axis=1).min() < R + 0.04:
+                    continue
+                z = self.surface_z([c], sh.top + 0.05, skip=(name,))
+                if z is None or abs(z - sh.bottom) > 0.01:
+                    continue
+                d_robot = float(np.linalg.norm(c - np.asarray(self.robot.base_pos)[:2]))
+                if best is None or d_robot < best[0]:
+                    best = (d_robot, c)
+            if best is not None:
+                return best[1]
+        return None
 
     def skill_close(self, st: Step):
         yield from self._actuate(st)

@@ -38,9 +38,12 @@ def _geom_local_points(model, g: int) -> np.ndarray | None:
         if len(v) > 400:  # subsample large meshes; extents barely change
             v = v[:: int(np.ceil(len(v) / 400))]
         return v
-    if t == mujoco.mjtGeom.mjGEOM_BOX:  # a grid over the faces: thin panels need interior points too
-        g = np.linspace(-1, 1, 5)
-        pts = np.array([[x, y, z] for x in g for y in g for z in g])
+    if t == mujoco.mjtGeom.mjGEOM_BOX:
+        # a grid over the faces, at most ~1.5 cm apart: a wide wall must read as a wall, not as
+        # its corners, when footprints are tested against it
+        n = [int(np.clip(np.ceil(2 * h / 0.015) + 1, 2, 15)) for h in s]
+        gx, gy, gz = (np.linspace(-1, 1, k) for k in n)
+        pts = np.array([[x, y, z] for x in gx for y in gy for z in gz])
         return pts[np.abs(pts).max(1) == 1] * s
     if t in (mujoco.mjtGeom.mjGEOM_CYLINDER, mujoco.mjtGeom.mjGEOM_CAPSULE):
         ang = np.linspace(0, 2 * np.pi, 16, endpoint=False)
