@@ -55,6 +55,8 @@ class ExpertConfig:
     max_attempts: int = 3
     max_steps: int = 1500
     stall_steps: int = 15  # a move that makes no progress for this many steps gives up
+    lay_tilt_deg: float = 30.0  # laying an object on a shelf: its held end this far above level
+    lay_shift: float = 0.02  # ... and the object this far toward its base end from the region centre
 
 
 def _rotz(a: float) -> np.ndarray:
@@ -559,6 +561,11 @@ class Expert:
                     and not self.rim_reachable(name)):
                 yield from self.slide_clear(name)
             gp, yaw = self.grasp_plan(name)
+            sh = self.shape(name)
+            lay = self.lying_place(self.current)
+            if lay is not None and sh.length - sh.width < 0.01:
+                # a round object to be laid down: fingers across the axis it will be tipped about
+                yaw = self.yaw_for_closing(lay[2])
             eef = self.eef_pos()
             z_cruise = max(self.cruise_z(eef, gp, exclude=()), gp[2] + 0.08)
             if self._prev[6] > 0 or self._gripper_opening() < 0.06:
@@ -732,8 +739,98 @@ class Expert:
         return yaw + _wrap(2 * (want - cur)) / 2
 
     def place(self, name: str, leaf: GoalLeaf):
+        if self.lying_place(self.current) is not None:
+            yield from self.lay_down(name, leaf)
+            return
         xy, floor, box = self.place_target(name, leaf.goal, leaf.predicate)
         yield from self.put_down(name, xy, floor, box)
+
+    def lying_place(self, st: Step | None):
+        """For an `on` step whose region is an inclined site (its box tilted more than 30 degrees
+        off level: a rack shelf), (site position (3,), lay direction e (2,), tip axis h (2,)):
+        the object is laid down along the region's long horizontal side, its base end along e
+        (away from the robot), tipped about h. None for any other step."""
+        if st is None or st.kind != "pick_place" or st.leaf is None or st.leaf.predicate != "on":
+            return None
+        site = self.inner.object_sites_dict.get(st.goal)
+        if site is None:
+            return None
+        _, data = geo.raw(self.sim)
+        model, _ = geo.raw(self.sim)
+        sid = model.site(site.name).id
+        M = data.site_xmat[sid].reshape(3, 3)
+        if M[2, 2] > np.cos(np.radians(30)):
+            return None
+        size = np.asarray(site.size, dtype=float)
+        k = max((0, 1), key=lambda i: size[i] * np.linalg.norm(M[:2, i]))  # longest level-ish side
+        e = M[:2, k] / np.linalg.norm(M[:2, k])
+        p = np.array(data.site_xpos[sid])
+        if e @ (p[:2] - np.asarray(self.robot.base_pos)[:2]) < 0:
+            e = -e
+        return p, e, np.array([-e[1], e[0]])
+
+    def touching(self, name: str) -> bool:
+        """The object touches anything but the robot."""
+        model, _ = geo.raw(self.sim)
+        own = set(geo.subtree(model, self.body_id(name)))
+        rest = set(range(model.nbody)) - own - self._robot_bodies()
+        return self._contacts(self.body_id(name), rest)
+
+    def lay_down(self, name: str, leaf: GoalLeaf):
+        """Lay a held upright object down on an inclined shelf (see `lying_place`): lift clear,
+        tip it about h until its axis runs along the shelf with the held end `lay_tilt_deg`
+        raised (the hand stays above the shelf), lower it over the region until it touches, let
+        go and back the hand out along its axis. The object rolls the last centimetre into the
+        shelf's lip. (Dropped from more than ~1.5 cm it bounces off: the rack's contacts are stiff.)"""
+        cfg = self.cfg
+        tilt = np.radians(cfg.lay_tilt_deg)
+        p, e, h = self.lying_place(self.current)
+        model, data = geo.raw(self.sim)
+        b = self.body_id(name)
+        a_now = np.array(data.xmat[b]).reshape(3, 3)[:, 2]  # base -> top
+        pts = self.cloud(b)
+        along = (pts - data.xpos[b]) @ a_now
+        L = float(along.max())
+        radius = float(np.linalg.norm((pts - data.xpos[b]) - along[:, None] * a_now, axis=1).max())
+        E = np.array([*e, 0.0])
+        a_goal = -E * np.cos(tilt) + np.array([0, 0, 1.0]) * np.sin(tilt)
+        ax = np.cross(a_now, a_goal)
+        R_goal = _rot(ax, float(np.arccos(np.clip(a_now @ a_goal, -1, 1)))) @ self.eef_mat()
+        if a_now[2] < 0.8:
+            raise LeafFailed(f"{name} is not upright in the hand: cannot lay it down")
+        # the shelf rises on one side of the region (toward its back): aim the axis half a radius
+        # up the slope from the region's centre line so the object rolls the last bit into the
+        # lip; and shifted toward its base end, which keeps the arm at the other end unfolded
+        zs = {sg: self.surface_z([p[:2] + sg * 0.03 * h], p[2] + 0.25, skip=(name,)) for sg in (1, -1)}
+        up = max((1, -1), key=lambda sg: -np.inf if zs[sg] is None else zs[sg]) * h
+        mid_xy = p[:2] + up * 0.5 * (radius + 0.005) + e * cfg.lay_shift
+        z_s = self.surface_z([mid_xy + t * e for t in (-0.04, 0.0, 0.04)], p[2] + 0.25, skip=(name,))
+        z_s = p[2] if z_s is None else z_s
+        base_goal = np.array([*mid_xy, z_s + radius]) - a_goal * L / 2  # body origin once laid down
+
+        def servo(lift, **kw):
+            """Bring the object's origin to base_goal + lift (closed loop on where it is in the hand)."""
+            for _ in range(3):
+                err = base_goal + [0, 0, lift] - np.array(data.xpos[b])
+                if np.linalg.norm(err) < 0.006:
+                    break
+                yield from self.move(self.eef_pos() + err, R_goal, CLOSE, **kw)
+
+        eef = self.eef_pos()
+        z_safe = max(self.cruise_z(eef, base_goal[:2], exclude=(name,)) + L, eef[2] + 0.05)
+        yield from self.move([*eef[:2], z_safe], None, CLOSE, tol=0.015, max_steps=80)
+        yield from self.move([*eef[:2], z_safe], R_goal, CLOSE, tol=0.02, rot_tol=0.05, max_steps=120)
+        travel = self.eef_pos() + (base_goal - np.array(data.xpos[b]))
+        yield from self.move([*travel[:2], self.eef_pos()[2]], R_goal, CLOSE, tol=0.01, max_steps=200)
+        yield from servo(0.06, tol=0.006, max_steps=80, v_max=cfg.v_fine)
+        yield from servo(0.012, tol=0.004, max_steps=60, v_max=0.15, stop=lambda: self.touching(name))
+        if not self.touching(name):
+            yield from self.move(self.eef_pos() - [0, 0, 0.03], R_goal, CLOSE, tol=0.004, max_steps=40,
+                                 v_max=0.1, stop=lambda: self.touching(name))
+        yield from self.hold(cfg.release_steps, OPEN, R_goal)
+        back = -(self.eef_mat() @ np.array([0, 0, 1.0]))  # out along the hand's approach axis
+        yield from self.move(self.eef_pos() + back * 0.08, R_goal, OPEN, tol=0.015, max_steps=50)
+        yield from self.move(self.eef_pos() + [0, 0, 0.06], R_goal, OPEN, tol=0.015, max_steps=40)
 
     def put_down(self, name: str, xy, floor: float, box=None):
         """Carry the held object over xy, lower it until its bottom is at `floor`, release, retreat.
