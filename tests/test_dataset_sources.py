@@ -175,3 +175,32 @@ def test_fixture_task_beside_pick_place_with_workers(tmp_path):
     c = _col(hf, "label.target_center.agentview", rows)[:, 0]
     assert np.linalg.norm(c[-1] - c[0]) > 0.5
     assert eps[1]["success"] and eps[1]["taskspec"]["goal_leaves"][0]["predicate"] == "on"
+
+
+@pytest.mark.parametrize("suite,task_id,init,tail_kept", [
+    ("libero_object", 1, 0, True),  # in the basket while still held: the tail lets go
+    # the caddy compartment's box starts 3 mm above its floor: the book is in only while held
+    ("libero_10", 5, 3, False),
+])
+def test_expert_release_tail_never_undoes_success(suite, task_id, init, tail_kept):
+    from types import SimpleNamespace
+
+    from srwm.datasets.sources import ExpertSource
+    from srwm.labeling.sim.env import set_state
+    from srwm.labeling.sources.env import make_env, task_bddl, task_init_states
+    from srwm.labeling.sources.expert import load_spec
+
+    path, _ = task_bddl(suite, task_id)
+    env = make_env(path)
+    try:
+        ep = next(ExpertSource().episodes(env, load_spec(path), task_init_states(suite, task_id)[init],
+                                          SimpleNamespace(seed=0)))
+        assert ep.info["expert_success"] and ep.success
+        assert ep.info["release_tail"] == tail_kept
+        assert len(ep.actions) + 1 == len(ep.states)
+        if tail_kept:
+            assert ep.actions[-1, 6] < 0  # the episode ends with the hand open
+        set_state(env, ep.states[-1])
+        assert env.env._check_success()
+    finally:
+        env.close()

@@ -5,31 +5,43 @@ import pytest
 
 from srwm.labeling.sources.expert import solve_task as expert_episode
 
-# (suite, task id, goal form). Not yet solved by the expert, so claimed by no test (issue 3):
-# the wine-rack top slot (libero_goal 9) and the microwave's closed-above heating region
-# (libero_10 9, needs a side entry through the door).
+# (suite, task id, official init, goal form, a line the expert must have logged or None,
+# whether the goal survives letting go: the caddy compartment's box starts 3 mm above its floor,
+# so LIBERO counts the book as in only while held, which is where its own demos end too).
+# The microwave's closed-above heating region (libero_10 9, a side entry through the door) is
+# claimed by no test until the expert solves it.
 GOAL_FORMS = [
-    ("libero_spatial", 0, "on object (bowl on plate)"),
-    ("libero_object", 1, "in basket"),
-    ("libero_goal", 1, "on stove cook region"),
-    ("libero_goal", 2, "on cabinet top"),
-    ("libero_goal", 0, "open drawer"),
-    ("libero_goal", 3, "open drawer then in drawer"),
-    ("libero_goal", 7, "turn on stove"),
-    ("libero_goal", 6, "on object (cream cheese in bowl)"),
-    ("libero_goal", 5, "push plate to a table zone"),
-    ("libero_10", 3, "in drawer then close drawer"),
-    ("libero_10", 5, "in desk caddy"),
+    ("libero_spatial", 0, 0, "on object (bowl on plate)", None, True),
+    ("libero_object", 1, 0, "in basket", None, True),
+    ("libero_goal", 1, 0, "on stove cook region", None, True),
+    ("libero_goal", 2, 0, "on cabinet top", None, True),
+    ("libero_goal", 9, 0, "on inclined rack shelf (laid down)", None, True),
+    ("libero_goal", 0, 0, "open drawer", None, True),
+    # init 2: the opened drawer would hang over the bowl, which is moved out of its way first
+    ("libero_goal", 3, 2, "open drawer then in drawer", "out from under", True),
+    ("libero_goal", 7, 0, "turn on stove", None, True),
+    ("libero_goal", 6, 0, "on object (cream cheese in bowl)", None, True),
+    ("libero_goal", 5, 0, "push plate to a table zone", None, True),
+    ("libero_10", 3, 0, "in drawer then close drawer", None, True),
+    # init 3: the book must be turned to fit the compartment before the spot in it is chosen
+    ("libero_10", 5, 3, "in desk caddy", None, False),
 ]
 
 
 @pytest.mark.sim
-@pytest.mark.parametrize("suite,task_id,form", GOAL_FORMS, ids=[f[2] for f in GOAL_FORMS])
-def test_expert_goal_form(suite, task_id, form):
-    env, spec, _, ep = expert_episode(suite, task_id)
+@pytest.mark.parametrize("suite,task_id,init,form,logged,released", GOAL_FORMS, ids=[f[3] for f in GOAL_FORMS])
+def test_expert_goal_form(suite, task_id, init, form, logged, released):
+    from srwm.datasets.sources import release_tail
+
+    env, spec, _, ep = expert_episode(suite, task_id, init)
     try:
         assert ep.success, f"{suite}/{task_id} ({form}) failed: {ep.log}"
         assert env.env._check_success()
+        if logged is not None:
+            assert any(logged in m for m in ep.log), ep.log
+        # what the dataset builder does next (open, lift) leaves the goal achieved
+        release_tail(env, 20)
+        assert env.env._check_success() == released, f"{suite}/{task_id} ({form}) after letting go"
         # bounded, smooth actions
         assert np.all(np.abs(ep.actions) <= 1.0 + 1e-9)
         assert np.abs(np.diff(ep.actions[:, :6], axis=0)).max() <= 0.25 + 1e-6

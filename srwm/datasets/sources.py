@@ -122,10 +122,18 @@ def release_tail(env, n: int) -> tuple[list[np.ndarray], list[np.ndarray], list[
 
 
 def _with_tail(env, actions, states, grips, n: int):
-    """(actions, states, gripper states, whether a tail was added)."""
+    """(actions, states, gripper states, whether a tail was added). A tail that undoes the
+    success is left off: some LIBERO regions count an object as placed only while it is held
+    (the desk caddy's compartment box starts 3 mm above its floor), as the official demos end."""
+    from srwm.labeling.sim.env import set_state
+
     if n <= 0 or not len(actions) or actions[-1, 6] <= 0:
         return actions, states, grips, False
+    was = _success(env)
     ta, ts, tg = release_tail(env, n)
+    if was and not _success(env):
+        set_state(env, states[-1])
+        return actions, states, grips, False
     return np.r_[actions, np.array(ta)], np.r_[states, np.array(ts)], np.r_[grips, np.array(tg)], True
 
 

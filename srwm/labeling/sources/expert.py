@@ -646,19 +646,20 @@ class Expert:
             pts = self.cloud(int(model.site_bodyid[sid]))
             if predicate == "in":
                 box = self.region_box(leaf_goal)
-            floor = self._floor(name, xy, pts, box)
             # the footprint as it will be once `place` has turned it to fit the opening
             turn = self.place_yaw(name, 0.0, box)
+            floor = self._floor(name, xy, pts, box, turn)
             xy2 = self.free_spot(name, leaf_goal, xy, floor, box, turn=turn)
             if np.linalg.norm(xy2 - xy) > 1e-6:
-                xy, floor = xy2, self._floor(name, xy2, pts, box)
+                xy, floor = xy2, self._floor(name, xy2, pts, box, turn)
         else:
             xy = self.obj_pos(leaf_goal)[:2]
             floor = self._floor(name, xy, self.cloud(self.body_id(leaf_goal)), None)
         return xy, floor, box
 
-    def _floor(self, name, xy, pts, box) -> float:
-        """Height the object's bottom rests at when placed at xy on / in the receptacle."""
+    def _floor(self, name, xy, pts, box, turn: float = 0.0) -> float:
+        """Height the object's bottom rests at when placed at xy on / in the receptacle (into a
+        box: with the footprint turned by `turn`, as `free_spot` placed it)."""
         sh = self.shape(name)
         radius = 0.5 * max(sh.length, sh.width)
         ztop = box[4] if box is not None else None
@@ -666,9 +667,15 @@ class Expert:
         if ztop is not None:
             near = near[near[:, 2] < ztop]
         floor = float(near[:, 2].max()) if len(near) else None
-        # the supporting surface itself, by rays over the object's footprint at the goal
-        ring = [xy] + [xy + 0.5 * radius * np.array([np.cos(a), np.sin(a)])
-                       for a in np.linspace(0, 2 * np.pi, 6, endpoint=False)]
+        # the supporting surface itself, by rays over the object's footprint at the goal: into a
+        # box over the footprint's own (shrunk) outline, which a circle would stretch onto the
+        # walls of a narrow compartment
+        if box is not None:
+            foot = (self.cloud(self.body_id(name))[:, :2] - sh.center) @ _rotz(turn)[:2, :2].T
+            ring = [xy] + list(xy + 0.7 * foot[:: max(1, len(foot) // 12)])
+        else:
+            ring = [xy] + [xy + 0.5 * radius * np.array([np.cos(a), np.sin(a)])
+                           for a in np.linspace(0, 2 * np.pi, 6, endpoint=False)]
         z_from = ztop if ztop is not None else float(pts[:, 2].max()) + 0.05
         hit = self.surface_z(ring, z_from, skip=(name,))
         if hit is not None:
@@ -1380,7 +1387,9 @@ class Expert:
         self.current = None
 
     def act(self) -> np.ndarray:
-        """Next action. After success, `post_success_steps` hold actions, then done."""
+        """Next action. After success, `post_success_steps` hold actions, then done -- as LIBERO's
+        own demonstrations end, possibly with the object still in the hand: some regions only
+        count it as placed while held (the caddy compartment's box starts 3 mm above its floor)."""
         if self.success():
             self._after_success += 1
             if self._after_success > self.cfg.post_success_steps:
