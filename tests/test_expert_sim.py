@@ -8,8 +8,6 @@ from srwm.labeling.sources.expert import solve_task as expert_episode
 # (suite, task id, official init, goal form, a line the expert must have logged or None,
 # whether the goal survives letting go: the caddy compartment's box starts 3 mm above its floor,
 # so LIBERO counts the book as in only while held, which is where its own demos end too).
-# The microwave's closed-above heating region (libero_10 9, a side entry through the door) is
-# claimed by no test until the expert solves it.
 GOAL_FORMS = [
     ("libero_spatial", 0, 0, "on object (bowl on plate)", None, True),
     ("libero_object", 1, 0, "in basket", None, True),
@@ -25,6 +23,8 @@ GOAL_FORMS = [
     ("libero_10", 3, 0, "in drawer then close drawer", None, True),
     # init 3: the book must be turned to fit the compartment before the spot in it is chosen
     ("libero_10", 5, 3, "in desk caddy", None, False),
+    # the heating region is closed above: in sideways through the open door, then shut it
+    ("libero_10", 9, 0, "in microwave (side entry) then close it", "side entry", True),
 ]
 
 
@@ -61,3 +61,25 @@ def test_plan_order_opens_before_in_and_closes_last():
     assert [s.kind for s in steps] == ["open", "pick_place", "close"] and steps[0].implicit
     steps = plan_order(load_spec(task_bddl("libero_10", 8)[0]))
     assert steps[0].kind == "turnon" and [s.kind for s in steps[1:]] == ["pick_place", "pick_place"]
+
+
+@pytest.mark.sim
+@pytest.mark.parametrize("suite,task_id,closed", [
+    ("libero_10", 9, True),  # the microwave's heating region, under its own roof
+    ("libero_goal", 3, False),  # a drawer: the cabinet above is not the drawer's own body
+    ("libero_object", 0, False),  # the basket, open on top
+])
+def test_side_entry_only_into_regions_closed_above(suite, task_id, closed):
+    from srwm.labeling.sources.env import make_env, reset_to, task_bddl, task_init_states
+    from srwm.labeling.sources.expert import Expert, load_spec
+
+    path, _ = task_bddl(suite, task_id)
+    env = make_env(path)
+    try:
+        reset_to(env, task_init_states(suite, task_id)[0])
+        ex = Expert(env, load_spec(path))
+        goals = [lf.goal for lf in ex.spec.goal_leaves if lf.predicate == "in"]
+        assert goals
+        assert all((ex.closed_above(g) is not None) == closed for g in goals)
+    finally:
+        env.close()

@@ -1021,10 +1021,23 @@ class Expert:
         if not self.holding(name) and self.pushable(name, step.goal):
             yield from self.push(name, step.leaf)
             return
+        if step.leaf.predicate == "in" and (side := self.closed_above(step.goal)) is not None:
+            from srwm.labeling.sources import side_entry
+
+            # in through the open side; where no way in is found, the top-down place below
+            if (yield from side_entry.pick_place_side(self, step, side)):
+                return
         ok = yield from self.pick(name)
         if not ok:
             raise LeafFailed(f"could not grasp {name}")
         yield from self.place(name, step.leaf)
+
+    def closed_above(self, goal: str):
+        """The way in (see `side_entry.entry_side`) when region `goal`'s own container covers
+        it from above and is open on a side, else None: then the place goes in sideways."""
+        from srwm.labeling.sources import side_entry
+
+        return side_entry.entry_side(self, goal)
 
     # ----------------------------------------------------------------- fixtures
     def _movable_joints(self, joints) -> list[str]:
