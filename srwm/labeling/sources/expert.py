@@ -8,8 +8,12 @@ position delta in units of 0.05 m, `a[3:6]` an axis-angle delta in units of 0.5 
 What to do comes from the TaskSpec alone: every goal leaf is turned into a skill by
 its predicate and the kind of its receptacle, never by task name or language.
 
-    relation on/in  -> pick(target) then place(target, receptacle)
-    open / close    -> drawer: grasp handle and pull / push the front shut
+    relation on/in  -> pick(target) then place(target, receptacle); on an inclined shelf
+                       (a tilted site box) the object is laid down along it (`lay_down`);
+                       into a region closed from above it goes in sideways (`side_entry`);
+                       flat wide objects bound for a table zone are pushed there
+    open / close    -> drawer: grasp handle and pull / push the front shut (an object a later
+                       step picks up is first moved from under the drawer's path: `make_room`)
                        hinged door: sweep the door about its hinge
     turnon / turnoff-> rotate the knob by pushing its lever sideways
 
