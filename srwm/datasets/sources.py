@@ -124,7 +124,8 @@ def release_tail(env, n: int) -> tuple[list[np.ndarray], list[np.ndarray], list[
 def _with_tail(env, actions, states, grips, n: int):
     """(actions, states, gripper states, whether a tail was added). A tail that undoes the
     success is left off: some LIBERO regions count an object as placed only while it is held
-    (the desk caddy's compartment box starts 3 mm above its floor), as the official demos end."""
+    (the desk caddy's compartment box starts 3 mm above its floor), as the official demos end.
+    So a successful episode stays successful with or without its tail."""
     from srwm.labeling.sim.env import set_state
 
     if n <= 0 or not len(actions) or actions[-1, 6] <= 0:
@@ -165,7 +166,7 @@ class ExpertSource:
         tail = False
         if ep.success:
             actions, states, grips, tail = _with_tail(env, actions, states, grips, self.release_tail)
-        yield SourceEpisode(actions=actions, states=states, success=_success(env) if tail else bool(ep.success),
+        yield SourceEpisode(actions=actions, states=states, success=bool(ep.success),
                             pool="expert", gripper=grips, info={"log": list(ep.log), "release_tail": tail,
                                                  "expert_success": bool(ep.success)})
 
@@ -236,7 +237,7 @@ class DeviationSource:
             end = T if w.pool == "repair" else w.end  # the tail belongs to the repair suffix
             windows.append(SourceWindow(w.pool, w.source_episode, w.start, end, info=dict(
                 violation_frame=w.violation_frame, suffix_start=w.suffix_start)))
-        yield SourceEpisode(actions=actions, states=states, success=_success(env) if tail else bool(ep.success),
+        yield SourceEpisode(actions=actions, states=states, success=bool(ep.success),
                             pool="deviation", windows=windows, gripper=grips,
                             info={"deviation": dict(kind=kind, start=dev.start, duration=dev.duration,
                                                     scale=dev.scale),
