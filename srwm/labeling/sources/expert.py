@@ -766,8 +766,7 @@ class Expert:
         site = self.inner.object_sites_dict.get(st.goal)
         if site is None:
             return None
-        _, data = geo.raw(self.sim)
-        model, _ = geo.raw(self.sim)
+        model, data = geo.raw(self.sim)
         sid = model.site(site.name).id
         M = data.site_xmat[sid].reshape(3, 3)
         if M[2, 2] > np.cos(np.radians(30)):
@@ -799,6 +798,8 @@ class Expert:
         model, data = geo.raw(self.sim)
         b = self.body_id(name)
         a_now = np.array(data.xmat[b]).reshape(3, 3)[:, 2]  # base -> top
+        if a_now[2] < 0.8:
+            raise LeafFailed(f"{name} is not upright in the hand: cannot lay it down")
         pts = self.cloud(b)
         along = (pts - data.xpos[b]) @ a_now
         L = float(along.max())
@@ -807,8 +808,6 @@ class Expert:
         a_goal = -E * np.cos(tilt) + np.array([0, 0, 1.0]) * np.sin(tilt)
         ax = np.cross(a_now, a_goal)
         R_goal = _rot(ax, float(np.arccos(np.clip(a_now @ a_goal, -1, 1)))) @ self.eef_mat()
-        if a_now[2] < 0.8:
-            raise LeafFailed(f"{name} is not upright in the hand: cannot lay it down")
         # the shelf rises on one side of the region (toward its back): aim the axis half a radius
         # up the slope from the region's centre line so the object rolls the last bit into the
         # lip; and shifted toward its base end, which keeps the arm at the other end unfolded
