@@ -149,19 +149,19 @@ def test_binary_file_is_not_bddl(tmp_path):
 
 def test_cli_parse_json_and_error_exit(bddl_root, tmp_path):
     f = bddl_root / "libero_10" / "KITCHEN_SCENE3_turn_on_the_stove_and_put_the_moka_pot_on_it.bddl"
-    out = subprocess.run([sys.executable, "-m", "srwm.labeling.cli", "parse", str(f), "--json"],
+    out = subprocess.run([sys.executable, "-m", "srwm.cli.label", "parse", str(f), "--json"],
                          capture_output=True, text=True, check=True).stdout
     d = json.loads(out)
     assert [lf["predicate"] for lf in d["goal_leaves"]] == ["turnon", "on"]
     assert d["goal_leaves"][0]["fixture"]["joints"][0] == "flat_stove_1_button"
     every = [str(p) for suite in SUITES for p in _files(bddl_root, suite)]
-    out = subprocess.run([sys.executable, "-m", "srwm.labeling.cli", "parse", *every],
+    out = subprocess.run([sys.executable, "-m", "srwm.cli.label", "parse", *every],
                          capture_output=True, text=True, check=True).stdout
     assert sum(line.startswith("task ") for line in out.splitlines()) == 130
     assert out.count("turnoff(flat_stove_1)") >= 2  # libero_90's TurnOff, goal line + leaf line
     bad = tmp_path / "t.bddl"
     bad.write_text(f.read_text()[:300])
-    r = subprocess.run([sys.executable, "-m", "srwm.labeling.cli", "parse", str(bad)], capture_output=True, text=True)
+    r = subprocess.run([sys.executable, "-m", "srwm.cli.label", "parse", str(bad)], capture_output=True, text=True)
     assert r.returncode == 2 and str(bad) in r.stderr and "Traceback" not in r.stderr
 
 

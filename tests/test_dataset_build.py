@@ -120,7 +120,7 @@ def test_negatives_table_executed(smoke):
 
 
 def test_inspect_and_plot(smoke, tmp_path, capsys):
-    from srwm.labeling.cli import main
+    from srwm.cli.label import main
 
     assert main(["inspect", str(smoke), "--episode", "0", "--plot", str(tmp_path / "ep.png")]) == 0
     out = capsys.readouterr().out
@@ -176,7 +176,7 @@ def test_unsupported_predicate_fails_before_writing(tmp_path, bddl_root):
     with pytest.raises(UnsupportedPredicate, match="bad.bddl"):
         build_dataset(load_manifest(man), out)
     assert not out.exists() and not staging_dir(out).exists()
-    from srwm.labeling.cli import main
+    from srwm.cli.label import main
 
     assert main(["build", str(man), "--out", str(out)]) == 2
     assert not out.exists() and not staging_dir(out).exists()

@@ -65,7 +65,7 @@ def test_hash_ignores_comments_and_key_order(tmp_path):
 
 
 def test_cli_rejects_unknown_key_without_writing(tmp_path, capsys):
-    from srwm.labeling.cli import main
+    from srwm.cli.label import main
 
     man = tmp_path / "m.toml"
     man.write_text(SMOKE + "\nwrokers = 4\n")

@@ -23,11 +23,9 @@ Conventions
 
 from __future__ import annotations
 
-from srwm.labeling.events import PHASES
+from srwm.vocab import CONTROL_HZ, MAX_LEAVES, PHASES
 
 SCHEMA_VERSION = "1.1"  # 1.1: binding targets keyed by simulator camera name
-CONTROL_HZ = 20  # LIBERO's OSC_POSE control rate
-MAX_LEAVES = 4  # goal leaves per task (LIBERO's most is 3)
 STATE_DIM = 8
 ACTION_DIM = 7
 

@@ -25,8 +25,7 @@ from typing import Iterator, Protocol
 import numpy as np
 
 from srwm.labeling.taskspec import TaskSpec
-
-OPEN = -1.0
+from srwm.vocab import GRIPPER_OPEN as OPEN
 
 
 @dataclass

@@ -24,8 +24,7 @@ from dataclasses import dataclass, field, fields
 import numpy as np
 
 from srwm.labeling.taskspec import TaskSpec
-
-PHASES = ("approach", "grasp", "transport", "align", "release", "complete", "interact", "transition")
+from srwm.vocab import PHASES
 APPROACH, GRASP, TRANSPORT, ALIGN, RELEASE, COMPLETE, INTERACT, TRANSITION = range(len(PHASES))
 
 # from-phase -> phases it may go to next (staying is always legal).

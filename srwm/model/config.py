@@ -17,21 +17,7 @@ import dataclasses
 from types import MappingProxyType
 from dataclasses import dataclass, field
 
-#: The phase vocabulary, in label-id order (DESIGN §5). The head size is
-#: ``ModelConfig.num_phases`` and may exceed ``len(PHASES)``.
-PHASES: tuple[str, ...] = (
-    "approach",
-    "grasp",
-    "transport",
-    "align",
-    "release",
-    "complete",
-    "interact",
-    "transition",
-)
-
-#: Names of the five non-exchangeable predictive state components, in order.
-ROLES: tuple[str, ...] = ("gripper", "target", "goal", "relation", "phase")
+from srwm.vocab import PHASES, ROLES  # noqa: F401  (re-exported: the head sizes read them)
 
 
 @dataclass
@@ -190,7 +176,7 @@ def cpu_config() -> ModelConfig:
     return ModelConfig(
         name="cpu",
         d_model=64,
-        chunk_len=8,
+        chunk_len=16,  # 20 Hz control steps, as paper (0.8 s); J = 4 segments of 4 steps = 2 frames at 10 fps
         num_segments=4,
         history=2,
         backbone=BackboneConfig(

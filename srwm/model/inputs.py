@@ -9,9 +9,31 @@ from __future__ import annotations
 
 from dataclasses import dataclass, fields, replace
 
+import cv2
+import numpy as np
 import torch
 
 CAMERA_KEYS = ("observation.images.image", "observation.images.image2")
+
+
+def prepare_images(frames: np.ndarray, size: int) -> torch.Tensor:
+    """Stored or live camera frames (..., H, W, 3) uint8 -> (..., 3, size, size) uint8.
+
+    The one resize both the training windows and the closed-loop evaluator use, so a
+    policy sees the same pixels in both: area interpolation when shrinking (no
+    aliasing), bilinear when growing; orientation is left as given (frames are
+    stored, and must be fed, rotated as LeRobot's LIBERO data, see datasets.schema).
+    """
+    frames = np.asarray(frames)
+    if frames.dtype != np.uint8 or frames.shape[-1] != 3:
+        raise ValueError(f"prepare_images wants (..., H, W, 3) uint8 frames, got {frames.shape} {frames.dtype}")
+    lead, (h, w) = frames.shape[:-3], frames.shape[-3:-1]
+    flat = frames.reshape(-1, h, w, 3)
+    if (h, w) != (size, size):
+        interp = cv2.INTER_AREA if h > size else cv2.INTER_LINEAR
+        flat = np.stack([cv2.resize(f, (size, size), interpolation=interp) for f in flat])
+    out = torch.from_numpy(np.ascontiguousarray(flat)).permute(0, 3, 1, 2)
+    return out.reshape(*lead, 3, size, size)
 
 
 @dataclass

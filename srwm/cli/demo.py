@@ -30,7 +30,7 @@ def main(argv: list[str] | None = None) -> int:
     from srwm.datasets.manifest import load_manifest
     from srwm.datasets.writer import build_dataset
     from srwm.labeling.bddl import parse_bddl
-    from srwm.labeling.cli import format_taskspec
+    from srwm.cli.label import format_taskspec
     from srwm.labeling.fixtures import resolve_fixture_joints
     from srwm.labeling.rollout_demo import run_demo_rollout
     from srwm.labeling.sim.env import task_ref
