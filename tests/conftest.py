@@ -19,3 +19,17 @@ def bddl_root() -> Path:
     root = Path(spec.submodule_search_locations[0]) / "libero" / "bddl_files"
     assert root.is_dir(), f"LIBERO BDDL files not found under {root}"
     return root
+
+
+@pytest.fixture(scope="session")
+def smoke_dataset(tmp_path_factory) -> Path:
+    """`data_manifests/smoke.toml` built once per test session (real simulator, real LeRobot v3 dataset).
+
+    Shared by the dataset, windows, training and evaluation tests so the suite builds it once.
+    """
+    from srwm.datasets.manifest import load_manifest
+    from srwm.datasets.writer import build_dataset
+
+    out = tmp_path_factory.mktemp("smoke_session") / "smoke"
+    build_dataset(load_manifest(Path(__file__).resolve().parents[1] / "data_manifests" / "smoke.toml"), out, log=lambda *a: None)
+    return out
