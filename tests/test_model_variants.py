@@ -93,7 +93,7 @@ def _break_zero_init(model):
     """AdaLN-zero and zero gates make some gradients exactly zero at init; perturb them."""
     with torch.no_grad():
         for name, p in model.named_parameters():
-            if ".ada." in name or "final_ada" in name or "instruction_type" in name:
+            if ".ada." in name or "final_ada" in name or "instruction_type" in name or "leaf_out" in name:
                 p.normal_(0, 0.02)
 
 

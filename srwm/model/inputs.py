@@ -49,6 +49,7 @@ class ModelInputs:
     negative_actions: torch.Tensor | None = None  # (B, Nn, H, 7) hard negatives (training)
     proposals: torch.Tensor | None = None  # (B, T, V, Pn, Hm, Wm) optional mask proposals in [0, 1]
     proposal_mask: torch.Tensor | None = None  # (B, T, V, Pn) bool, True = proposal present
+    leaf_mask: torch.Tensor | None = None  # (B, L_max) bool, True = a real goal leaf of the task (None = all)
 
     @property
     def batch_size(self) -> int:
@@ -67,7 +68,7 @@ class ModelInputs:
         ``observation.images.*`` (B, T, 3, H, W) are stacked in ``camera_keys`` order;
         ``observation.state`` (B, T, 8); ``instruction_ids`` / ``instruction_mask``;
         optional ``action`` (B, H, 7), ``past_action``, ``future.observation.images.*``,
-        ``future.observation.state``, ``negative_action``, ``proposals``, ``proposal_mask``.
+        ``future.observation.state``, ``negative_action``, ``proposals``, ``proposal_mask``, ``leaf_mask``.
         """
         images = torch.stack([d[k] for k in camera_keys], dim=2)
         future = None
@@ -85,6 +86,7 @@ class ModelInputs:
             negative_actions=d.get("negative_action"),
             proposals=d.get("proposals"),
             proposal_mask=d.get("proposal_mask"),
+            leaf_mask=None if d.get("leaf_mask") is None else d["leaf_mask"].bool(),
         )
 
 
@@ -113,6 +115,8 @@ def random_inputs(
         instruction_ids=ids,
         instruction_mask=mask,
     )
+    inp.leaf_mask = torch.ones(b, config.max_leaves, dtype=torch.bool)
+    inp.leaf_mask[:, 2:] = False  # two real goal leaves, the rest padding
     if num_proposals:
         inp.proposals = (torch.rand(b, t, v, num_proposals, 16, 16, generator=g) > 0.7).float()
         inp.proposal_mask = torch.rand(b, t, v, num_proposals, generator=g) > 0.2

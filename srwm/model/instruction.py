@@ -47,6 +47,13 @@ class InstructionVocabulary:
     def __len__(self) -> int:
         return len(self.words)
 
+    def check_fits(self, cfg: InstructionConfig) -> None:
+        """Raise when this vocabulary has more words than the model's embedding table."""
+        if len(self.words) > cfg.vocab_size:
+            raise ValueError(
+                f"instruction vocabulary has {len(self.words)} words > config.instruction.vocab_size={cfg.vocab_size}"
+            )
+
     def encode(self, texts, max_tokens: int, device=None) -> tuple[torch.Tensor, torch.Tensor]:
         """list[str] -> ids (B, L) int64 and mask (B, L) bool (True = real token)."""
         index = {w: i for i, w in enumerate(self.words)}
@@ -63,12 +70,22 @@ class InstructionEncoder(nn.Module):
 
     def __init__(self, cfg: InstructionConfig, dim: int):
         super().__init__()
+        self.vocab_size = cfg.vocab_size
+        self.max_tokens = cfg.max_tokens
         self.embed = nn.Embedding(cfg.vocab_size, dim, padding_idx=0)
         self.pos = nn.Parameter(torch.randn(1, cfg.max_tokens, dim) * 0.02)
         self.blocks = nn.ModuleList([Block(dim, cfg.heads) for _ in range(cfg.depth)])
         self.norm = nn.LayerNorm(dim)
 
     def forward(self, ids: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        # an out-of-range id would index past the embedding (an opaque device-side assert on GPU)
+        if ids.numel() and (int(ids.max()) >= self.vocab_size or int(ids.min()) < 0):
+            raise ValueError(
+                f"instruction ids span [{int(ids.min())}, {int(ids.max())}] but config.instruction.vocab_size="
+                f"{self.vocab_size}: the vocabulary does not fit this model config"
+            )
+        if ids.shape[1] > self.max_tokens:
+            raise ValueError(f"{ids.shape[1]} instruction tokens > config.instruction.max_tokens={self.max_tokens}")
         x = self.embed(ids) + self.pos[:, : ids.shape[1]]
         for blk in self.blocks:
             x = blk(x, key_mask=mask)

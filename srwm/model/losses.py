@@ -92,16 +92,22 @@ def sigreg(
     return stat.mean()
 
 
-def lewm_loss(pred, target, latents, lambda_sig: float = 0.09, mask=None, num_projections: int = 1024, generator=None):
+def lewm_loss(pred, target, latents, lambda_sig: float = 0.09, mask=None, num_projections: int = 1024, generator=None, sigreg_fn=None):
     """L_LeWM = MSE(pred, target) + lambda_SIG * SIGReg(latents per time step).
 
     Defaults are LeWM's training config: lambda_SIG = 0.09, 1024 projections, 17 knots.
 
     pred, target: (B, T', D); latents: (B, T, D); mask: (B, T') over predicted steps.
+    sigreg_fn: optional callable (T, B, D) -> scalar replacing the local ``sigreg`` (the
+    trainer passes the global, all-rank version, ``srwm.train.sigreg_dist``).
     """
     keep = _mask_like(None if mask is None else mask[..., None], pred)
     mse = masked_mean(F.mse_loss(_safe(pred, keep), _safe(target, keep), reduction="none"), keep)
-    return mse + lambda_sig * sigreg(rearrange(latents, "b t d -> t b d"), num_projections, generator=generator)
+    if lambda_sig == 0.0:
+        return mse
+    per_step = rearrange(latents, "b t d -> t b d")
+    reg = sigreg_fn(per_step) if sigreg_fn is not None else sigreg(per_step, num_projections, generator=generator)
+    return mse + lambda_sig * reg
 
 
 # 2. role binding
@@ -245,6 +251,8 @@ class LossWeights:
     beta_tr: float = 1.0
     beta_f: float = 1.0
     margin: float = 0.5
+    #: weight of the semantic terms on executed negatives' counterfactual outcome labels (0 = off)
+    counterfactual: float = 1.0
 
 
 #: The three groups of eq. (total-loss) and the named terms in each (appendix "Grouped Objective").
@@ -277,7 +285,62 @@ def _label(labels, key):
     return labels.get(key), labels.get(f"mask.{key}")
 
 
-def srwm_objective(outputs: dict, labels: dict, weights: LossWeights | None = None, role_names=None) -> tuple[torch.Tensor, dict]:
+SEMANTIC_TERMS = GROUPS["sem"]
+
+
+def semantic_terms(h: dict, labels: dict, w: LossWeights, zero: torch.Tensor, prefix: str = "") -> dict[str, torch.Tensor]:
+    """The five semantic losses of head logits over boundaries 1..J (h: (N, J, ...), phase_valid
+    (N, J)) against ``labels[prefix + key]`` with masks ``labels["mask." + prefix + key]``."""
+
+    def lab(key):
+        return labels.get(prefix + key)
+
+    def msk(key):
+        return labels.get(f"mask.{prefix}{key}")
+
+    def have(*keys):
+        return all(prefix + k in labels for k in keys)
+
+    t = {}
+    t["contact"] = (
+        contact_loss(h["contact"], h["grasp"], lab("contact"), lab("grasp"), msk("contact"), msk("grasp"))
+        if have("contact", "grasp") else zero
+    )
+    t["predicate"] = (
+        predicate_loss(h["establish"], lab("establish"), msk("establish"), h["conjunction"], lab("conjunction"), msk("conjunction"), w.beta_conj)
+        if have("establish", "conjunction") else zero
+    )
+    t["preserve"] = preserve_loss(h["preserve"], lab("preserve"), msk("preserve")) if have("preserve") else zero
+    t["phase"] = (
+        phase_loss(h["phase"], lab("phase"), msk("phase"), h["phase_valid"], lab("phase_valid"), msk("phase_valid"), w.beta_tr)
+        if have("phase", "phase_valid") else zero
+    )
+    t["fixture"] = (
+        fixture_loss(h["fixture_state"], lab("fixture_state"), h["fixture_joint"], lab("fixture_joint"), msk("fixture_state"), w.beta_f, msk("fixture_joint"))
+        if have("fixture_state", "fixture_joint") else zero
+    )
+    return t
+
+
+def counterfactual_terms(negative_heads: dict, labels: dict, w: LossWeights, zero: torch.Tensor) -> dict[str, torch.Tensor]:
+    """Semantic losses of the negatives' rollouts against their EXECUTED outcomes.
+
+    negative_heads: (B, Nn, J+1, ...) logits (phase_valid (B, Nn, J)); labels ``negative.<key>``
+    (B, Nn, J, ...) with ``mask.negative.<key>`` (0 for unexecuted or padded negatives). A
+    negative that was never executed has no outcome, so it contributes nothing here.
+    """
+    h = {}
+    for k, v in negative_heads.items():
+        v = v if k == "phase_valid" else v[:, :, 1:]
+        h[k] = rearrange(v, "b n ... -> (b n) ...")
+    flat = {}
+    for k, v in labels.items():
+        if (k.startswith("negative.") or k.startswith("mask.negative.")) and torch.is_tensor(v) and v.dim() >= 3:
+            flat[k] = rearrange(v, "b n ... -> (b n) ...")
+    return semantic_terms(h, flat, w, zero, prefix="negative.")
+
+
+def srwm_objective(outputs: dict, labels: dict, weights: LossWeights | None = None, role_names=None, sigreg_fn=None) -> tuple[torch.Tensor, dict]:
     """Total loss and a dict of its eleven named terms (``TERMS``, unweighted) plus the three
     weighted group sums ``group.rep`` / ``group.sem`` / ``group.policy``, from ``WorldModel.forward``.
 
@@ -286,12 +349,17 @@ def srwm_objective(outputs: dict, labels: dict, weights: LossWeights | None = No
     fixture_state, fixture_joint: (B, J, F). Role binding (optional): ``target_patch`` /
     ``goal_patch`` (B, V*P) footprint distributions and ``target_center`` / ``goal_center``
     (B, V, 2) normalised centres, with masks (B,). Missing labels give a zero term.
+    ``mask.negative`` (B, Nn) restricts the ranking loss to outcome-differing negatives.
+    With ``outputs["negative_heads"]`` and ``negative.<key>`` labels, the semantic terms of the
+    executed negatives' counterfactual outcomes are added as ``cf.<term>`` / ``group.cf``
+    (weight ``weights.counterfactual`` inside the semantic group weight).
+    sigreg_fn: see ``lewm_loss``.
     """
     w = weights or LossWeights()
     h = {k: (v[:, 1:] if k != "phase_valid" else v) for k, v in outputs["heads"].items()}
     zero = outputs["fm_velocity"].sum() * 0.0
     terms: dict[str, torch.Tensor] = {}
-    terms["lewm"] = lewm_loss(outputs["lewm_pred"], outputs["lewm_target"], outputs["lewm_latents"], w.sig)
+    terms["lewm"] = lewm_loss(outputs["lewm_pred"], outputs["lewm_target"], outputs["lewm_latents"], w.sig, sigreg_fn=sigreg_fn)
     terms["role"] = zero
     if role_names is not None and "role_patch_attention" in outputs:
         pa, geo, ms, ts, tg, tgt_geo = [], [], [], [], [], []
@@ -312,33 +380,7 @@ def srwm_objective(outputs: dict, labels: dict, weights: LossWeights | None = No
             )
     terms["dyn"] = dynamics_loss(outputs["dyn_pred"], outputs["dyn_target"], None, w.beta_dyn)
 
-    def have(*keys):
-        return all(k in labels for k in keys)
-
-    terms["contact"] = (
-        contact_loss(h["contact"], h["grasp"], labels["contact"], labels["grasp"], labels.get("mask.contact"), labels.get("mask.grasp"))
-        if have("contact", "grasp")
-        else zero
-    )
-    terms["predicate"] = (
-        predicate_loss(
-            h["establish"], labels["establish"], labels.get("mask.establish"),
-            h["conjunction"], labels["conjunction"], labels.get("mask.conjunction"), w.beta_conj,
-        )
-        if have("establish", "conjunction")
-        else zero
-    )
-    terms["preserve"] = preserve_loss(h["preserve"], labels["preserve"], labels.get("mask.preserve")) if have("preserve") else zero
-    terms["phase"] = (
-        phase_loss(h["phase"], labels["phase"], labels.get("mask.phase"), h["phase_valid"], labels["phase_valid"], labels.get("mask.phase_valid"), w.beta_tr)
-        if have("phase", "phase_valid")
-        else zero
-    )
-    terms["fixture"] = (
-        fixture_loss(h["fixture_state"], labels["fixture_state"], h["fixture_joint"], labels["fixture_joint"], labels.get("mask.fixture_state"), w.beta_f, labels.get("mask.fixture_joint"))
-        if have("fixture_state", "fixture_joint")
-        else zero
-    )
+    terms.update(semantic_terms(h, labels, w, zero))
     terms["act"] = flow_matching_loss(outputs["fm_velocity"], outputs["fm_target"], outputs["fm_act_mask"])
     terms["shuf"] = ranking_loss(outputs["score_pos"], outputs["score_neg"], w.margin, labels.get("mask.negative"))
     terms["suffix"] = suffix_inpainting_loss(outputs["fm_velocity"], outputs["fm_target"], outputs["fm_suffix_mask"])
@@ -351,5 +393,13 @@ def srwm_objective(outputs: dict, labels: dict, weights: LossWeights | None = No
         groups[g] = sum((lam[k] * terms[k] for k in names if lam[k] != 0.0), zero)
     total = sum((getattr(w, g) * v for g, v in groups.items() if getattr(w, g) != 0.0), zero)
     terms.update({f"group.{g}": v for g, v in groups.items()})
+    neg_heads = outputs.get("negative_heads")
+    if w.counterfactual != 0.0 and neg_heads and neg_heads["contact"].shape[1] > 0 and any(k.startswith("negative.") for k in labels):
+        cf = counterfactual_terms(neg_heads, labels, w, zero)
+        terms.update({f"cf.{k}": v for k, v in cf.items()})
+        cf_sum = sum((lam[k] * cf[k] for k in SEMANTIC_TERMS if lam[k] != 0.0), zero)
+        terms["group.cf"] = cf_sum
+        if w.sem != 0.0:
+            total = total + w.sem * w.counterfactual * cf_sum
     return total, terms
 

@@ -4,7 +4,11 @@ Five separately parameterised, non-exchangeable queries bind exchangeable soft
 entities: b_{r,n} = softmax_n(q_r . k(e_n) / sqrt(d) + u_r . g_n), z_r = sum_n b_{r,n} v(e_n).
 
 * gripper: query from proprioception;
-* target / goal: queries pooled from the instruction tokens (separate pools);
+* target / goal: queries pooled from the instruction tokens (separate pools); in
+  multi-leaf tasks they also follow the active goal leaf: each frame's global
+  latent attends over the task's real leaf embeddings (padded leaves masked) and
+  the attended leaf is added to the query, so "put A in B, then C on D" can move
+  the target from A to C as the scene progresses;
 * relation: query from gripper-target and target-goal interaction features
   (role states and bound geometries);
 * phase: query from the role history over the last ``history`` frames.
@@ -38,6 +42,7 @@ class RoleState:
     binding: torch.Tensor  # (B, T, R, N) binding weights, rows sum to 1
     geometry: torch.Tensor  # (B, T, R, 5V) binding-weighted entity geometry
     patch_attention: torch.Tensor  # (B, T, R, V*P) role attention over patches (b @ entity attention)
+    active_leaf: torch.Tensor | None = None  # (B, T, L) leaf attention of the target/goal queries
 
 
 class RoleBinder(nn.Module):
@@ -72,6 +77,16 @@ class RoleBinder(nn.Module):
             if r in self.roles:
                 self.add_module(f"{r}_pool", AttentionPool(dim, heads))
                 self.add_module(f"{r}_query", MLP(dim, dim, dim))
+        if "target" in self.roles or "goal" in self.roles:
+            # active-leaf readout: the frame latent queries the leaf embeddings; per-role output
+            # projections start at zero so an untrained binder equals the instruction-only query
+            self.leaf_norm = nn.LayerNorm(dim)
+            self.leaf_frame = nn.Linear(dim, dim)
+            self.leaf_key = nn.Linear(dim, dim)
+            self.leaf_out = nn.ModuleDict({r: nn.Linear(dim, dim) for r in ("target", "goal") if r in self.roles})
+            for lin in self.leaf_out.values():
+                nn.init.zeros_(lin.weight)
+                nn.init.zeros_(lin.bias)
         if "relation" in self.roles:
             self.relation_query = MLP(4 * dim + 2 * geom_dim, 2 * dim, dim)
         if "phase" in self.roles:
@@ -102,13 +117,31 @@ class RoleBinder(nn.Module):
         bias = self.history_age_bias[age.clamp(0, w - 1)].masked_fill(~allowed, float("-inf"))
         return q + self.history_attn(q, keys, bias=bias[None, None])
 
+    def _active_leaf(self, leaves, leaf_mask, frame_context, pooled):
+        """leaves (B, L, D), leaf_mask (B, L) bool or None, frame_context (B, T, D), pooled (B, D)
+        -> attended leaf (B, T, D) and weights (B, T, L) over the real leaves."""
+        q = self.leaf_frame(self.leaf_norm(frame_context + pooled[:, None]))
+        k = self.leaf_key(leaves)
+        logits = torch.einsum("btd,bld->btl", q, k) * self.dim**-0.5
+        if leaf_mask is not None:
+            m = leaf_mask.bool()
+            m = torch.where(m.any(-1, keepdim=True), m, torch.ones_like(m))  # no real leaf: attend to all
+            logits = logits.masked_fill(~m[:, None], float("-inf"))
+        w = logits.softmax(-1)
+        return torch.einsum("btl,bld->btd", w, leaves), w
+
     def forward(
         self,
         entities: SoftEntities,
         proprio: torch.Tensor,
         instruction: torch.Tensor | None = None,
         instruction_mask: torch.Tensor | None = None,
+        leaves: torch.Tensor | None = None,
+        leaf_mask: torch.Tensor | None = None,
+        frame_context: torch.Tensor | None = None,
     ) -> RoleState:
+        """leaves (B, L, D) leaf embeddings, leaf_mask (B, L) and frame_context (B, T, D) (the frame's
+        global latent) are optional: with them the target/goal queries follow the active leaf."""
         b, t = proprio.shape[:2]
         flat = entities.map(lambda x: rearrange(x, "b t n d -> (b t) n d"))
         e = self.norm_e(flat.vector)
@@ -116,6 +149,7 @@ class RoleBinder(nn.Module):
         geom, att = flat.geometry, flat.attention
         bt = k.shape[0]
         out: dict[str, tuple] = {}
+        active = None
         if "gripper" in self.roles:
             q = self.base["gripper"] + self.proprio(rearrange(proprio, "b t s -> (b t) s"))
             out["gripper"] = self._bind("gripper", q, k, v, geom, att)
@@ -124,6 +158,9 @@ class RoleBinder(nn.Module):
                 pooled = getattr(self, f"{r}_pool")(instruction, instruction_mask)[:, 0]
                 q = self.base[r] + getattr(self, f"{r}_query")(pooled)
                 q = repeat(q, "b d -> (b t) d", t=t)
+                if leaves is not None and frame_context is not None:
+                    leaf, active = self._active_leaf(leaves, leaf_mask, frame_context, pooled)
+                    q = q + rearrange(self.leaf_out[r](leaf), "b t d -> (b t) d")
                 out[r] = self._bind(r, q, k, v, geom, att)
         if "relation" in self.roles:
             zero_d = k.new_zeros(bt, self.dim)
@@ -141,4 +178,4 @@ class RoleBinder(nn.Module):
             out["phase"] = self._bind("phase", q, k, v, geom, att)
         stack = [torch.stack([out[r][i] for r in self.roles], dim=1) for i in range(4)]
         tokens, binding, geometry, patch = (rearrange(x, "(b t) r d -> b t r d", b=b) for x in stack)
-        return RoleState(tokens=tokens, binding=binding, geometry=geometry, patch_attention=patch)
+        return RoleState(tokens=tokens, binding=binding, geometry=geometry, patch_attention=patch, active_leaf=active)

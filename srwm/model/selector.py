@@ -24,22 +24,52 @@ def _binary_entropy(p: torch.Tensor) -> torch.Tensor:
     return -(p * p.log() + (1 - p) * (1 - p).log()) / math.log(2.0)
 
 
-def predictive_uncertainty(heads: dict[str, torch.Tensor]) -> torch.Tensor:
+def _leaf_weights(leaf_mask: torch.Tensor | None, like: torch.Tensor) -> torch.Tensor:
+    """(..., L) leaf mask (or None = every leaf real) -> float weights broadcast to ``like`` (..., M, L)."""
+    if leaf_mask is None:
+        return torch.ones_like(like)
+    return leaf_mask[..., None, :].to(like.dtype).expand_as(like)
+
+
+def _as_candidate_mask(leaf_mask: torch.Tensor | None, heads: dict[str, torch.Tensor]) -> torch.Tensor | None:
+    """A per-sample leaf mask (B, L) for heads (B, K, M, L) -> (B, 1, L); other shapes pass through."""
+    if leaf_mask is None:
+        return None
+    leaf_mask = leaf_mask.bool()
+    if leaf_mask.dim() == heads["establish"].dim() - 1:
+        return leaf_mask
+    if leaf_mask.dim() == heads["establish"].dim() - 2:
+        return leaf_mask[:, None]
+    raise ValueError(f"leaf_mask {tuple(leaf_mask.shape)} does not fit heads {tuple(heads['establish'].shape)}")
+
+
+def predictive_uncertainty(heads: dict[str, torch.Tensor], leaf_mask: torch.Tensor | None = None) -> torch.Tensor:
     """u_k: mean normalised entropy of the predicted semantics over boundaries 1..J: (..., M, ...) -> (...), in [0, 1].
 
+    leaf_mask (..., L) bool: per-leaf heads (establish, preserve, fixture_state) are
+    averaged over the task's real goal leaves only, so padded leaf slots (whose
+    outputs nothing supervises) cannot make a candidate look uncertain.
     The paper names u_k "predictive uncertainty" without a formula; this is the
     single-pass choice (no ensemble or sampling), so scoring costs one rollout per candidate.
     """
-    parts = []
+    parts, weights = [], []
     for key in ("contact", "grasp", "conjunction"):
-        parts.append(_binary_entropy(torch.sigmoid(heads[key][..., 1:])).unsqueeze(-1))
+        e = _binary_entropy(torch.sigmoid(heads[key][..., 1:])).unsqueeze(-1)
+        parts.append(e)
+        weights.append(torch.ones_like(e))
     for key in ("establish", "preserve", "fixture_state"):
-        parts.append(_binary_entropy(torch.sigmoid(heads[key][..., 1:, :])))
-    parts.append(_binary_entropy(torch.sigmoid(heads["phase_valid"])).unsqueeze(-1))
+        e = _binary_entropy(torch.sigmoid(heads[key][..., 1:, :]))
+        parts.append(e)
+        weights.append(_leaf_weights(leaf_mask, e))
+    e = _binary_entropy(torch.sigmoid(heads["phase_valid"])).unsqueeze(-1)
+    parts.append(e)
+    weights.append(torch.ones_like(e))
     logp = heads["phase"][..., 1:, :].log_softmax(-1)
-    ent = -(logp.exp() * logp).sum(-1) / math.log(logp.shape[-1])
-    parts.append(ent.unsqueeze(-1))
-    return torch.cat(parts, dim=-1).mean(dim=(-1, -2))
+    ent = (-(logp.exp() * logp).sum(-1) / math.log(logp.shape[-1])).unsqueeze(-1)
+    parts.append(ent)
+    weights.append(torch.ones_like(ent))
+    p, w = torch.cat(parts, dim=-1), torch.cat(weights, dim=-1)
+    return (p * w).sum(dim=(-1, -2)) / w.sum(dim=(-1, -2)).clamp_min(1.0)
 
 
 def earliest_violation(
@@ -126,9 +156,16 @@ class StageAwareSelector(nn.Module):
             nn.Linear(cfg.selector_hidden, 1),
         )
 
-    def features(self, heads: dict[str, torch.Tensor], uncertainty: torch.Tensor) -> torch.Tensor:
+    def features(self, heads: dict[str, torch.Tensor], uncertainty: torch.Tensor, leaf_mask: torch.Tensor | None = None) -> torch.Tensor:
+        """leaf_mask (..., L) bool: per-leaf probabilities of padded leaves are set to 0, so the
+        score never reads outputs of leaf slots the task does not have."""
         sig = torch.sigmoid
         phase = heads["phase"].softmax(-1)
+
+        def leaf(key):
+            p = sig(heads[key][..., 1:, :])
+            return rearrange(p * _leaf_weights(leaf_mask, p), "... m l -> ... (m l)")
+
         parts = [
             heads["stage"][..., 0, :],
             heads["stage"][..., -1, :],
@@ -136,22 +173,24 @@ class StageAwareSelector(nn.Module):
             phase[..., -1, :],
             sig(heads["contact"][..., 1:]),
             sig(heads["grasp"][..., 1:]),
-            rearrange(sig(heads["establish"][..., 1:, :]), "... m l -> ... (m l)"),
-            rearrange(sig(heads["preserve"][..., 1:, :]), "... m l -> ... (m l)"),
+            leaf("establish"),
+            leaf("preserve"),
             sig(heads["conjunction"][..., 1:]),
-            rearrange(sig(heads["fixture_state"][..., 1:, :]), "... m f -> ... (m f)"),
+            leaf("fixture_state"),
             sig(heads["phase_valid"]),
             uncertainty[..., None],
         ]
         return torch.cat(parts, dim=-1)
 
-    def forward(self, heads: dict[str, torch.Tensor]) -> torch.Tensor:
-        return self.mlp(self.features(heads, predictive_uncertainty(heads)))[..., 0]
+    def forward(self, heads: dict[str, torch.Tensor], leaf_mask: torch.Tensor | None = None) -> torch.Tensor:
+        """heads (B, K, M, ...), leaf_mask (B, L) or (B, K, L) bool -> scores (B, K)."""
+        lm = _as_candidate_mask(leaf_mask, heads)
+        return self.mlp(self.features(heads, predictive_uncertainty(heads, lm), lm))[..., 0]
 
     def select(self, heads: dict[str, torch.Tensor], leaf_mask: torch.Tensor | None = None) -> Selection:
-        u = predictive_uncertainty(heads)
-        scores = self.mlp(self.features(heads, u))[..., 0]
-        if leaf_mask is not None and leaf_mask.dim() == 2:
-            leaf_mask = leaf_mask[:, None]
-        j = earliest_violation(heads, self.threshold, leaf_mask)
+        """heads (B, K, M, ...), leaf_mask (B, L) bool (real goal leaves; None = all) -> Selection."""
+        lm = _as_candidate_mask(leaf_mask, heads)
+        u = predictive_uncertainty(heads, lm)
+        scores = self.mlp(self.features(heads, u, lm))[..., 0]
+        j = earliest_violation(heads, self.threshold, lm)
         return Selection(scores=scores, uncertainty=u, violation_segment=j, best=scores.argmax(-1))

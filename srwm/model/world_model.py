@@ -12,6 +12,12 @@ the semantic heads and the selector; only the state construction differs:
 Inference per replan: ``encode`` -> ``generate`` (K candidates) -> ``score``
 (rollout + heads + selector) -> ``repair`` if a violation is predicted.
 ``forward`` computes everything the eleven training losses need.
+
+Normalisation lives inside the model: every public method takes and returns RAW
+actions and proprioception; buffers set from the dataset's stats
+(``set_norm_stats``, the ``TrainingWindows.norm_stats`` format) z-score them on the
+way in and un-normalise generated chunks on the way out. The buffers are part of
+the state dict, so a checkpoint carries them.
 """
 
 from __future__ import annotations
@@ -34,6 +40,9 @@ from .inputs import ModelInputs
 from .instruction import InstructionEncoder
 from .roles import RoleBinder
 from .selector import StageAwareSelector
+
+#: smallest std used to normalise (a constant dimension, e.g. an unused gripper joint, stays finite)
+MIN_STD = 1e-2
 
 
 @dataclass
@@ -90,6 +99,43 @@ class WorldModel(nn.Module, abc.ABC):
             config.heads, config.num_segments, config.max_leaves, config.max_fixtures, config.num_phases
         )
         self.fm_head = FlowMatchingHead(config.flow, config.action_dim, config.chunk_len, d)
+        # identity until set_norm_stats: raw == normalised
+        self.register_buffer("action_mean", torch.zeros(config.action_dim))
+        self.register_buffer("action_std", torch.ones(config.action_dim))
+        self.register_buffer("state_mean", torch.zeros(config.state_dim))
+        self.register_buffer("state_std", torch.ones(config.state_dim))
+
+    # ---- normalisation -------------------------------------------------------------------------
+    def set_norm_stats(self, stats: dict) -> None:
+        """stats: {"action": {"mean", "std", ...}, "observation.state": {...}} (lists of floats)."""
+        for key, prefix, dim in (("action", "action", self.config.action_dim), ("observation.state", "state", self.config.state_dim)):
+            if key not in stats:
+                raise ValueError(f"norm stats lack {key!r} (have {sorted(stats)})")
+            for stat in ("mean", "std"):
+                v = torch.as_tensor(stats[key][stat], dtype=torch.float32).flatten()
+                if v.numel() != dim:
+                    raise ValueError(f"norm stats {key}.{stat} has {v.numel()} values, the model wants {dim}")
+                if not bool(torch.isfinite(v).all()):
+                    raise ValueError(f"norm stats {key}.{stat} are not finite: {v.tolist()}")
+                buf = getattr(self, f"{prefix}_{stat}")
+                buf.copy_(v.clamp_min(MIN_STD) if stat == "std" else v)
+
+    def norm_stats(self) -> dict:
+        """The mean/std buffers in the ``set_norm_stats`` format."""
+        return {
+            "action": {"mean": self.action_mean.tolist(), "std": self.action_std.tolist()},
+            "observation.state": {"mean": self.state_mean.tolist(), "std": self.state_std.tolist()},
+        }
+
+    def normalize_actions(self, a: torch.Tensor | None) -> torch.Tensor | None:
+        """(..., A) raw -> normalised."""
+        return None if a is None else (a - self.action_mean.to(a.dtype)) / self.action_std.to(a.dtype)
+
+    def unnormalize_actions(self, a: torch.Tensor) -> torch.Tensor:
+        return a * self.action_std.to(a.dtype) + self.action_mean.to(a.dtype)
+
+    def normalize_state(self, x: torch.Tensor | None) -> torch.Tensor | None:
+        return None if x is None else (x - self.state_mean.to(x.dtype)) / self.state_std.to(x.dtype)
 
     def _init_entity_encoder(self, config: ModelConfig):
         """Patch projection, token augmentation and soft entity encoder shared by the
@@ -103,8 +149,9 @@ class WorldModel(nn.Module, abc.ABC):
 
     # ---- variant hooks -------------------------------------------------------------------------
     @abc.abstractmethod
-    def frame_states(self, bb: BackboneOutput, inputs_state, instruction, instruction_mask, proposals, proposal_mask, lambda_seg) -> FrameStates:
-        """Per-frame state tokens of the variant (roles, slots or the monolithic latent)."""
+    def frame_states(self, bb: BackboneOutput, inputs_state, instruction, instruction_mask, proposals, proposal_mask, lambda_seg, leaf_mask=None) -> FrameStates:
+        """Per-frame state tokens of the variant (roles, slots or the monolithic latent);
+        inputs_state is normalised proprioception (B, T, S), leaf_mask (B, L) the real goal leaves."""
 
     @abc.abstractmethod
     def predict_states(self, enc: Encoding, z0: torch.Tensor, actions: torch.Tensor):
@@ -120,10 +167,12 @@ class WorldModel(nn.Module, abc.ABC):
         return self.instruction(ids, mask), mask.bool()
 
     def embed_past_actions(self, past_actions: torch.Tensor | None, b: int, t: int, like: torch.Tensor) -> torch.Tensor:
-        """(B, T-1, segment_len, A) or None (zeros) -> (B, T-1, D_backbone)."""
+        """Raw (B, T-1, segment_len, A) or None (zeros after normalisation) -> (B, T-1, D_backbone)."""
         if past_actions is None:
-            past_actions = like.new_zeros(b, t - 1, self.config.segment_len, self.config.action_dim)
-        return self.backbone.action_embedder(past_actions.to(like.dtype))
+            past = like.new_zeros(b, t - 1, self.config.segment_len, self.config.action_dim)
+        else:
+            past = self.normalize_actions(past_actions.to(like.dtype))
+        return self.backbone.action_embedder(past)
 
     def _encoding(self, frames: FrameStates, latents, hist_act, instr, imask, t_index: int) -> Encoding:
         z = frames.tokens[:, t_index]
@@ -144,14 +193,15 @@ class WorldModel(nn.Module, abc.ABC):
         bb = self.backbone.encode(inputs.images)
         instr, imask = self.encode_instruction(inputs.instruction_ids, inputs.instruction_mask)
         frames = self.frame_states(
-            bb, inputs.state, instr, imask, inputs.proposals, inputs.proposal_mask, lambda_seg
+            bb, self.normalize_state(inputs.state), instr, imask, inputs.proposals, inputs.proposal_mask, lambda_seg,
+            inputs.leaf_mask,
         )
         hist_act = self.embed_past_actions(inputs.past_actions, b, t, bb.latent)
         return self._encoding(frames, bb.latent, hist_act, instr, imask, t - 1)
 
     # ---- prediction, semantics, selection ------------------------------------------------------
     def rollout(self, enc: Encoding, actions: torch.Tensor):
-        """actions (B, K, H, A) -> states (B, K, J+1, S, D) (index 0 = Z_t) and gates (B, K, J, S, D) or None."""
+        """NORMALISED actions (B, K, H, A) -> states (B, K, J+1, S, D) (index 0 = Z_t) and gates (B, K, J, S, D) or None."""
         b, k = actions.shape[:2]
         e = enc.expand(k)
         pred, gates = self.predict_states(e, e.z, rearrange(actions, "b k h a -> (b k) h a"))
@@ -169,14 +219,27 @@ class WorldModel(nn.Module, abc.ABC):
         return {name: rearrange(v, "(b k) ... -> b k ...", b=b) for name, v in out.items()}
 
     def score(self, enc: Encoding, actions: torch.Tensor, leaf_mask: torch.Tensor | None = None):
-        """actions (B, K, H, A) -> (Selection, heads, states)."""
-        states, _ = self.rollout(enc, actions)
+        """Raw actions (B, K, H, A), leaf_mask (B, L) bool (real goal leaves; padded leaves are
+        ignored by the selector, u_k and j_k) -> (Selection, heads, states)."""
+        states, _ = self.rollout(enc, self.normalize_actions(actions))
         heads = self.semantics(enc, states)
         return self.selector.select(heads, leaf_mask), heads, states
 
     def generate(self, enc: Encoding, num_candidates: int = 4, steps: int | None = None, seeds=None, prefix=None, prefix_mask=None):
-        """K chunks (B, K, H, A) from independent per-candidate noise, one batched FM call."""
-        return self.fm_head.sample(enc.cond, enc.cond_mask, num_candidates, steps, seeds, prefix, prefix_mask)
+        """K raw chunks (B, K, H, A) from independent per-candidate noise, one batched FM call.
+
+        prefix (B, H, A) or (B, K, H, A) raw, prefix_mask (B, H) / (B, K, H): pinned steps are
+        returned exactly as given (not through a normalise/un-normalise round trip)."""
+        norm_prefix = None if prefix is None else self.normalize_actions(prefix)
+        out = self.unnormalize_actions(
+            self.fm_head.sample(enc.cond, enc.cond_mask, num_candidates, steps, seeds, norm_prefix, prefix_mask)
+        )
+        if prefix is not None and prefix_mask is not None:
+            k = out.shape[1]
+            anchor = prefix if prefix.dim() == 4 else repeat(prefix, "b h a -> b k h a", k=k)
+            pm = prefix_mask if prefix_mask.dim() == 3 else repeat(prefix_mask, "b h -> b k h", k=k)
+            out = torch.where(pm.bool()[..., None], anchor.to(out.dtype), out)
+        return out
 
     def suffix_mask(self, violation_segment: torch.Tensor) -> torch.Tensor:
         """(B,) first violated segment j* -> prefix mask (B, H): True on the retained segments < j*."""
@@ -188,10 +251,12 @@ class WorldModel(nn.Module, abc.ABC):
         return self.generate(enc, num_candidates, steps, seeds, prefix=chunk, prefix_mask=self.suffix_mask(violation_segment))
 
     @torch.no_grad()
-    def replan(self, inputs: ModelInputs, num_candidates: int = 4, steps: int | None = None, seeds=None, lambda_seg=None) -> dict:
+    def replan(self, inputs: ModelInputs, num_candidates: int = 4, steps: int | None = None, seeds=None, lambda_seg=None, leaf_mask=None) -> dict:
+        """leaf_mask (B, L) bool defaults to ``inputs.leaf_mask``."""
+        leaf_mask = inputs.leaf_mask if leaf_mask is None else leaf_mask
         enc = self.encode(inputs, lambda_seg)
         cands = self.generate(enc, num_candidates, steps, seeds)
-        sel, heads, _ = self.score(enc, cands)
+        sel, heads, _ = self.score(enc, cands, leaf_mask)
         best = cands[torch.arange(cands.shape[0]), sel.best]
         return {"candidates": cands, "selection": sel, "heads": heads, "chunk": best}
 
@@ -206,6 +271,7 @@ class WorldModel(nn.Module, abc.ABC):
         seeds: torch.Tensor | None = None,
         repair_seeds: torch.Tensor | None = None,
         lambda_seg: float | None = None,
+        leaf_mask: torch.Tensor | None = None,
     ) -> dict:
         """One closed-loop replan (appendix algorithm "closed-loop selection and suffix repair").
 
@@ -213,11 +279,13 @@ class WorldModel(nn.Module, abc.ABC):
         otherwise pin the prefix before j* = j_k* (j* = 0, i.e. full resampling, when
         only the score is low), resample the suffix once and re-score it. Returns
         chunk (B, H, A), accepted (B,) bool (False = hand over to the safe fallback),
-        repaired (B,) bool, and the first-pass candidates / selection.
+        repaired (B,) bool, and the first-pass candidates / selection. Inputs and the chunk are
+        raw (un-normalised); leaf_mask (B, L) bool defaults to ``inputs.leaf_mask``.
         """
+        leaf_mask = inputs.leaf_mask if leaf_mask is None else leaf_mask
         enc = self.encode(inputs, lambda_seg)
         cands = self.generate(enc, num_candidates, steps, seeds)
-        sel, heads, _ = self.score(enc, cands)
+        sel, heads, _ = self.score(enc, cands, leaf_mask)
         idx = torch.arange(cands.shape[0], device=cands.device)
         best = cands[idx, sel.best]
         score, jk = sel.scores[idx, sel.best], sel.violation_segment[idx, sel.best]
@@ -230,7 +298,7 @@ class WorldModel(nn.Module, abc.ABC):
                 repair_seeds = default_seeds(cands.shape[0], 1, base_seed=1_000_003)
             jstar = torch.where(jk < none, jk, torch.zeros_like(jk))
             rep = self.repair(enc, best, jstar, 1, steps, repair_seeds)
-            rsel, _, _ = self.score(enc, rep)
+            rsel, _, _ = self.score(enc, rep, leaf_mask)
             ok = (rsel.scores[:, 0] >= eta) & (rsel.violation_segment[:, 0] == none)
             out["chunk"] = torch.where(needs[:, None, None], rep[:, 0], best)
             out["accepted"] = torch.where(needs, ok, torch.ones_like(ok))
@@ -240,22 +308,30 @@ class WorldModel(nn.Module, abc.ABC):
 
     # ---- training ------------------------------------------------------------------------------
     def forward(self, inputs: ModelInputs, repair_prob: float = 0.5, lambda_seg: float | None = None) -> dict:
-        """Training pass over history + future frames. Returns every tensor the eleven losses need:
+        """Training pass over history + future frames (raw actions and state; normalised here).
+        Returns every tensor the eleven losses need:
 
         lewm_pred / lewm_target (B, T+J-1, Db), lewm_latents (B, T+J, Db);
         dyn_pred / dyn_target (B, J, S, D) (target is the encoder's state on the observed future);
-        heads: dict (B, J+1, ...) for the expert chunk; score_pos (B,), score_neg (B, Nn);
-        fm_velocity / fm_target (B, H, A), fm_act_mask / fm_suffix_mask (B, H);
+        heads: dict (B, J+1, ...) for the expert chunk; negative_heads: dict (B, Nn, J+1, ...)
+        (for counterfactual labels of executed negatives); score_pos (B,), score_neg (B, Nn);
+        fm_velocity / fm_target (B, H, A) in normalised action units, fm_act_mask / fm_suffix_mask (B, H);
         role variants also: binding (B, R, N), role_patch_attention (B, R, V*P), role_geometry (B, R, 5V) at t.
         """
         cfg = self.config
-        if inputs.actions is None or inputs.future_images is None:
-            raise ValueError("training forward needs actions and future_images")
+        if inputs.actions is None or inputs.future_images is None or inputs.future_state is None:
+            missing = [n for n in ("actions", "future_images", "future_state") if getattr(inputs, n) is None]
+            raise ValueError(f"training forward needs {', '.join(missing)} (a missing future is an error, never a repeat)")
         b, t = inputs.images.shape[:2]
         j = cfg.num_segments
+        if inputs.future_state.shape[1] != j or inputs.future_images.shape[1] != j:
+            raise ValueError(
+                f"future_state / future_images have {inputs.future_state.shape[1]} / {inputs.future_images.shape[1]} "
+                f"boundaries, the model config has J={j}"
+            )
         images = torch.cat([inputs.images, inputs.future_images.to(inputs.images.dtype)], dim=1)
-        fstate = inputs.future_state if inputs.future_state is not None else inputs.state[:, -1:].expand(-1, j, -1)
-        state = torch.cat([inputs.state, fstate], dim=1)
+        state = self.normalize_state(torch.cat([inputs.state, inputs.future_state.to(inputs.state.dtype)], dim=1))
+        actions = self.normalize_actions(inputs.actions)
         proposals, pmask = inputs.proposals, inputs.proposal_mask
         if proposals is not None:
             if pmask is None:
@@ -265,12 +341,12 @@ class WorldModel(nn.Module, abc.ABC):
 
         bb = self.backbone.encode(images)
         instr, imask = self.encode_instruction(inputs.instruction_ids, inputs.instruction_mask)
-        frames = self.frame_states(bb, state, instr, imask, proposals, pmask, lambda_seg)
+        frames = self.frame_states(bb, state, instr, imask, proposals, pmask, lambda_seg, inputs.leaf_mask)
         hist_act = self.embed_past_actions(inputs.past_actions, b, t, bb.latent)
         enc = self._encoding(frames, bb.latent, hist_act, instr, imask, t - 1)
 
         # 1. LeWM objective, teacher-forced over the whole window
-        chunk_seg = rearrange(inputs.actions, "b (j s) a -> b j s a", j=j)
+        chunk_seg = rearrange(actions, "b (j s) a -> b j s a", j=j)
         act_emb = torch.cat([hist_act, self.backbone.action_embedder(chunk_seg)], dim=1)
         out = {
             "lewm_pred": self.backbone.predictor(bb.latent[:, :-1], act_emb),
@@ -279,20 +355,21 @@ class WorldModel(nn.Module, abc.ABC):
             "dyn_target": frames.tokens[:, t:],
         }
         # 2. rollouts of the expert chunk and the hard negatives, in one batch
-        acts = inputs.actions[:, None]
+        acts = actions[:, None]
         if inputs.negative_actions is not None:
-            acts = torch.cat([acts, inputs.negative_actions.to(acts.dtype)], dim=1)
+            acts = torch.cat([acts, self.normalize_actions(inputs.negative_actions.to(acts.dtype))], dim=1)
         states, gates = self.rollout(enc, acts)
         heads = self.semantics(enc, states)
-        scores = self.selector(heads)
+        scores = self.selector(heads, inputs.leaf_mask)
         out["dyn_pred"] = states[:, 0, 1:]
         out["heads"] = {k: v[:, 0] for k, v in heads.items()}
+        out["negative_heads"] = {k: v[:, 1:] for k, v in heads.items()}
         out["score_pos"] = scores[:, 0]
         out["score_neg"] = scores[:, 1:]
         if gates is not None:
             out["gates"] = gates[:, 0]
         # 3. flow matching, with suffix inpainting on a random subset of rows
-        a1 = inputs.actions
+        a1 = actions
         tau = torch.rand(b, device=a1.device, dtype=a1.dtype)
         eps = torch.randn_like(a1)
         repair_rows = torch.rand(b, device=a1.device) < repair_prob
@@ -338,18 +415,22 @@ class RoleStateModel(WorldModel):
         ents = self.entities(flat(tokens), flat(diff), flat(proposals), flat(proposal_mask), lambda_seg)
         return ents.map(lambda x: rearrange(x, "(b t) ... -> b t ...", b=b))
 
-    def frame_states(self, bb, state, instruction, instruction_mask, proposals, proposal_mask, lambda_seg):
+    def frame_states(self, bb, state, instruction, instruction_mask, proposals, proposal_mask, lambda_seg, leaf_mask=None):
         ents = self.soft_entities(bb, proposals, proposal_mask, lambda_seg)
-        roles = self.binder(ents, state, instruction, instruction_mask)
-        return FrameStates(
-            tokens=roles.tokens,
-            extras={
-                "binding": roles.binding,
-                "role_geometry": roles.geometry,
-                "role_patch_attention": roles.patch_attention,
-                "entity_confidence": ents.confidence[..., 0],
-            },
-        )
+        leaves = frame_ctx = None
+        if instruction is not None and ("target" in self.role_names or "goal" in self.role_names):
+            leaves = self.heads.leaf_context(state.shape[0], instruction, instruction_mask)
+            frame_ctx = self.latent_to_model(bb.latent)
+        roles = self.binder(ents, state, instruction, instruction_mask, leaves, leaf_mask, frame_ctx)
+        extras = {
+            "binding": roles.binding,
+            "role_geometry": roles.geometry,
+            "role_patch_attention": roles.patch_attention,
+            "entity_confidence": ents.confidence[..., 0],
+        }
+        if roles.active_leaf is not None:
+            extras["active_leaf"] = roles.active_leaf
+        return FrameStates(tokens=roles.tokens, extras=extras)
 
     def state_condition(self, z, history_latents):
         return z + self.role_embed
@@ -394,7 +475,7 @@ class SlotStateModel(WorldModel):
 
     soft_entities = RoleStateModel.soft_entities
 
-    def frame_states(self, bb, state, instruction, instruction_mask, proposals, proposal_mask, lambda_seg):
+    def frame_states(self, bb, state, instruction, instruction_mask, proposals, proposal_mask, lambda_seg, leaf_mask=None):
         """-> tokens (B, T, N, D), or (B, T, N + 1, D) with the instruction token last."""
         ents = self.soft_entities(bb, proposals, proposal_mask, lambda_seg)
         tokens = self.slot_proj(ents.vector)
@@ -418,7 +499,7 @@ class LatentStateModel(WorldModel):
         super().__init__(config, num_state_types=1)
         self.history_embed = nn.Parameter(torch.randn(config.history, config.d_model) * 0.02)
 
-    def frame_states(self, bb, state, instruction, instruction_mask, proposals, proposal_mask, lambda_seg):
+    def frame_states(self, bb, state, instruction, instruction_mask, proposals, proposal_mask, lambda_seg, leaf_mask=None):
         return FrameStates(tokens=self.latent_to_model(bb.latent)[:, :, None])
 
     def state_condition(self, z, history_latents):
