@@ -29,7 +29,7 @@ def subtree(model, root: int) -> list[int]:
     return out
 
 
-def _geom_local_points(model, g: int) -> np.ndarray | None:
+def geom_local_points(model, g: int) -> np.ndarray | None:
     t, s = mujoco.mjtGeom(int(model.geom_type[g])), model.geom_size[g]
     if t == mujoco.mjtGeom.mjGEOM_MESH:
         mid = model.geom_dataid[g]
@@ -70,7 +70,7 @@ class BodyCloud:
                 continue
             if collision_only and model.geom_contype[g] == 0 and model.geom_conaffinity[g] == 0:
                 continue
-            pts = _geom_local_points(model, g)
+            pts = geom_local_points(model, g)
             if pts is not None:
                 self.geoms.append(g)
                 self.local.append(pts)
@@ -140,3 +140,6 @@ def joint_range(sim, joint_name: str) -> tuple[float, float]:
     model, _ = raw(sim)
     j = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, joint_name)
     return float(model.jnt_range[j][0]), float(model.jnt_range[j][1])
+
+
+_geom_local_points = geom_local_points  # the old name

@@ -21,271 +21,30 @@ region (what LIBERO's `In` tests), the object clear of walls, floor and ceiling,
 an articulated container, clear of the door as it will be once shut (so the close step
 that follows can shut it); the hand clear of the container wherever it goes.
 
-Functions take the `Expert` instance; the skills are generators of actions like its own.
+Functions take the `Expert` instance (`ex`); the skills are generators of actions.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from srwm.labeling.sources import geometry as geo
-from srwm.labeling.sources.expert import CLOSE, GRIPPER_MAX_OPENING, OPEN, _rot
-
-Z = np.array([0.0, 0.0, 1.0])
-TILTS = (np.radians(45), np.radians(60), np.radians(30))  # hand pitch from vertical, preferred first
-PUSH_TILTS = (np.radians(60), np.radians(75))  # pushing: fingertips ahead, the hand well behind
-VOX = 0.005
-
-
-def _own_bodies(ex, goal: str) -> set[int]:
-    model, _ = geo.raw(ex.sim)
-    sid = model.site(ex.inner.object_sites_dict[goal].name).id
-    return set(geo.subtree(model, int(model.site_bodyid[sid])))
-
-
-def _ray(ex, start, direction, bodies: set[int], max_dist: float) -> float | None:
-    """Distance along a ray to the first collision geom of `bodies` (looking through all
-    else), or None within max_dist."""
-    import mujoco
-
-    model, data = geo.raw(ex.sim)
-    gid = np.zeros(1, np.int32)
-    p = np.asarray(start, dtype=float).copy()
-    d = np.asarray(direction, dtype=float)
-    gone = 0.0
-    for _ in range(16):
-        dist = mujoco.mj_ray(model, data, p, d, None, 1, -1, gid)
-        if dist < 0 or gone + dist > max_dist:
-            return None
-        g = int(gid[0])
-        gone += dist
-        if int(model.geom_bodyid[g]) in bodies and (model.geom_contype[g] or model.geom_conaffinity[g]):
-            return gone
-        p = p + d * (dist + 1e-4)
-        gone += 1e-4
-    return None
-
-
-def entry_side(ex, goal: str):
-    """How to get into region `goal` when its container closes it from above, else None.
-
-    Returns dict(u: (2,) horizontal entry direction (into the container), floor, ceil: z of
-    the container's floor and ceiling over the region centre, own: the container's bodies).
-    Closed above: a ray up from the region centre meets the container's own body (its site
-    body's subtree, so a drawer under a cabinet frame is not). Open side: of the container
-    frame's four horizontal axes, the ones along which rays from the region run out without
-    meeting it; the one facing the robot where several do.
-    """
-    if goal not in ex.inner.object_sites_dict:
-        return None
-    model, data = geo.raw(ex.sim)
-    c = ex.region_box(goal)[0]
-    own = _own_bodies(ex, goal)
-    up = _ray(ex, c, Z, own, 0.3)
-    down = _ray(ex, c, -Z, own, 0.3)
-    if up is None or down is None:
-        return None
-    ceil, floor = float(c[2] + up), float(c[2] - down)
-    mid = np.array([*c[:2], 0.5 * (floor + ceil)])
-    sid = model.site(ex.inner.object_sites_dict[goal].name).id
-    M = data.xmat[int(model.site_bodyid[sid])].reshape(3, 3)
-    base = np.array(ex.sim.data.get_body_xpos(ex.robot.robot_model.root_body))
-    best = None
-    for k in range(2):
-        ax = M[:, k] - Z * (M[:, k] @ Z)
-        if np.linalg.norm(ax) < 0.5:
-            continue
-        ax /= np.linalg.norm(ax)
-        for e in (ax, -ax):
-            side = np.array([-e[1], e[0], 0.0])
-            if all(_ray(ex, mid + side * o, e, own, 0.5) is None for o in (-0.02, 0.0, 0.02)):
-                facing = float(e[:2] @ (base[:2] - c[:2]))
-                if best is None or facing > best[0]:
-                    best = (facing, e)
-    if best is None:
-        return None
-    return dict(u=-best[1][:2], floor=floor, ceil=ceil, own=own)
-
-
-# ----------------------------------------------------------------- geometry helpers
-class _Occ:
-    """Occupancy of a point set on a voxel grid, grown by `grow` (a cube), for fast
-    clearance look-ups of many candidate poses."""
-
-    def __init__(self, pts, lo, hi, grow=0.01, vox=VOX):
-        self.lo, self.vox = np.asarray(lo, float), vox
-        self.n = np.ceil((np.asarray(hi) - self.lo) / vox).astype(int) + 1
-        g = np.zeros(self.n, bool)
-        if len(pts):
-            i = np.floor((pts - self.lo) / vox).astype(int)
-            ok = np.all((i >= 0) & (i < self.n), axis=1)
-            g[tuple(i[ok].T)] = True
-        k = int(round(grow / vox))
-        for ax in range(3):
-            h = g.copy()
-            for s in range(1, k + 1):
-                h[(slice(None),) * ax + (slice(s, None),)] |= g[(slice(None),) * ax + (slice(None, -s),)]
-                h[(slice(None),) * ax + (slice(None, -s),)] |= g[(slice(None),) * ax + (slice(s, None),)]
-            g = h
-        self.g = g
-
-    def hits(self, q) -> int:
-        return int(self.where(q).sum())
-
-    def where(self, q) -> np.ndarray:
-        """Occupied flags of points q (..., 3)."""
-        i = np.floor((np.asarray(q) - self.lo) / self.vox).astype(int)
-        ok = np.all((i >= 0) & (i < self.n), axis=-1)
-        out = np.zeros(ok.shape, bool)
-        out[ok] = self.g[tuple(i[ok].T)]
-        return out
-
-
-class _Scene:
-    """The container (dense points, a tight margin) and the rest of the scene (the expert's
-    clouds, a wider one) as one look-up."""
-
-    def __init__(self, *occs):
-        self.occs = occs
-
-    def hits(self, q) -> int:
-        return sum(o.hits(q) for o in self.occs)
-
-    def where(self, q) -> np.ndarray:
-        return np.logical_or.reduce([o.where(q) for o in self.occs])
-
-
-def _scene_occ(ex, name, own, lo, hi):
-    """Everything but the carried object and the robot, within lo..hi."""
-    rest = ex.obstacle_points(exclude=(name, *[n for n in ex.inner.fixtures_dict if ex.body_id(n) in own]))
-    rest = rest[np.all((rest >= lo) & (rest <= hi), axis=1)]
-    return _Scene(_Occ(_dense(ex, own), lo, hi, grow=0.005, vox=VOX / 2), _Occ(rest, lo, hi, grow=0.01))
-
-
-def _thin(p: np.ndarray, n: int) -> np.ndarray:
-    return p[:: max(1, len(p) // n)]
-
-
-def hand_local(ex) -> np.ndarray:
-    """Collision points of the hand, fingers and last link in the eef frame (cached)."""
-    if getattr(ex, "_side_hand", None) is None:
-        model, _ = geo.raw(ex.sim)
-        R, p = ex.eef_mat(), ex.eef_pos()
-        out = []
-        for b in range(model.nbody):
-            nm = model.body(b).name
-            if nm.startswith("gripper0_") or nm in ("robot0_right_hand", "robot0_link7"):
-                w = geo.BodyCloud(ex.sim, b, bodies=[b]).world(ex.sim)
-                if len(w):
-                    out.append((w - p) @ R)
-        ex._side_hand = _thin(np.concatenate(out), 1500)
-    return ex._side_hand
-
-
-def _dense(ex, bodies, step: float = 0.004) -> np.ndarray:
-    """Collision surface points of `bodies` in world coordinates, box faces on a grid `step`
-    apart (the expert's own clouds space them 1.5 cm, too coarse for a tight fit)."""
-    import mujoco
-
-    model, data = geo.raw(ex.sim)
-    out = []
-    for g in range(model.ngeom):
-        if int(model.geom_bodyid[g]) not in bodies or not (model.geom_contype[g] or model.geom_conaffinity[g]):
-            continue
-        if int(model.geom_type[g]) == int(mujoco.mjtGeom.mjGEOM_BOX):
-            h = model.geom_size[g]
-            ax = [np.linspace(-h[i], h[i], int(np.ceil(2 * h[i] / step)) + 1) for i in range(3)]
-            pts = []
-            for i in range(3):
-                j, k = [x for x in range(3) if x != i]
-                A, B = np.meshgrid(ax[j], ax[k], indexing="ij")
-                for sgn in (-1, 1):
-                    f = np.zeros((A.size, 3))
-                    f[:, i], f[:, j], f[:, k] = sgn * h[i], A.ravel(), B.ravel()
-                    pts.append(f)
-            pts = np.concatenate(pts)
-        else:
-            pts = geo._geom_local_points(model, g)
-            if pts is None:
-                continue
-        out.append(pts @ data.geom_xmat[g].reshape(3, 3).T + data.geom_xpos[g])
-    return np.concatenate(out) if out else np.zeros((0, 3))
-
-
-def _closed_part_points(ex, goal: str) -> np.ndarray:
-    """The container's articulated part (a door) as it will be once shut; empty if none."""
-    import mujoco
-
-    ent = ex.articulated_entity(goal)
-    if ent is None:
-        return np.zeros((0, 3))
-    jname, fobj = ex.articulation(ent)
-    q = geo.joint_qpos(ex.sim, jname)
-    qc = ex.q_goal(fobj, "closed", q)
-    pts = _dense(ex, {geo.joint_body(ex.sim, jname)})
-    anchor, axis = geo.joint_axis_world(ex.sim, jname)
-    model, _ = geo.raw(ex.sim)
-    jid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, jname)
-    if int(model.jnt_type[jid]) == int(mujoco.mjtJoint.mjJNT_SLIDE):
-        return pts + axis * (qc - q)
-    return (pts - anchor) @ _rot(axis, qc - q).T + anchor
-
-
-def _hand_frame(ex, u, tilt) -> np.ndarray:
-    """eef orientation pitched `tilt` from vertical toward u (fingers in and down), the
-    fingers closing across u (so the hand's long side lies along the opening)."""
-    a = np.array([*(u * np.sin(tilt)), -np.cos(tilt)])
-    return ex.frame_for_near(a, np.array([-u[1], u[0], 0.0]))
-
-
-def trailing_grasps(ex, name: str, u: np.ndarray) -> list[np.ndarray]:
-    """Pinch points on the part of the object farthest back along u (fingers closing across
-    u): a section that fits between the fingers, with nothing else of the object where the
-    open fingers come down; near its top, and lower down (which keeps the hand lower, under
-    a low ceiling). Empty when the trailing part is too wide."""
-    pts = ex.cloud(ex.body_id(name))
-    c = np.array([-u[1], u[0]])
-    s, l = pts[:, :2] @ u, pts[:, :2] @ c
-    band = s < float(s.min()) + 0.018
-    ztop, zlo = float(pts[band, 2].max()), float(pts[band, 2].min())
-    out = []
-    for zg in sorted({round(max(ztop - 0.022, zlo + 0.012), 3), round(max(0.5 * (ztop + zlo), zlo + 0.015), 3)},
-                     reverse=True):
-        sec = band & (pts[:, 2] > zg - 0.012) & (pts[:, 2] < zg + 0.012)
-        if sec.sum() < 2:
-            continue
-        lw = l[sec]
-        if lw.max() - lw.min() > GRIPPER_MAX_OPENING - 0.02:
-            continue
-        lc = 0.5 * float(lw.max() + lw.min())
-        sc = 0.5 * float(s[sec].min() + s[sec].max())
-        # the open fingers' path down: beside the section, level with and above it
-        side = (np.abs(l - lc) > 0.5 * (lw.max() - lw.min()) + 0.006) & (np.abs(l - lc) < 0.055)
-        if (side & (np.abs(s - sc) < 0.014) & (pts[:, 2] > zg - 0.02)).any():
-            continue
-        out.append(np.array([*(u * sc + c * lc), zg]))
-    return out
-
-
-def _grasp_clear(ex, name, q, R, support_z) -> bool:
-    """The pitched hand, at the pinch and on its way down to it, clear of everything but the
-    object and above the surface the object stands on."""
-    hand = hand_local(ex) @ R.T
-    lo, hi = q - 0.3, q + 0.3
-    obst = ex.obstacle_points(exclude=(name,))
-    obst = obst[np.all((obst >= lo) & (obst <= hi), axis=1)]
-    occ = _Occ(obst, lo, hi, grow=0.008)
-    return all(occ.hits(hand + p) == 0 and float((hand + p)[:, 2].min()) > support_z + 0.005
-               for p in (q, q - R[:, 2] * 0.07))
-
-
-def _fingertip(ex, R, u3) -> np.ndarray:
-    """Offset from the eef of the closed fingertips' leading edge along u3 (what pushes): its
-    lead along u3 and its height, centred between the fingers."""
-    h = hand_local(ex)
-    w = h[(np.abs(h[:, 0]) < 0.07) & (h[:, 2] > -0.015)] @ R.T
-    k = int(np.argmax(w @ u3))
-    return u3 * float(w[k] @ u3) + Z * float(w[k, 2])
+from srwm.labeling.sources.expert.config import CLOSE, OPEN
+from srwm.labeling.sources.expert.skills.side_geometry import (
+    Occ,
+    PUSH_TILTS,
+    TILTS,
+    VOX,
+    closed_part_points,
+    dense,
+    fingertip,
+    grasp_clear,
+    hand_frame,
+    hand_local,
+    scene_occ,
+    thin,
+    trailing_grasps,
+)
+from srwm.labeling.sources.expert.skills.side_geometry import entry_side  # noqa: F401  (callers read it here)
 
 
 def plan(ex, name: str, goal: str, info, off=None, R=None):
@@ -314,20 +73,20 @@ def plan(ex, name: str, goal: str, info, off=None, R=None):
     if off is None:
         for q in trailing_grasps(ex, name, u):
             for tilt in TILTS:
-                Rh = _hand_frame(ex, u, tilt)
-                if _grasp_clear(ex, name, q, Rh, org[2] + b_rel):
+                Rh = hand_frame(ex, u, tilt)
+                if grasp_clear(ex, name, q, Rh, org[2] + b_rel):
                     cands.append((q, Rh, q - org))
     else:
         cands.append((org + off, R, off))
     cen, _, half, _, _ = ex.region_box(goal)
     lo = np.array([*(cen[:2] - half - 0.25), floor - 0.05])
     hi = np.array([*(cen[:2] + half + 0.25), ceil + 0.2])
-    occ = _scene_occ(ex, name, info["own"], lo, hi)
-    occ_door = _Occ(_closed_part_points(ex, goal), lo, hi, grow=0.005, vox=VOX / 2)
-    body = _thin(rel[rel[:, 2] > b_rel + 0.012], 300)  # what must clear walls and ceiling
-    foot = _thin(rel, 300)
+    occ = scene_occ(ex, name, info["own"], lo, hi)
+    occ_door = Occ(closed_part_points(ex, goal), lo, hi, grow=0.005, vox=VOX / 2)
+    body = thin(rel[rel[:, 2] > b_rel + 0.012], 300)  # what must clear walls and ceiling
+    foot = thin(rel, 300)
     hand = hand_local(ex)
-    own_pts = _dense(ex, info["own"])
+    own_pts = dense(ex, info["own"])
     # the trailing face, low down: where the fingertips push
     s_rel = rel[:, :2] @ u
     zp = b_rel + min(0.035, 0.4 * (t_rel - b_rel))
@@ -353,7 +112,7 @@ def plan(ex, name: str, goal: str, info, off=None, R=None):
     depth = np.full(S.shape, -1.0)
     depth[final] = np.linalg.norm(good[:, None] - bad[None], axis=2).min(1) if len(bad) else 1.0
     score = np.where(final, np.minimum(depth, 0.02) - 0.1 * np.linalg.norm(cells[..., :2] - cen[:2], axis=-1), -np.inf)
-    push_frames = [_hand_frame(ex, u, t) for t in PUSH_TILTS]
+    push_frames = [hand_frame(ex, u, t) for t in PUSH_TILTS]
     best = None
     for q, Rh, of in cands:
         H_w = hand @ Rh.T + of  # hand points relative to the body origin
@@ -379,7 +138,7 @@ def plan(ex, name: str, goal: str, info, off=None, R=None):
                 # and where the push starts; the steeper pitch keeps the wrist up (off an open
                 # door beside the way), the flatter one the hand farther back
                 for n_p, Rp in enumerate(push_frames):
-                    push = o + contact - [0, 0, e - 0.004] - _fingertip(ex, Rp, u3)
+                    push = o + contact - [0, 0, e - 0.004] - fingertip(ex, Rp, u3)
                     if not (occ.hits(hand @ Rp.T + push) or occ.hits(hand @ Rp.T + push - u3 * ((o - orl) @ u3))):
                         sc -= 0.004 * n_p
                         break
@@ -424,7 +183,7 @@ def _servo_object(ex, name, target_org, R, grip, *, tol=0.005, max_steps=120, v_
         hist.append(p)
         if len(hist) > ex.cfg.stall_steps and np.linalg.norm(p - hist.pop(0)) < 0.002:
             return False
-        yield ex._action(p + err, R, grip, v_max)
+        yield ex.action(p + err, R, grip, v_max)
     return False
 
 
@@ -432,14 +191,14 @@ def _way_height(ex, name, p_from, p_to, R, off, z_min):
     """Lowest origin z (from z_min up) at which object and hand clear the scene along the
     straight way p_from -> p_to (origins, xy)."""
     rel = ex.cloud(ex.body_id(name)) - ex.obj_pos(name)
-    body = _thin(rel, 200)
+    body = thin(rel, 200)
     H_w = hand_local(ex) @ R.T + off
     lo = np.minimum(p_from, p_to) - 0.3
     hi = np.maximum(p_from, p_to) + 0.3
     lo[2], hi[2] = z_min - 0.2, z_min + 0.6
     obst = ex.obstacle_points(exclude=(name,))
     obst = obst[np.all((obst >= lo) & (obst <= hi), axis=1)]
-    occ = _Occ(obst, lo, hi, grow=0.012)
+    occ = Occ(obst, lo, hi, grow=0.012)
     n = int(np.ceil(np.linalg.norm(np.asarray(p_to[:2]) - p_from[:2]) / 0.02)) + 1
     for z in np.arange(z_min, z_min + 0.4, 0.02):
         pts = [np.array([*xy, z]) for xy in np.linspace(p_from[:2], p_to[:2], n)]
@@ -455,7 +214,7 @@ def grasp_trailing(ex, name, q, R):
     pre = q - a * 0.07
     eef = ex.eef_pos()
     z_cruise = max(ex.cruise_z(eef, pre), pre[2] + 0.04)
-    if ex._prev[6] > 0 or ex._gripper_opening() < 0.06:
+    if ex.prev[6] > 0 or ex.gripper_opening() < 0.06:
         yield from ex.hold(6, OPEN)
     if eef[2] < z_cruise - 0.02 and np.linalg.norm(eef[:2] - pre[:2]) > 0.03:
         yield from ex.move([*eef[:2], z_cruise], None, OPEN, tol=0.02, max_steps=60)
@@ -520,9 +279,9 @@ def pick_place_side(ex, step, info):
     # the container, the hand still pitched. The next skill turns it back down on its way:
     # turned here, low down, its long side sweeps into an open door beside the way, and high
     # up this far out the arm runs out of reach (the elbow straightens onto its limit).
-    yield from ex.move(ex.eef_pos() - u3 * 0.06, R, ex._prev[6], tol=0.015, max_steps=40)
-    top = float(_dense(ex, info["own"])[:, 2].max()) + 0.025
-    yield from ex.move(np.array([*ex.eef_pos()[:2], max(top, ex.eef_pos()[2] + 0.04)]), R, ex._prev[6],
+    yield from ex.move(ex.eef_pos() - u3 * 0.06, R, ex.prev[6], tol=0.015, max_steps=40)
+    top = float(dense(ex, info["own"])[:, 2].max()) + 0.025
+    yield from ex.move(np.array([*ex.eef_pos()[:2], max(top, ex.eef_pos()[2] + 0.04)]), R, ex.prev[6],
                        tol=0.015, max_steps=60)
     return True
 
@@ -549,5 +308,5 @@ def push_home(ex, name, p, R, u3):
         if len(moved) > 40 and s_obj - moved.pop(0) < 0.002 and e @ u3 > float(p["push"] @ u3) - 0.002:
             break  # no further (against the back, or the fingers past the face)
         ahead = min(float(e @ u3) + 0.02, float(p["push"] @ u3) + 0.005)
-        yield ex._action(lat + u3 * ahead, R, CLOSE, cfg.v_fine)
+        yield ex.action(lat + u3 * ahead, R, CLOSE, cfg.v_fine)
     yield from ex.move(ex.eef_pos() - u3 * 0.02, R, CLOSE, tol=0.008, max_steps=20)

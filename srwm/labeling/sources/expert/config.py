@@ -1,0 +1,85 @@
+"""Every tuned constant of the scripted expert, in one dataclass a manifest can set.
+
+`ExpertConfig.hash()` is the sha256 of its canonical JSON (sorted keys, repr floats): a
+dataset build records it so that two builds with different experts are told apart.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import asdict, dataclass, fields
+
+POS_SCALE = 0.05  # metres per unit action (OSC_POSE output_max)
+ROT_SCALE = 0.5  # radians per unit action
+OPEN, CLOSE = -1.0, 1.0
+GRIPPER_MAX_OPENING = 0.08  # Panda finger span (m): what is wider cannot be grasped across
+
+
+@dataclass
+class ExpertConfig:
+    # ---- servo (control.py)
+    gain: float = 1.0  # action per unit (error / POS_SCALE)
+    v_max: float = 0.75  # cap on |a[:3]|
+    v_fine: float = 0.35  # cap near contact (descend / lower / push)
+    slew: float = 0.25  # max change of each action component per step
+    rot_gain: float = 1.0
+    w_max: float = 0.6
+    stall_steps: int = 15  # a move that makes no progress for this many steps gives up
+    # ---- episode (planner.py)
+    clearance: float = 0.07  # cruise height above everything between here and there
+    grip_steps: int = 14
+    release_steps: int = 10
+    post_success_steps: int = 10
+    max_attempts: int = 3
+    max_steps: int = 1500
+    settle_max_steps: int = 60  # wait for dropped objects to come to rest at most this long
+    settle_speed: float = 0.02  # m/s: "at rest"
+    # ---- grasp (skills/grasp.py)
+    grasp_width_margin: float = 0.012  # grasped across when narrower than the opening less this
+    grasp_depth: float = 0.03  # across the narrow side: fingers this far below the top
+    tall_height: float = 0.12  # ... taller objects are held this far below the top:
+    tall_grasp_depth: float = 0.05
+    rim_inset: float = 0.012  # rim grasp: the pinch this far in from the outer edge
+    rim_depth: float = 0.022  # ... and this far below the rim's top
+    lift_after_grasp: float = 0.05
+    # ---- lay down on a shelf (skills/lay_down.py)
+    lay_min_tilt_deg: float = 30.0  # a site box tilted more than this off level is a shelf
+    lay_tilt_deg: float = 30.0  # laying an object on a shelf: its held end this far above level
+    lay_shift: float = 0.02  # ... and the object this far toward its base end from the region centre
+    # ---- push (skills/push.py)
+    push_max_height: float = 0.035  # flatter wide objects bound for a table zone are pushed
+    push_grid: float = 0.015  # push route grid step (m)
+    push_reapproach: int = 8  # come round behind the object at most this many times
+    push_steps: int = 250  # control steps of one push leg at most
+    # ---- fixtures (skills/drawer.py, hinge.py, knob.py)
+    wide_range: float = 0.3  # a state's joint range wider than this: go past its near edge by
+    range_inset: float = 0.35
+    fixture_steps: int = 250  # control steps of one push / sweep at most
+    open_tol: float = 0.03  # an implicit open is done within this of its goal joint value
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict | None) -> "ExpertConfig":
+        """From a manifest table; an unknown key is an error naming it."""
+        d = dict(d or {})
+        names = {f.name: f for f in fields(cls)}
+        bad = sorted(set(d) - set(names))
+        if bad:
+            raise ValueError(f"unknown ExpertConfig key(s) {bad}; known: {sorted(names)}")
+        out = {}
+        for k, v in d.items():
+            typ = int if names[k].type in (int, "int") else float
+            if isinstance(v, bool) or not isinstance(v, (int, float)):
+                raise ValueError(f"ExpertConfig.{k} must be a number, got {v!r}")
+            out[k] = typ(v)
+        return cls(**out)
+
+    def canonical_json(self) -> str:
+        return json.dumps(self.to_dict(), sort_keys=True, separators=(",", ":"))
+
+    def hash(self) -> str:
+        """sha256 (hex) of the canonical JSON: the expert's provenance."""
+        return hashlib.sha256(self.canonical_json().encode()).hexdigest()

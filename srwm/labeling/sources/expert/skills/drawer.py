@@ -1,0 +1,136 @@
+"""Drawers (slide joints): pull one open by its handle, push it shut; before opening, make
+room -- move an object a later step picks up from under the drawer's path."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from srwm.labeling.sources import geometry as geo
+from srwm.labeling.sources.expert.config import CLOSE, OPEN
+from srwm.labeling.sources.expert.skills import grasp, place
+
+
+def pull_open(ex, st, jname, qg, sgn):
+    """Drawer: turn the hand horizontal, pinch the handle bar top-and-bottom, pull, release."""
+    anchor, axis = geo.joint_axis_world(ex.sim, jname)
+    u = sgn * axis
+    u[2] = 0
+    u /= np.linalg.norm(u)
+    hc, t = ex.handle(jname, u)
+    R = ex.frame_for_near(-u, np.array([0, 0, 1.0]))
+    if ex.gripper_opening() < 0.06:
+        yield from ex.hold(8, OPEN)
+    front = hc + u * 0.12
+    eef = ex.eef_pos()
+    z_cruise = max(ex.cruise_z(eef, front), front[2] + 0.05)
+    yield from ex.move([*eef[:2], max(eef[2], z_cruise)], None, OPEN, tol=0.02, max_steps=60)
+    yield from ex.move([*front[:2], max(eef[2], z_cruise)], R, OPEN, tol=0.015, rot_tol=0.1, max_steps=150)
+    yield from ex.move(front, R, OPEN, tol=0.008, rot_tol=0.06, max_steps=100)
+    hc, t = ex.handle(jname, u)
+    yield from ex.move(hc - u * 0.004, R, OPEN, tol=0.005, max_steps=80, v_max=ex.cfg.v_fine)
+    yield from ex.hold(ex.cfg.grip_steps, CLOSE, R)
+    q0 = geo.joint_qpos(ex.sim, jname)
+    goal = ex.eef_pos() + u * (abs(qg - q0) + 0.01)
+    yield from ex.move(goal, R, CLOSE, tol=0.004, max_steps=150, v_max=ex.cfg.v_fine,
+                         stop=lambda: sgn * (geo.joint_qpos(ex.sim, jname) - qg) > 0)
+    yield from ex.hold(ex.cfg.release_steps, OPEN, R)
+    yield from ex.move(ex.eef_pos() + u * 0.08, R, OPEN, tol=0.015, max_steps=50)
+    yield from ex.move(ex.eef_pos() + [0, 0, 0.08], ex.current_yaw_safe(), OPEN, tol=0.02, rot_tol=0.15,
+                         max_steps=60)
+
+
+def push_shut(ex, st, jname, qg, sgn):
+    """Drawer: with the gripper closed and the hand pitched 45 degrees toward the slide (the
+    forearm up and back, clear of the cabinet above and of the scene behind), push the front
+    in until shut."""
+    anchor, axis = geo.joint_axis_world(ex.sim, jname)
+    u = sgn * axis  # direction the part must move
+    u[2] = 0
+    u /= np.linalg.norm(u)
+    hc, t = ex.handle(jname, -u)
+    a = u - np.array([0, 0, 1.0])
+    R = ex.frame_for_near(a / np.linalg.norm(a), np.array([-u[1], u[0], 0.0]))
+    if ex.prev[6] < 0:
+        yield from ex.hold(8, CLOSE)
+    front = hc - u * 0.08
+    eef = ex.eef_pos()
+    z_cruise = max(ex.cruise_z(eef, front), front[2] + 0.05)
+    yield from ex.move([*eef[:2], max(eef[2], z_cruise)], None, CLOSE, tol=0.02, max_steps=60)
+    yield from ex.move([*front[:2], max(eef[2], z_cruise)], R, CLOSE, tol=0.015, rot_tol=0.1, max_steps=150)
+    yield from ex.move(front, R, CLOSE, tol=0.008, rot_tol=0.06, max_steps=100)
+    z = front[2]
+    for _ in range(ex.cfg.fixture_steps):
+        q = geo.joint_qpos(ex.sim, jname)
+        if sgn * (q - qg) > 0:
+            break
+        hc, t = ex.handle(jname, -u)
+        tgt = hc - u * (t / 2 + 0.012) + u * min(0.04, abs(qg - q) + 0.015)
+        tgt[2] = z
+        yield ex.action(tgt, R, CLOSE, ex.cfg.v_fine)
+    yield from ex.move(ex.eef_pos() - u * 0.08, R, CLOSE, tol=0.015, max_steps=50)
+    yield from ex.move(ex.eef_pos() + [0, 0, 0.08], ex.current_yaw_safe(), CLOSE, tol=0.02,
+                         rot_tol=0.15, max_steps=60)
+
+
+def make_room(ex, st):
+    """Before pulling a part out (a drawer), move each object a later step must pick up from
+    under the part's path to a free spot on the table: once open, the part would hang over
+    it and leave the hand no way down to it (the bowl in front of the cabinet)."""
+    import mujoco
+
+    jname, fobj, state = ex.fixture_step(st)
+    model, _ = geo.raw(ex.sim)
+    if int(model.jnt_type[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, jname)]) != int(mujoco.mjtJoint.mjJNT_SLIDE):
+        return
+    q = geo.joint_qpos(ex.sim, jname)
+    _, axis = geo.joint_axis_world(ex.sim, jname)
+    part = ex.part_cloud(jname)
+    shift = axis * (ex.q_goal(fobj, state, q) - q)
+    swept = np.concatenate([part + f * shift for f in np.linspace(0, 1, 6)])
+    z_part = float(part[:, 2].min())
+    later = ex.steps[ex.steps.index(st) + 1:] if st in ex.steps else []
+    for nxt in later:
+        if nxt.kind != "pick_place" or ex.step_satisfied(nxt):
+            continue
+        name = nxt.target
+        sh = ex.shape(name)
+        R = 0.5 * max(sh.length, sh.width)
+        if sh.top > z_part or np.linalg.norm(swept[:, :2] - sh.center, axis=1).min() > R + 0.05:
+            continue
+        spot = room_spot(ex, name, swept, R)
+        if spot is None:
+            ex.log.append(f"no free spot to move {name} out from under {st.target}")
+            continue
+        ex.log.append(f"move {name} out from under {st.target}")
+        ok = yield from grasp.pick(ex, name)
+        if not ok:
+            continue
+        origin = spot + (ex.obj_pos(name)[:2] - ex.shape(name).center)
+        yield from place.put_down(ex, name, origin, sh.bottom)
+
+
+def room_spot(ex, name: str, swept: np.ndarray, R: float):
+    """Nearest table spot (footprint centre xy) for object `name` that is clear of the swept
+    part by a hand's width and of every other object, on the same table surface; or None."""
+    sh = ex.shape(name)
+    others = ex.obstacle_points(exclude=(name,))
+    others = others[others[:, 2] < sh.top + 0.12] if len(others) else others
+    for r in np.arange(0.04, 0.30, 0.02):
+        best = None
+        for ang in np.linspace(-np.pi, np.pi, 24, endpoint=False):
+            c = sh.center + r * np.array([np.cos(ang), np.sin(ang)])
+            if np.linalg.norm(swept[:, :2] - c, axis=1).min() < R + 0.08:
+                continue
+            if len(others) and np.linalg.norm(others[:, :2] - c, axis=1).min() < R + 0.04:
+                continue
+            z = ex.surface_z([c], sh.top + 0.05, skip=(name,))
+            if z is None or abs(z - sh.bottom) > 0.01:
+                continue
+            d_robot = float(np.linalg.norm(c - np.asarray(ex.robot.base_pos)[:2]))
+            if best is None or d_robot < best[0]:
+                best = (d_robot, c)
+        if best is not None:
+            return best[1]
+    return None
+
+
