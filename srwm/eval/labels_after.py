@@ -1,0 +1,177 @@
+"""Ground truth for every closed-loop decision (beyond the paper).
+
+Each evaluated rollout is labeled afterwards by srwm's own labeler from its stored
+simulator states (``recorder.label_states``: the same signals and event logic the
+datasets use), so every replan's prediction can be compared with what then
+happened over the steps it actually executed. The true violation of a replan is
+computed by the selector's own rule (``selector.earliest_violation``) applied to
+the true labels at the executed segment boundaries, so predicted and true use one
+definition. Outputs: violation precision / recall over replans, establishment
+agreement, and per-episode timeline PNGs (true semantics vs predicted, chosen
+candidate, repairs, fallbacks).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from srwm.vocab import MAX_LEAVES, PHASES
+
+BIG = 20.0  # logit of a certain true label
+
+
+@dataclass
+class ReplanTruth:
+    step: int
+    executed_segments: int
+    predicted: bool  # a violation predicted inside the executed segments
+    true: bool  # a violation happened there (same rule on the true labels)
+    predicted_establish: bool
+    true_establish: bool
+
+
+def true_heads(labels, t: int, seg: int, m: int, n_leaves: int) -> dict:
+    """True labels of the boundaries t, t+seg, ..., t+m*seg as head-shaped logits (batch-free)."""
+    import torch
+
+    b = [t + seg * j for j in range(m + 1)]
+    L = MAX_LEAVES
+
+    def leafpad(x):
+        out = np.zeros((len(b), L), np.float32)
+        out[:, :n_leaves] = x[:, :n_leaves]
+        return out
+
+    est = np.stack([labels.establish[max(b[j - 1] + 1, 0): b[j] + 1].any(0) if j else labels.establish[b[0]]
+                    for j in range(len(b))]).astype(np.float32)
+    pres = labels.preserve[b].astype(np.float32)
+    fix = (labels.fixture_state[b] == 1).astype(np.float32)
+    pv = np.array([labels.phase_valid[b[j - 1] + 1: b[j] + 1].all() for j in range(1, len(b))], np.float32)
+    phase = np.full((len(b), len(PHASES)), -BIG, np.float32)
+    phase[np.arange(len(b)), labels.phase[b]] = BIG
+    lg = lambda x: torch.from_numpy((2 * np.asarray(x, np.float32) - 1) * BIG)  # noqa: E731
+    return {"establish": lg(leafpad(est)), "preserve": lg(leafpad(pres)), "fixture_state": lg(leafpad(fix)),
+            "grasp": lg(labels.grasp[b].astype(np.float32)), "phase_valid": lg(pv), "phase": torch.from_numpy(phase)}
+
+
+def replan_truths(labels, replans: list[dict], seg: int, n_leaves: int, T: int) -> list[ReplanTruth]:
+    import torch
+
+    from srwm.model.selector import earliest_violation
+
+    lm = torch.zeros(MAX_LEAVES, dtype=torch.bool)
+    lm[:n_leaves] = True
+    out = []
+    for rp in replans:
+        m = min(rp["executed"], T - 1 - rp["step"]) // seg
+        if m < 1 or not rp["heads"]:
+            continue
+        j_true = int(earliest_violation(true_heads(labels, rp["step"], seg, m, n_leaves), leaf_mask=lm))
+        j_pred = rp["violation"] if rp["violation"] is not None else 10 ** 6
+        est_pred = np.asarray(rp["heads"]["establish"])[1: m + 1, :n_leaves] >= 0.5
+        b = [rp["step"] + seg * j for j in range(m + 1)]
+        est_true = labels.establish[b[0] + 1: b[-1] + 1, :n_leaves].any()
+        out.append(ReplanTruth(rp["step"], m, j_pred < m, j_true < m, bool(est_pred.any()), bool(est_true)))
+    return out
+
+
+def precision_recall(truths: list[ReplanTruth]) -> dict:
+    tp = sum(t.predicted and t.true for t in truths)
+    fp = sum(t.predicted and not t.true for t in truths)
+    fn = sum(t.true and not t.predicted for t in truths)
+    est_agree = [t.predicted_establish == t.true_establish for t in truths]
+    return dict(replans=len(truths), true_violations=tp + fn, predicted_violations=tp + fp,
+                violation_precision=tp / (tp + fp) if tp + fp else None,
+                violation_recall=tp / (tp + fn) if tp + fn else None,
+                establish_agreement=float(np.mean(est_agree)) if est_agree else None)
+
+
+def plot_timeline(path: Path, labels, replans: list[dict], truths: list[ReplanTruth], title: str, n_leaves: int,
+                  seg: int = 4):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    T = len(labels.phase)
+    fig, ax = plt.subplots(4, 1, figsize=(11, 8), sharex=True)
+    ax[0].step(range(T), labels.phase, where="post", color="k")
+    ax[0].set_yticks(range(len(PHASES)), PHASES, fontsize=6)
+    ax[0].set_title(title, fontsize=8)
+    ax[0].set_ylabel("true phase", fontsize=7)
+    for leaf in range(n_leaves):
+        ax[1].plot(labels.predicate[:, leaf] + 0.02 * leaf, label=f"leaf {leaf} holds")
+    ax[1].plot(labels.grasp, "--", label="grasp")
+    ax[1].legend(fontsize=6, loc="upper left")
+    ax[1].set_ylabel("truth", fontsize=7)
+    for rp in replans:
+        if not rp["heads"]:
+            continue
+        est = np.asarray(rp["heads"]["establish"])[:, :n_leaves].max(-1)
+        pres = np.asarray(rp["heads"]["preserve"])[:, :n_leaves].max(-1)
+        xs = [rp["step"] + seg * j for j in range(len(est))]
+        ax[2].plot(xs, est, "b-", lw=0.8)
+        ax[2].plot(xs, pres, "g-", lw=0.8)
+    ax[2].set_ylabel("pred est(b)/pres(g)", fontsize=7)
+    for rp in replans:
+        c = "r" if rp["origin"].startswith("fallback") else ("orange" if rp["repaired"] else "k")
+        ax[3].axvline(rp["step"], color=c, lw=0.6)
+        ax[3].text(rp["step"], 0.8, rp["origin"], fontsize=5, rotation=90)
+    for t in truths:
+        if t.predicted:
+            ax[3].plot(t.step, 0.3, "rv", ms=4)
+        if t.true:
+            ax[3].plot(t.step, 0.1, "k^", ms=4)
+    ax[3].set_ylabel("choice / viol.\n(red v pred, ^ true)", fontsize=7)
+    ax[3].set_xlabel("control step")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
+def label_run(run_dir: Path, plots: int = 4) -> dict:
+    """Label every rollout log of a run directory; write `ground_truth.json` and timeline PNGs."""
+    from srwm.labeling.bddl import parse_bddl
+    from srwm.labeling.fixtures import resolve_fixture_joints
+    from srwm.labeling.sim.env import make_env, task_ref
+    from srwm.labeling.sim.recorder import label_states
+
+    run_dir = Path(run_dir)
+    logs = sorted((run_dir / "logs").glob("*.npz"))
+    if not logs:
+        raise FileNotFoundError(f"{run_dir}: no rollout logs under logs/")
+    by_task: dict[tuple, list] = {}
+    for f in logs:
+        with np.load(f) as z:
+            meta = json.loads(str(z["meta"]))
+        by_task.setdefault((meta["suite"], meta["task"]), []).append((f, meta))
+    all_truths, per_rollout, drawn = [], {}, 0
+    for (suite, task), items in sorted(by_task.items()):
+        ref = task_ref(suite, task)
+        spec = resolve_fixture_joints(parse_bddl(ref.bddl_path))
+        env = make_env(ref.bddl_path, render=False)
+        try:
+            for f, meta in items:
+                with np.load(f) as z:
+                    states, replans = z["states"], json.loads(str(z["replans"]))
+                _, labels = label_states(env, spec, states)
+                truths = replan_truths(labels, replans, meta["segment_len"], spec.n_leaves, len(states))
+                all_truths += truths
+                per_rollout[meta["job"]] = precision_recall(truths) | {"success": meta["success"]}
+                if drawn < plots:
+                    plot_timeline(run_dir / "timelines" / f"{meta['job']}.png", labels, replans, truths,
+                                  meta["job"], spec.n_leaves, meta["segment_len"])
+                    drawn += 1
+        finally:
+            env.close()
+    summary = precision_recall(all_truths) | {"rollouts": len(logs), "timelines": drawn}
+    (run_dir / "ground_truth.json").write_text(json.dumps({"summary": summary, "rollouts": per_rollout}, indent=1))
+    return summary
+
+
+__all__ = ["ReplanTruth", "true_heads", "replan_truths", "precision_recall", "plot_timeline", "label_run"]

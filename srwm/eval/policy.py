@@ -1,0 +1,99 @@
+"""The generator a run evaluates: a trained checkpoint (contract 3) or a fresh `cpu` model.
+
+``load_generator(path)`` returns what the rollout needs whatever the source: the model
+in eval mode, its config, variant, instruction vocabulary, the training normalisation
+statistics and an ``info`` dict with the checkpoint's sha256 and how it was selected.
+``random:<variant>[:<config>]`` builds a freshly initialised model (seeded) for
+pipeline checks and benches; its records say so (``checkpoint_sha256`` =
+``random-init:<variant>:<config>:<seed>``, selection split ``None``).
+"""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass, field
+
+LIBERO_SUITES = ("libero_spatial", "libero_object", "libero_goal", "libero_10", "libero_90")
+
+
+@dataclass
+class Generator:
+    model: object  # srwm.model.world_model.WorldModel, eval mode
+    config: object  # ModelConfig
+    variant: str
+    vocabulary: object  # InstructionVocabulary
+    norm_stats: dict | None
+    info: dict = field(default_factory=dict)
+
+    @property
+    def sha256(self) -> str:
+        return str(self.info.get("checkpoint_sha256") or self.info.get("sha256") or "")
+
+    @property
+    def selection_split(self) -> str | None:
+        sel = self.info.get("selection") or self.info.get("selected_on") or {}
+        if isinstance(sel, dict):
+            return sel.get("split")
+        return sel if isinstance(sel, str) else None
+
+
+def benchmark_vocabulary():
+    """The InstructionVocabulary of every LIBERO task language (contract 2: train and eval share it)."""
+    from libero.libero import benchmark
+
+    from srwm.model.instruction import InstructionVocabulary
+
+    d = benchmark.get_benchmark_dict()
+    langs = []
+    for s in LIBERO_SUITES:
+        b = d[s]()
+        langs += [b.get_task(i).language for i in range(b.n_tasks)]
+    return InstructionVocabulary.from_instructions(langs)
+
+
+def random_generator(variant: str = "srwm", config: str = "cpu", seed: int = 0) -> Generator:
+    import torch
+
+    from srwm.model.factory import build_model
+
+    torch.manual_seed(seed)
+    model = build_model(config, variant).eval()
+    vocab = benchmark_vocabulary()
+    if len(vocab) > model.config.instruction.vocab_size:
+        raise ValueError(f"benchmark vocabulary has {len(vocab)} words, config {config!r} only "
+                         f"{model.config.instruction.vocab_size}")
+    tag = f"random-init:{variant}:{config}:{seed}"
+    return Generator(model, model.config, variant, vocab, None,
+                     {"checkpoint_sha256": tag, "selection": {"split": None}, "source": tag})
+
+
+def load_generator(path: str, device: str = "cpu") -> Generator:
+    """A run config's checkpoint path -> Generator (see module docstring)."""
+    if path.startswith("random:"):
+        parts = path.split(":")[1:]
+        variant = parts[0] if parts and parts[0] else "srwm"
+        config = parts[1] if len(parts) > 1 else "cpu"
+        seed = int(parts[2]) if len(parts) > 2 else 0
+        return random_generator(variant, config, seed)
+    from srwm.train.checkpoint import load_policy  # contract 3
+
+    lp = load_policy(path)
+    model = lp.model.to(device).eval()
+    info = dict(lp.info or {})
+    if not (info.get("checkpoint_sha256") or info.get("sha256")):
+        info["checkpoint_sha256"] = _file_sha256_of(path)
+    return Generator(model, lp.config, lp.variant, lp.vocabulary, lp.norm_stats, info)
+
+
+def _file_sha256_of(path: str) -> str:
+    from pathlib import Path
+
+    p = Path(path)
+    files = sorted(p.rglob("model.safetensors")) if p.is_dir() else [p]
+    h = hashlib.sha256()
+    for f in files:
+        h.update(f.read_bytes())
+    return h.hexdigest()
+
+
+__all__ = ["Generator", "benchmark_vocabulary", "random_generator", "load_generator"]

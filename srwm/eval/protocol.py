@@ -1,0 +1,293 @@
+"""The frozen closed-loop protocol and the run configs that register it (`data_manifests/runs/*.toml`).
+
+A run config is parsed into frozen dataclasses; a key the dataclasses do not declare
+is an error naming the file and the key. What the config registers before any
+rollout: checkpoints, suite, tasks, the official LIBERO test init indices, the
+environment seeds, K, H, the executed prefix, the decision rules, the generation-call
+budget and the calibration file. Calibration values (best fixed ID, repair threshold
+eta, call budget) come only from a calibration file made on validation episodes from
+*sampled* placements (`srwm-eval calibrate`); a calibration made on official init
+states is refused.
+
+Step limits are those of published LIBERO evaluations (OpenVLA, openpi): spatial 220,
+object 280, goal 300, libero_10 520 control steps after 10 no-op wait steps; LeRobot's
+LIBERO env uses 280 for libero_spatial. Which one a run used is in every record.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import tomllib
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from srwm.eval.records import MASK_CONDITIONS, RULES  # the record schema names the rules
+
+#: control steps after the wait steps (OpenVLA / openpi LIBERO evaluation)
+STEP_LIMITS = {"libero_spatial": 220, "libero_object": 280, "libero_goal": 300, "libero_10": 520, "libero_90": 400}
+STEP_LIMIT_SOURCE = ("OpenVLA/openpi LIBERO evaluation (spatial 220, object 280, goal 300, libero_10 520); "
+                     "LeRobot's LIBERO env uses 280 for libero_spatial")
+WAIT_STEPS = 10
+
+#: the decision rules of Table 1, in the order a run executes them per init
+
+FALLBACKS = ("safe_stop", "prior")
+
+
+class RunConfigError(ValueError):
+    pass
+
+
+@dataclass(frozen=True)
+class CheckpointEntry:
+    """One generator: `path` is a training run dir or a `pretrained_model` dir (contract 3),
+    or `random:<variant>` for a freshly initialised `cpu` model (pipeline checks only)."""
+
+    name: str
+    path: str
+    calibration: str = ""  # key in the calibration file; default: `name`
+
+
+@dataclass(frozen=True)
+class DecisionConfig:
+    K: int = 4
+    rules: tuple[str, ...] = RULES
+    prefix_steps: int = 8  # control steps executed per replan (<= H)
+    flow_steps: int = 0  # FM Euler steps; 0 = the model's own default
+    noise_seed: int = 0  # base of every candidate's recorded noise seed
+    fallback: str = "safe_stop"  # when no chunk passes acceptance within the budget
+    delta_dup: float = 0.05  # near-duplicate threshold (RMS over the normalised chunk) for effective coverage
+
+
+@dataclass(frozen=True)
+class ProtocolConfig:
+    step_limit: int = 0  # 0 = STEP_LIMITS[suite]
+    wait_steps: int = WAIT_STEPS
+    render_size: int = 0  # camera render size: the training dataset's image_size (0 = from the checkpoint)
+    fast_render: bool = True  # as the dataset builder renders (no shadows / reflections)
+    cameras: tuple[str, ...] = ("agentview", "robot0_eye_in_hand")
+    mask_condition: str = "none"  # oracle / corrupt: simulator segmentation reaches the model (registered)
+    mask_corruption: float = 0.3  # corrupt: fraction of mask pixels flipped (seeded)
+    stale_tolerance: float = 0.0  # an observation identical to the previous one is stale
+
+
+@dataclass(frozen=True)
+class ValidationConfig:
+    """Sampled placements (LIBERO's own sampler under these seeds) used by `calibrate`."""
+
+    tasks: tuple[int, ...] = ()  # default: the run's tasks
+    placement_seeds: tuple[int, ...] = (100, 101)
+    step_limit: int = 0  # 0 = the protocol's
+    eta_quantile: float = 0.25  # eta = this quantile of the selector's best score on validation replans
+    repair_calls: int = 2  # extra one-chunk generation calls per replan (both resample and repair)
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    name: str
+    suite: str
+    tasks: tuple[int, ...]
+    test_inits: tuple[int, ...]
+    checkpoints: tuple[CheckpointEntry, ...]
+    seeds: tuple[int, ...] = (0,)
+    description: str = ""
+    calibration: str = ""  # path of the calibration file (required by best_fixed / selector rules)
+    video: bool = False
+    decision: DecisionConfig = field(default_factory=DecisionConfig)
+    protocol: ProtocolConfig = field(default_factory=ProtocolConfig)
+    validation: ValidationConfig = field(default_factory=ValidationConfig)
+    path: str = ""
+    root: str = ""
+
+    @property
+    def step_limit(self) -> int:
+        return self.protocol.step_limit or STEP_LIMITS[self.suite]
+
+    def resolve(self, p: str) -> str:
+        if not p or p.startswith("random:") or Path(p).is_absolute():
+            return p
+        return str(Path(self.root) / p)
+
+    def to_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        d.pop("path"), d.pop("root")
+        return d
+
+    def hash(self) -> str:
+        return hashlib.sha256(json.dumps(self.to_dict(), sort_keys=True).encode()).hexdigest()
+
+    def protocol_note(self) -> str:
+        return (f"{self.suite}: step limit {self.step_limit} control steps at 20 Hz after "
+                f"{self.protocol.wait_steps} no-op wait steps; limits from {STEP_LIMIT_SOURCE}")
+
+
+# ------------------------------------------------------------------------------------ parsing
+
+def _build(cls, data, where: str, file: str):
+    if not isinstance(data, dict):
+        raise RunConfigError(f"{file}: [{where}] must be a table, got {type(data).__name__}")
+    hints = typing.get_type_hints(cls)
+    internal = ("path", "root") if cls is RunConfig else ()
+    names = {f.name for f in dataclasses.fields(cls) if f.name not in internal}
+    unknown = sorted(set(data) - names)
+    if unknown:
+        raise RunConfigError(f"{file}: unknown key {unknown[0]!r} in [{where}] (allowed: {', '.join(sorted(names))})")
+    kw = {k: _convert(hints[k], v, f"{where}.{k}", file) for k, v in data.items()}
+    missing = [f.name for f in dataclasses.fields(cls) if f.name not in kw and f.name not in internal
+               and f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING]
+    if missing:
+        raise RunConfigError(f"{file}: missing required key {missing[0]!r} in [{where}]")
+    return cls(**kw)
+
+
+def _convert(tp, v, where, file):
+    origin = typing.get_origin(tp)
+    if dataclasses.is_dataclass(tp):
+        return _build(tp, v, where, file)
+    if origin is tuple:
+        inner = typing.get_args(tp)[0]
+        if not isinstance(v, list):
+            raise RunConfigError(f"{file}: {where} must be a list")
+        return tuple(_convert(inner, x, f"{where}[{i}]", file) for i, x in enumerate(v))
+    if origin in (typing.Union, types.UnionType):
+        return _convert([a for a in typing.get_args(tp) if a is not type(None)][0], v, where, file)
+    ok = {bool: isinstance(v, bool), int: isinstance(v, int) and not isinstance(v, bool),
+          float: isinstance(v, (int, float)) and not isinstance(v, bool), str: isinstance(v, str)}
+    if tp in ok and not ok[tp]:
+        raise RunConfigError(f"{file}: {where} must be {tp.__name__}, got {v!r}")
+    return float(v) if tp is float else v
+
+
+def _validate(c: RunConfig, file: str) -> None:
+    def bad(msg):
+        raise RunConfigError(f"{file}: {msg}")
+
+    if c.suite not in STEP_LIMITS:
+        bad(f"suite {c.suite!r} is not one of {sorted(STEP_LIMITS)}")
+    if not c.tasks or not c.test_inits or not c.seeds:
+        bad("tasks, test_inits and seeds must each name at least one value")
+    for name, xs in (("tasks", c.tasks), ("test_inits", c.test_inits), ("seeds", c.seeds)):
+        if len(set(xs)) != len(xs):
+            bad(f"{name} has duplicates: {list(xs)}")
+    if any(i < 0 or i >= 50 for i in c.test_inits):
+        bad(f"test_inits must be official init indices 0..49, got {list(c.test_inits)}")
+    if not c.checkpoints:
+        bad("no [[checkpoints]]")
+    if len({k.name for k in c.checkpoints}) != len(c.checkpoints):
+        bad("checkpoint names must be unique")
+    d = c.decision
+    for r in d.rules:
+        if r not in RULES:
+            bad(f"decision.rules: unknown rule {r!r} (known: {RULES})")
+    if d.K < 1:
+        bad("decision.K must be >= 1")
+    if d.fallback not in FALLBACKS:
+        bad(f"decision.fallback {d.fallback!r} is not one of {FALLBACKS}")
+    if d.prefix_steps < 1:
+        bad("decision.prefix_steps must be >= 1")
+    if c.protocol.mask_condition not in ("none", "oracle", "corrupt"):
+        bad(f"protocol.mask_condition {c.protocol.mask_condition!r} is not one of {MASK_CONDITIONS}")
+    needs_cal = {"best_fixed", "full_resampling", "suffix_repair"} & set(d.rules)
+    if needs_cal and not c.calibration:
+        bad(f"rules {sorted(needs_cal)} need a calibration file (key 'calibration'; make one with "
+            f"`srwm-eval calibrate {file}`)")
+
+
+def load_run_config(path: str | Path) -> RunConfig:
+    path = Path(path)
+    file = str(path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise RunConfigError(f"{file}: run config not found") from None
+    except tomllib.TOMLDecodeError as e:
+        raise RunConfigError(f"{file}: not valid TOML: {e}") from None
+    cfg = _build(RunConfig, data, "run", file)
+    base = path.resolve().parent
+    # registered configs (data_manifests/runs/*.toml) resolve paths from the repository root
+    root = base.parents[1] if base.name == "runs" and base.parent.name == "data_manifests" else base
+    cfg = dataclasses.replace(cfg, path=file, root=str(root))
+    _validate(cfg, file)
+    return cfg
+
+
+# -------------------------------------------------------------------------------- calibration
+
+@dataclass(frozen=True)
+class GeneratorCalibration:
+    best_fixed_id: int
+    eta: float
+    max_generation_calls: int  # per replan, every FM chunk counted (first-pass K included)
+    checkpoint_sha256: str
+    validation_success: tuple[float, ...] = ()  # per fixed stream k, on the validation placements
+
+
+@dataclass(frozen=True)
+class Calibration:
+    """Values chosen on validation episodes started from sampled placements (never test inits)."""
+
+    run: str
+    split: str  # must be "val"
+    placement: str  # must be "sampled"
+    suite: str
+    tasks: tuple[int, ...]
+    placement_seeds: tuple[int, ...]
+    min_distance_to_official: float  # smallest state distance of a placement to any official init
+    generators: dict[str, GeneratorCalibration]
+    K: int
+    path: str = ""
+
+
+def load_calibration(path: str | Path, run: RunConfig | None = None) -> Calibration:
+    """Read a calibration JSON; refuse one not made on sampled validation placements."""
+    file = str(path)
+    try:
+        d = json.loads(Path(path).read_text())
+    except FileNotFoundError:
+        raise RunConfigError(f"{file}: calibration file not found (make it with `srwm-eval calibrate RUN.toml`)") \
+            from None
+    except json.JSONDecodeError as e:
+        raise RunConfigError(f"{file}: not valid JSON: {e}") from None
+    try:
+        gens = {k: GeneratorCalibration(**{**v, "validation_success": tuple(v.get("validation_success", ()))})
+                for k, v in d.pop("generators").items()}
+        cal = Calibration(**{**d, "tasks": tuple(d["tasks"]), "placement_seeds": tuple(d["placement_seeds"]),
+                             "generators": gens, "path": file})
+    except (KeyError, TypeError) as e:
+        raise RunConfigError(f"{file}: malformed calibration: {e}") from None
+    if cal.split != "val" or cal.placement != "sampled":
+        raise RunConfigError(f"{file}: calibration was made on split={cal.split!r} placement={cal.placement!r}; "
+                             "only validation episodes from sampled placements may calibrate a test run")
+    if not cal.min_distance_to_official > 1e-6:
+        raise RunConfigError(f"{file}: a calibration placement coincides with an official (test) init state")
+    if run is not None:
+        if cal.suite != run.suite:
+            raise RunConfigError(f"{file}: calibrated on suite {cal.suite!r}, run {run.path} is {run.suite!r}")
+        if cal.K != run.decision.K:
+            raise RunConfigError(f"{file}: calibrated with K={cal.K}, run {run.path} has K={run.decision.K}")
+        for ck in run.checkpoints:
+            if (ck.calibration or ck.name) not in cal.generators:
+                raise RunConfigError(f"{file}: no calibration for checkpoint {ck.name!r}")
+    return cal
+
+
+def write_calibration(cal: Calibration, path: str | Path) -> None:
+    import os
+
+    d = dataclasses.asdict(cal)
+    d.pop("path")
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(d, indent=1, sort_keys=True))
+    os.replace(tmp, path)
+
+
+__all__ = ["STEP_LIMITS", "STEP_LIMIT_SOURCE", "WAIT_STEPS", "RULES", "MASK_CONDITIONS", "FALLBACKS",
+           "RunConfigError", "CheckpointEntry", "DecisionConfig", "ProtocolConfig", "ValidationConfig",
+           "RunConfig", "GeneratorCalibration", "Calibration", "load_run_config", "load_calibration",
+           "write_calibration"]

@@ -1,0 +1,264 @@
+"""One closed-loop LIBERO rollout: receding-horizon control from an init state.
+
+Per replan (paper appendix, Algorithm "Closed-loop selection and suffix repair"):
+observe (both cameras as the dataset stores them, `observation.state`, the task
+language; history frames one segment apart) -> encode Z_t -> sample the rule's
+candidates from their recorded noise seeds -> predict J-segment rollouts and score
+them -> choose (``rules.decide``; resampling / suffix repair within the call budget)
+-> the safety layer -> execute the registered prefix of 20 Hz control actions ->
+re-observe. Frames are rendered only at the steps a replan reads. The simulator
+state after every control step is kept so the rollout can be labeled afterwards
+(``labels_after``).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from srwm.eval.observe import History, Observer, model_inputs
+from srwm.eval.rules import Candidate, Rule, decide, first_pass, noise_seed, rule_rng
+from srwm.eval.safety import SafetyLayer
+from srwm.labeling.sim.env import NOOP_ACTION, flat_state, reset_to
+
+
+@dataclass(frozen=True)
+class RolloutSettings:
+    K: int
+    prefix_steps: int
+    step_limit: int
+    wait_steps: int = 10
+    flow_steps: int = 0  # 0 = the model's default
+    noise_seed: int = 0
+    eta: float = float("-inf")
+    max_calls: int = 0  # per replan; 0 = K (no extra calls)
+    fallback: str = "safe_stop"
+    delta_dup: float = 0.05
+
+
+@dataclass
+class TaskEnv:
+    """A LIBERO env of one task with the dataset's renderer, reused across its rollouts."""
+
+    env: object
+    spec: object
+    suite: str
+    task: int
+    language: str
+    task_name: str
+    init_states: np.ndarray
+    observer: Observer
+
+    @classmethod
+    def make(cls, suite: str, task: int, render_size: int, cameras, fast_render: bool = True,
+             mask_condition: str = "none", corruption: float = 0.3) -> "TaskEnv":
+        from srwm.labeling.bddl import parse_bddl
+        from srwm.labeling.fixtures import resolve_fixture_joints
+        from srwm.labeling.sim.env import load_init_states, task_ref
+        from srwm.labeling.sim.render import make_build_env
+
+        ref = task_ref(suite, task)
+        spec = resolve_fixture_joints(parse_bddl(ref.bddl_path))
+        env = make_build_env(ref.bddl_path, render_size, list(cameras), fast_render)
+        obs = Observer(env, spec, cameras, render_size, mask_condition, corruption=corruption)
+        return cls(env, spec, suite, task, ref.language, spec.task_name, load_init_states(ref), obs)
+
+    def close(self) -> None:
+        self.env.close()
+
+    def sampled_placement(self, seed: int) -> np.ndarray:
+        """A fresh placement from LIBERO's own sampler under `seed` (validation, never a test init)."""
+        reset_to(self.env, None, settle=0, reset=True, seed=seed)
+        return flat_state(self.env)
+
+    def distance_to_official(self, state: np.ndarray) -> float:
+        """Smallest L2 distance of a state to any official init state of this task."""
+        n = min(len(state), self.init_states.shape[1])
+        return float(np.linalg.norm(self.init_states[:, :n] - state[None, :n], axis=1).min())
+
+    def success(self) -> bool:
+        return bool(self.env.env._check_success())
+
+
+@dataclass
+class ReplanLog:
+    step: int
+    origin: str  # executed chunk: k<i> | resample<i> | repair<i> | fallback:<kind>
+    calls: int
+    accepted: bool
+    repaired: bool
+    score: float | None
+    violation: int | None  # earliest predicted violated segment of the chosen chunk (J = none)
+    first_violation: int  # of the first-pass choice (before any repair)
+    executed: int  # control steps executed
+    model_ms: float
+    effective: float | None = None  # distinct candidates after the delta_dup collapse
+    heads: dict = field(default_factory=dict)  # chosen chunk: per-boundary probabilities (lists)
+
+
+@dataclass
+class RolloutResult:
+    success: bool
+    steps: int
+    replans: list[ReplanLog]
+    states: np.ndarray  # (steps + 1, S) float64 simulator state at control steps 0..steps
+    actions: np.ndarray  # (steps, 7) executed
+    seeds_first: tuple[int, ...]  # the K candidate noise seeds of replan 0
+    safety: SafetyLayer
+    render_s: float
+    model_s: float
+    physics_s: float
+    wall_s: float
+
+    @property
+    def generation_calls(self) -> int:
+        return sum(r.calls for r in self.replans)
+
+
+def _head_summary(heads: dict, i: int) -> dict:
+    """Probabilities of candidate i (B = 1) at every boundary, as lists for the log."""
+    import torch
+
+    out = {}
+    for k in ("establish", "preserve", "grasp", "contact", "conjunction"):
+        out[k] = torch.sigmoid(heads[k][0, i]).tolist()
+    out["phase"] = heads["phase"][0, i].argmax(-1).tolist()
+    out["phase_valid"] = torch.sigmoid(heads["phase_valid"][0, i]).tolist()
+    return out
+
+
+class ReplanModel:
+    """The model calls of one replan, every FM chunk counted."""
+
+    def __init__(self, gen, st: RolloutSettings):
+        self.gen, self.st = gen, st
+        self.model = gen.model
+        self.steps = st.flow_steps or None
+
+    def first(self, inputs, seeds: list[int]):
+        import torch
+
+        with torch.no_grad():
+            enc = self.model.encode(inputs)
+            s = torch.tensor([seeds], dtype=torch.long)
+            cands = self.model.generate(enc, len(seeds), self.steps, s)
+            sel, heads, _ = self.model.score(enc, cands)
+        return enc, cands, sel, heads
+
+    def regenerate(self, enc, kind: str, anchor_chunk, jstar: int, seed: int):
+        import torch
+
+        with torch.no_grad():
+            s = torch.tensor([[seed]], dtype=torch.long)
+            if kind == "full":
+                chunk = self.model.generate(enc, 1, self.steps, s)
+            else:
+                chunk = self.model.repair(enc, anchor_chunk[None], torch.tensor([jstar]), 1, self.steps, s)
+            sel, heads, _ = self.model.score(enc, chunk)
+        return chunk[0, 0], sel, heads
+
+
+def run_rollout(te: TaskEnv, gen, rule: Rule, init_state: np.ndarray, init_index: int, env_seed: int,
+                st: RolloutSettings, input_hook=None) -> RolloutResult:
+    """Run one rollout of `rule` from `init_state`; `input_hook(ModelInputs)` sees every model input."""
+    from srwm.eval.diagnostics import effective_count
+
+    t_start = time.perf_counter()
+    env, cfg = te.env, gen.config
+    seg, J, H = cfg.segment_len, cfg.num_segments, cfg.chunk_len
+    if st.prefix_steps > H:
+        raise ValueError(f"prefix_steps {st.prefix_steps} > chunk length H={H}")
+    max_calls = st.max_calls or st.K
+    rm = ReplanModel(gen, st)
+    safety = SafetyLayer.for_env(env, st.fallback)
+    rng = rule_rng(st.noise_seed, te.task, init_index, env_seed, rule.name if rule.stream is None else f"fixed{rule.stream}")
+    hist = History(cfg.history, seg)
+    obs = te.observer
+    obs.render_seconds = 0.0
+    physics = 0.0
+    norm = (gen.norm_stats or {}).get("action")
+
+    t0 = time.perf_counter()
+    reset_to(env, init_state, settle=0, reset=True, seed=env_seed)
+    physics += time.perf_counter() - t0
+    need = set(hist.needed_steps(0))
+    for w in range(st.wait_steps):  # the no-op wait; history frames before step 0 come from it
+        tp = time.perf_counter()
+        env.step(NOOP_ACTION)
+        physics += time.perf_counter() - tp
+        idx = w - st.wait_steps + 1
+        hist.add_action(idx - 1, NOOP_ACTION)
+        if idx in need:
+            hist.add_obs(obs.observe(idx))
+    if st.wait_steps == 0:
+        hist.add_obs(obs.observe(0))
+
+    states, actions, replans = [flat_state(env)], [], []
+    seeds_first: tuple[int, ...] = tuple(noise_seed(st.noise_seed, te.task, init_index, env_seed, 0, k)
+                                         for k in range(st.K))
+    model_s, t, success, r = 0.0, 0, te.success(), 0
+    while t < st.step_limit and not success:
+        window, past = hist.window(t)
+        if window[-1].stale:
+            safety.on_stale(t)
+        inputs = model_inputs(window, past, te.language, gen.vocabulary, cfg)
+        if input_hook is not None:
+            input_hook(inputs)
+        tm = time.perf_counter()
+        ks = first_pass(rule, st.K, rng)
+        seeds = [noise_seed(st.noise_seed, te.task, init_index, env_seed, r, k) for k in ks]
+        enc, cands, sel, heads = rm.first(inputs, seeds)
+        first = [Candidate(("first", i), float(sel.scores[0, i]), int(sel.violation_segment[0, i]), f"k{k}")
+                 for i, k in enumerate(ks)]
+        store = {("first", i): (cands[0, i], heads, i) for i in range(len(ks))}
+
+        def regen(kind, anchor, jstar, i):
+            chunk, s2, h2 = rm.regenerate(enc, kind, store[anchor.handle][0], jstar,
+                                          noise_seed(st.noise_seed, te.task, init_index, env_seed, r, st.K + i))
+            handle = (kind, i)
+            store[handle] = (chunk, h2, 0)
+            return Candidate(handle, float(s2.scores[0, 0]), int(s2.violation_segment[0, 0]),
+                             ("resample" if kind == "full" else "repair") + str(i))
+
+        dec = decide(rule, first, J, st.eta, max(max_calls, len(ks)), regen)
+        elapsed = time.perf_counter() - tm
+        model_s += elapsed
+        n = min(st.prefix_steps, st.step_limit - t)
+        chosen_first = max(first, key=lambda c: c.score) if len(first) > 1 else first[0]
+        if dec.chosen is None:
+            prior = cands[0, 0].numpy() if 0 in ks else None
+            chunk = safety.on_rejected(t, n, prior)
+            origin, summary = f"fallback:{safety.fallback if prior is not None else 'safe_stop'}", {}
+        else:
+            c, h, i = store[dec.chosen.handle]
+            chunk = safety.filter(c.numpy()[:n], t)
+            origin, summary = dec.chosen.origin, _head_summary(h, i)
+        eff = effective_count(cands[0].numpy(), norm, st.delta_dup) if len(ks) > 1 else None
+        replans.append(ReplanLog(t, origin, dec.calls, dec.accepted, dec.repaired,
+                                 None if dec.chosen is None else dec.chosen.score, dec.first_violation,
+                                 chosen_first.violation, 0, elapsed * 1e3, eff, summary))
+        t_next = t + n
+        need = set(hist.needed_steps(t_next))
+        for a in chunk:
+            tp = time.perf_counter()
+            env.step(a)
+            physics += time.perf_counter() - tp
+            safety.executed(a)
+            hist.add_action(t, a)
+            actions.append(a)
+            t += 1
+            states.append(flat_state(env))
+            success = te.success()
+            if success:
+                break
+            if t in need:
+                hist.add_obs(obs.observe(t))
+        replans[-1].executed = t - replans[-1].step
+        r += 1
+    return RolloutResult(success, t, replans, np.asarray(states), np.asarray(actions).reshape(-1, 7),
+                         seeds_first, safety, obs.render_seconds, model_s, physics, time.perf_counter() - t_start)
+
+
+__all__ = ["RolloutSettings", "TaskEnv", "ReplanLog", "RolloutResult", "run_rollout"]
