@@ -129,8 +129,12 @@ class History:
         return obs, past
 
 
-def model_inputs(obs: list[Observation], past_actions: np.ndarray, instruction: str, vocabulary, config):
-    """T observations -> ModelInputs with B = 1 (images (1, T, V, 3, S, S) uint8, state (1, T, 8))."""
+def model_inputs(obs: list[Observation], past_actions: np.ndarray, instruction: str, vocabulary, config,
+                 n_leaves: int):
+    """T observations -> ModelInputs with B = 1 (images (1, T, V, 3, S, S) uint8, state (1, T, 8)).
+
+    ``leaf_mask`` (1, L) marks the task's real goal leaves: task structure read from the
+    BDDL goal, like the instruction (the training windows pass the same), not simulator state."""
     import torch
 
     from srwm.model.inputs import ModelInputs, prepare_images
@@ -140,7 +144,8 @@ def model_inputs(obs: list[Observation], past_actions: np.ndarray, instruction: 
     state = torch.from_numpy(np.stack([o.state for o in obs]).astype(np.float32))[None]
     ids, mask = vocabulary.encode([instruction], config.instruction.max_tokens)
     inp = ModelInputs(images=images, state=state, instruction_ids=ids, instruction_mask=mask,
-                      past_actions=torch.from_numpy(past_actions)[None])
+                      past_actions=torch.from_numpy(past_actions)[None],
+                      leaf_mask=(torch.arange(config.max_leaves) < n_leaves)[None])
     if obs[-1].masks is not None:
         props = torch.from_numpy(np.stack([o.masks for o in obs]))[None]  # (1, T, V, Pn, Hm, Wm)
         inp.proposals = props

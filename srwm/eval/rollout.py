@@ -140,11 +140,12 @@ class ReplanModel:
     def first(self, inputs, seeds: list[int]):
         import torch
 
+        self.leaf_mask = inputs.leaf_mask
         with torch.no_grad():
             enc = self.model.encode(inputs)
             s = torch.tensor([seeds], dtype=torch.long)
             cands = self.model.generate(enc, len(seeds), self.steps, s)
-            sel, heads, _ = self.model.score(enc, cands)
+            sel, heads, _ = self.model.score(enc, cands, self.leaf_mask)
         return enc, cands, sel, heads
 
     def regenerate(self, enc, kind: str, anchor_chunk, jstar: int, seed: int):
@@ -156,7 +157,7 @@ class ReplanModel:
                 chunk = self.model.generate(enc, 1, self.steps, s)
             else:
                 chunk = self.model.repair(enc, anchor_chunk[None], torch.tensor([jstar]), 1, self.steps, s)
-            sel, heads, _ = self.model.score(enc, chunk)
+            sel, heads, _ = self.model.score(enc, chunk, self.leaf_mask)
         return chunk[0, 0], sel, heads
 
 
@@ -203,7 +204,7 @@ def run_rollout(te: TaskEnv, gen, rule: Rule, init_state: np.ndarray, init_index
         window, past = hist.window(t)
         if window[-1].stale:
             safety.on_stale(t)
-        inputs = model_inputs(window, past, te.language, gen.vocabulary, cfg)
+        inputs = model_inputs(window, past, te.language, gen.vocabulary, cfg, te.spec.n_leaves)
         if input_hook is not None:
             input_hook(inputs)
         tm = time.perf_counter()

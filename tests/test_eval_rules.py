@@ -1,0 +1,155 @@
+"""Decision rules, call accounting, calibration refusal and run-config parsing on hand-made values (no simulator)."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from srwm.eval import records as R
+from srwm.eval.diagnostics import effective_count
+from srwm.eval.protocol import RunConfigError, load_calibration, load_run_config
+from srwm.eval.rules import (Candidate, Rule, best_fixed_from_validation, decide, eta_from_validation,
+                             expand_rules, first_pass, noise_seed, oracle_at_k)
+
+J = 4
+
+
+def cands(scores, viols):
+    return [Candidate(("first", i), s, v, f"k{i}") for i, (s, v) in enumerate(zip(scores, viols))]
+
+
+class Regen:
+    """A scripted generator: returns the given (score, violation) per call and logs the calls."""
+
+    def __init__(self, outcomes):
+        self.outcomes, self.calls = list(outcomes), []
+
+    def __call__(self, kind, anchor, jstar, i):
+        self.calls.append((kind, anchor.origin, jstar, i))
+        s, v = self.outcomes[i]
+        return Candidate((kind, i), s, v, ("resample" if kind == "full" else "repair") + str(i))
+
+
+def test_fixed_random_and_selector_choose_without_extra_calls():
+    first = cands([0.1, 0.9, 0.5], [J, 1, J])
+    d = decide(Rule("fixed", 2), first[2:], J, 0.0, 5)
+    assert d.chosen.origin == "k2" and d.calls == 1 and d.accepted
+    d = decide(Rule("selector"), first, J, 0.0, 5)
+    assert d.chosen.origin == "k1" and d.calls == 3 and not d.repaired
+    assert not d.accepted  # argmax predicts a violation; plain selector still executes it
+    rng = np.random.default_rng(0)
+    picks = {first_pass(Rule("random"), 4, rng)[0] for _ in range(200)}
+    assert picks == {0, 1, 2, 3}
+    assert first_pass(Rule("candidate0", 0), 4, rng) == [0]
+    assert first_pass(Rule("selector"), 4, rng) == [0, 1, 2, 3]
+
+
+def test_repair_pins_prefix_before_earliest_violation_and_counts_calls():
+    first = cands([0.1, 0.9, 0.5], [J, 2, J])
+    regen = Regen([(0.8, 3), (0.7, J)])
+    d = decide(Rule("suffix_repair"), first, J, 0.0, 6, regen)
+    assert regen.calls[0] == ("suffix", "k1", 2, 0)  # anchored on k* at its j*
+    assert regen.calls[1] == ("suffix", "repair0", 3, 1)  # then on the repaired chunk's own j*
+    assert d.chosen.origin == "repair1" and d.accepted and d.repaired and d.calls == 5
+
+
+def test_low_score_alone_repairs_the_whole_chunk_and_resampling_discards_it():
+    first = cands([-1.0, -2.0], [J, J])
+    regen = Regen([(0.5, J)])
+    d = decide(Rule("suffix_repair"), first, J, 0.0, 4, regen)
+    assert regen.calls == [("suffix", "k0", 0, 0)] and d.accepted
+    regen = Regen([(0.5, J)])
+    d = decide(Rule("full_resampling"), first, J, 0.0, 4, regen)
+    assert regen.calls == [("full", "k0", 0, 0)] and d.chosen.origin == "resample0"
+
+
+@pytest.mark.parametrize("rule", ["full_resampling", "suffix_repair"])
+def test_budget_is_shared_and_exhaustion_goes_to_fallback(rule):
+    first = cands([0.9, 0.1], [0, J])
+    regen = Regen([(0.9, 1)] * 10)
+    d = decide(Rule(rule), first, J, 0.0, 5, regen)
+    assert len(regen.calls) == 3 and d.calls == 5  # K = 2 first-pass + 3 extra = budget 5
+    assert d.chosen is None and d.fallback and not d.accepted
+    # an accepted first pass spends nothing extra
+    regen = Regen([])
+    d = decide(Rule(rule), cands([0.9, 0.1], [J, 0]), J, 0.0, 5, regen)
+    assert d.calls == 2 and d.chosen.origin == "k0" and regen.calls == []
+
+
+def test_expand_rules_and_best_fixed_is_a_row_of_its_stream():
+    run, der = expand_rules(["candidate0", "fixed", "best_fixed", "random", "selector"], 4, 2)
+    assert [(r.name, r.stream) for r in run] == [("candidate0", 0), ("fixed", 1), ("fixed", 2), ("fixed", 3),
+                                                  ("random", None), ("selector", None)]
+    assert der["best_fixed"] == Rule("fixed", 2)
+    run, der = expand_rules(["best_fixed"], 4, 3)
+    assert [(r.name, r.stream) for r in run] == [("candidate0", 0), ("fixed", 3)]
+    with pytest.raises(ValueError):
+        expand_rules(["best_fixed"], 4, None)
+
+
+def _row(rule, k, init, success):
+    return R.RolloutRecord(run_id="r", checkpoint_sha256="x", variant="srwm", rule=rule, K=2, suite="libero_object",
+                           task_index=0, task_name="t", init_index=init, env_seed=0, success=success, steps=5,
+                           step_limit=10, generation_calls=1, call_budget=2, replans=1, candidate_id=k)
+
+
+def test_oracle_is_max_over_fixed_streams_per_init():
+    rows = [_row("candidate0", 0, 0, False), _row("fixed", 1, 0, True), _row("candidate0", 0, 1, False),
+            _row("fixed", 1, 1, False), _row("selector", None, 1, True)]
+    o = oracle_at_k(rows, 2)
+    assert o == {("srwm", 0, 0, 0): 1, ("srwm", 0, 1, 0): 0}  # the selector's success is not oracle coverage
+    with pytest.raises(ValueError, match="missing"):
+        oracle_at_k(rows[:1], 2)
+
+
+def test_calibration_choices_and_seeds():
+    k, rates = best_fixed_from_validation({0: [0, 1], 1: [1, 1], 2: [1, 1]})
+    assert k == 1 and rates == [0.5, 1.0, 1.0]
+    assert eta_from_validation([0.0, 1.0, 2.0, 3.0, 4.0], 0.25) == pytest.approx(1.0)
+    s = {noise_seed(0, t, i, 0, r, k) for t in range(2) for i in range(3) for r in range(4) for k in range(4)}
+    assert len(s) == 96 and noise_seed(0, 1, 2, 0, 3, 1) == noise_seed(0, 1, 2, 0, 3, 1)
+
+
+def test_effective_count_collapses_near_duplicates():
+    a = np.zeros((4, 16, 7))
+    a[1] += 0.001
+    a[2] += 1.0
+    a[3] -= 1.0
+    stats = {"mean": [0.0] * 7, "std": [0.5] * 7}
+    assert effective_count(a, stats, 0.05) == 3
+    assert effective_count(a, stats, 10.0) == 1
+
+
+def _cal(tmp_path, **over):
+    d = dict(run="r", split="val", placement="sampled", suite="libero_object", tasks=[0], placement_seeds=[5],
+             min_distance_to_official=0.03, K=2,
+             generators={"srwm": dict(best_fixed_id=1, eta=0.1, max_generation_calls=4, checkpoint_sha256="ab")})
+    d.update(over)
+    p = tmp_path / "cal.json"
+    p.write_text(json.dumps(d))
+    return p
+
+
+def test_calibration_on_test_inits_is_refused(tmp_path):
+    assert load_calibration(_cal(tmp_path)).generators["srwm"].best_fixed_id == 1
+    with pytest.raises(RunConfigError, match="sampled"):
+        load_calibration(_cal(tmp_path, placement="official"))
+    with pytest.raises(RunConfigError, match="split='test'"):
+        load_calibration(_cal(tmp_path, split="test"))
+    with pytest.raises(RunConfigError, match="coincides"):
+        load_calibration(_cal(tmp_path, min_distance_to_official=0.0))
+
+
+def test_run_configs_parse_and_bad_keys_name_the_file(tmp_path):
+    root = Path(__file__).resolve().parents[1] / "data_manifests" / "runs"
+    cfg = load_run_config(root / "libero_object_cpu.toml")
+    assert cfg.step_limit == 280 and len(cfg.tasks) == 10 and cfg.test_inits == (0, 1, 2, 3, 4)
+    assert "LeRobot" in cfg.protocol_note()
+    bad = tmp_path / "bad.toml"
+    bad.write_text((root / "smoke_random.toml").read_text().replace("prefix_steps = 8", "prefix_step = 8"))
+    with pytest.raises(RunConfigError, match=r"bad.toml: unknown key 'prefix_step'"):
+        load_run_config(bad)
+    bad.write_text((root / "smoke_random.toml").read_text().replace('calibration = "data_manifests/runs/calibration/smoke_random.json"\n', ""))
+    with pytest.raises(RunConfigError, match="need a calibration file"):
+        load_run_config(bad)
