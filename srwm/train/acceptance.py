@@ -1,0 +1,136 @@
+"""Checkpoint acceptance (appendix algorithm "Stage-aware training with checkpoint acceptance").
+
+Each validated checkpoint is judged against the thresholds registered in the train
+config BEFORE training (``AcceptanceConfig``): eligible only when the shuffled-action
+margin passes and no semantic metric has collapsed. The best eligible checkpoint is
+chosen on validation data only: by the closed-loop validation hook when configured,
+else by ``select_metric``. Ineligible checkpoints are kept for diagnostics and are
+never selected. The decision log is ``RUN/acceptance.json``; the selection is
+``RUN/selection.json`` (what ``load_policy(run_dir)`` loads).
+"""
+
+from __future__ import annotations
+
+import importlib
+import json
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from .checkpoint import SELECTION_NAME
+from .config import AcceptanceConfig
+
+SEMANTIC = ("binding_acc", "relation_auroc", "phase_macro_f1")
+
+
+@dataclass
+class Verdict:
+    step: int
+    eligible: bool
+    reasons: list
+    metrics: dict
+    closed_loop: float | None = None
+
+    def to_dict(self) -> dict:
+        return {"step": self.step, "eligible": self.eligible, "reasons": self.reasons, "metrics": self.metrics,
+                "closed_loop": self.closed_loop}
+
+
+def load_hook(spec: str | None):
+    """"module:function" -> callable, or None."""
+    if not spec:
+        return None
+    mod, _, fn = spec.partition(":")
+    if not fn:
+        raise ValueError(f"closed_loop_hook {spec!r} must be 'module:function'")
+    return getattr(importlib.import_module(mod), fn)
+
+
+@dataclass
+class Acceptance:
+    cfg: AcceptanceConfig
+    verdicts: list = field(default_factory=list)
+    split: str = "val"  # the split the judged metrics come from (recorded with the selection)
+
+    def judge(self, step: int, metrics: dict, pretrained_dir: Path | None = None) -> Verdict:
+        """Judge the checkpoint of ``step`` from its validation ``metrics`` (ValidationRecord fields)."""
+        c = self.cfg
+        reasons = []
+        gap, acc = metrics.get("shuffle_gap"), metrics.get("rank_acc")
+        if gap is None:
+            reasons.append("no registered positive/negative pair in validation: shuffle margin unknown")
+        elif gap < c.min_shuffle_gap:
+            reasons.append(f"shuffle_gap {gap:.4f} < registered {c.min_shuffle_gap}")
+        if acc is not None and acc < c.min_rank_acc:
+            reasons.append(f"rank_acc {acc:.4f} < registered {c.min_rank_acc}")
+        for name in SEMANTIC:
+            v = metrics.get(name)
+            if v is None:
+                continue  # undefined for this variant / data (e.g. no roles): not a collapse
+            floor = c.floor.get(name)
+            if floor is not None and v < floor:
+                reasons.append(f"{name} {v:.4f} below floor {floor}")
+            best = max((p.metrics.get(name) for p in self.verdicts if p.metrics.get(name) is not None), default=None)
+            if best is not None and v < (1 - c.max_relative_drop) * best:
+                reasons.append(f"{name} collapsed: {v:.4f} < (1 - {c.max_relative_drop}) x best {best:.4f}")
+        verdict = Verdict(step, not reasons, reasons, dict(metrics))
+        hook = load_hook(c.closed_loop_hook)
+        if verdict.eligible and hook is not None and pretrained_dir is not None:
+            verdict.closed_loop = float(hook(Path(pretrained_dir), step))
+        self.verdicts.append(verdict)
+        return verdict
+
+    def selected(self) -> Verdict | None:
+        """The best eligible checkpoint (ties: the earlier one)."""
+        eligible = [v for v in self.verdicts if v.eligible]
+        if not eligible:
+            return None
+        if self.cfg.closed_loop_hook:
+            key = lambda v: (v.closed_loop if v.closed_loop is not None else float("-inf"))  # noqa: E731
+        else:
+            key = lambda v: (v.metrics.get(self.cfg.select_metric) if v.metrics.get(self.cfg.select_metric) is not None  # noqa: E731
+                             else float("-inf"))
+        best = eligible[0]
+        for v in eligible[1:]:
+            if key(v) > key(best):
+                best = v
+        return best
+
+    def selection_info(self) -> dict:
+        sel = self.selected()
+        by = "closed_loop_hook" if self.cfg.closed_loop_hook else self.cfg.select_metric
+        return {
+            "step": None if sel is None else sel.step,
+            "split": self.split,
+            "selected_by": by,
+            "value": None if sel is None else (sel.closed_loop if self.cfg.closed_loop_hook else sel.metrics.get(by)),
+            "acceptance_sha256": self.cfg.sha256(),
+            "acceptance": self.cfg.to_dict(),
+            "n_eligible": sum(v.eligible for v in self.verdicts),
+            "n_judged": len(self.verdicts),
+        }
+
+    # ---- persistence ---------------------------------------------------------------------------
+    def write(self, run_dir: Path) -> None:
+        run_dir = Path(run_dir)
+        _atomic_json(run_dir / "acceptance.json", {"acceptance": self.cfg.to_dict(),
+                                                    "verdicts": [v.to_dict() for v in self.verdicts]})
+        _atomic_json(run_dir / SELECTION_NAME, self.selection_info())
+
+    @classmethod
+    def read(cls, run_dir: Path, cfg: AcceptanceConfig) -> "Acceptance":
+        path = Path(run_dir) / "acceptance.json"
+        acc = cls(cfg)
+        if path.is_file():
+            d = json.loads(path.read_text())
+            if d["acceptance"] != cfg.to_dict():
+                raise ValueError(f"{path}: the acceptance thresholds registered for this run differ from the train "
+                                 f"config's ({d['acceptance']} vs {cfg.to_dict()}); they cannot change mid-run")
+            acc.verdicts = [Verdict(**v) for v in d["verdicts"]]
+        return acc
+
+
+def _atomic_json(path: Path, obj) -> None:
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    tmp.write_text(json.dumps(obj, indent=2, sort_keys=True) + "\n")
+    os.replace(tmp, path)

@@ -1,0 +1,144 @@
+"""Training run configuration: dataclasses, loadable from a TOML file under ``data_manifests/train/``.
+
+Everything that decides a run is here (and is written into every checkpoint and
+the run's ``train_config.json``), so a run is reproducible from one file. The
+acceptance thresholds are part of it: they are registered before training and a
+resumed run refuses a config whose acceptance block differs.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from srwm.model.factory import VARIANTS
+from srwm.model.losses import TABLE4_VARIANTS, LossWeights
+
+
+@dataclass
+class AcceptanceConfig:
+    """Checkpoint eligibility (appendix "Acceptance Criteria"), registered before training.
+
+    A checkpoint is eligible only if its validation ShuffleGap >= ``min_shuffle_gap`` and
+    its RankAcc >= ``min_rank_acc``, and none of binding accuracy, relation AUROC and phase
+    macro-F1 has collapsed: below ``floor`` or below ``(1 - max_relative_drop)`` x the best
+    value seen so far in the run. Eligible checkpoints are ranked by the closed-loop hook
+    when one is configured, else by ``select_metric`` (validation data only).
+    """
+
+    min_shuffle_gap: float = 0.0
+    min_rank_acc: float = 0.5
+    floor: dict = field(default_factory=lambda: {"binding_acc": 0.0, "relation_auroc": 0.5, "phase_macro_f1": 0.0})
+    max_relative_drop: float = 0.5
+    select_metric: str = "rank_acc"
+    #: "module:function" called as fn(pretrained_model_dir: Path, step: int) -> validation success in [0, 1]
+    closed_loop_hook: str | None = None
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    def sha256(self) -> str:
+        return hashlib.sha256(json.dumps(self.to_dict(), sort_keys=True).encode()).hexdigest()
+
+
+@dataclass
+class TrainConfig:
+    model: str = "cpu"  # srwm.model.config preset
+    variant: str = "srwm"  # srwm.model.factory.VARIANTS
+    table4: str = "full"  # srwm.model.losses.TABLE4_VARIANTS switch
+    data: list = field(default_factory=list)  # dataset roots (built by srwm-label build)
+    seed: int = 0
+    batch_size: int = 8
+    lr: float = 3e-4
+    weight_decay: float = 0.05
+    betas: tuple = (0.9, 0.95)
+    warmup_steps: int = 50
+    grad_clip: float = 1.0
+    max_steps: int = 2000
+    max_minutes: float | None = None
+    epochs: int | None = None  # None = until max_steps / max_minutes
+    epoch_len: int | None = None  # draws per epoch (None = number of windows)
+    repair_prob: float = 0.5  # rows trained with suffix inpainting
+    counterfactual: bool = True  # executed negatives' outcomes supervise the semantic heads
+    sigreg_projections: int = 1024
+    #: per-draw window sampler: duplicate cap per epoch, fraction drawn for a ranking negative
+    segment_cap: int | None = 8
+    negative_fraction: float = 0.25
+    pool_schedule: dict = field(default_factory=dict)  # PoolSchedule fields (start, end, ramp_steps)
+    num_workers: int = 0
+    #: split the validation metrics and acceptance read: "val" (held-out episodes). "train" only for
+    #: datasets without a val split (the smoke build); the records and the selection then say so.
+    val_split: str = "val"
+    val_max_windows: int | None = 256
+    val_every_steps: int | None = None  # validate also every N steps (default: at each epoch end)
+    log_every: int = 10
+    precision: str = "auto"  # auto (bf16 where the device has it) | bf16 | fp32
+    device: str = "auto"  # auto | cpu | cuda
+    keep_last: int = 5  # checkpoints kept besides the selected one (0 = keep all)
+    loss_weights: dict = field(default_factory=dict)  # LossWeights overrides
+    acceptance: AcceptanceConfig = field(default_factory=AcceptanceConfig)
+
+    def __post_init__(self):
+        if isinstance(self.acceptance, dict):
+            self.acceptance = AcceptanceConfig(**self.acceptance)
+        self.betas = tuple(self.betas)
+        self.data = [str(d) for d in self.data]
+        if self.variant not in VARIANTS:
+            raise ValueError(f"unknown variant {self.variant!r}; known: {sorted(VARIANTS)}")
+        if self.table4 not in TABLE4_VARIANTS:
+            raise ValueError(f"unknown Table 4 switch {self.table4!r}; known: {sorted(TABLE4_VARIANTS)}")
+        if self.val_split not in ("val", "train"):
+            raise ValueError(f"val_split must be 'val' or 'train', got {self.val_split!r}")
+        if self.precision not in ("auto", "bf16", "fp32"):
+            raise ValueError(f"precision must be auto, bf16 or fp32, got {self.precision!r}")
+        if self.device not in ("auto", "cpu", "cuda"):
+            raise ValueError(f"device must be auto, cpu or cuda, got {self.device!r}")
+        if self.batch_size < 2:
+            raise ValueError("batch_size must be >= 2 (BatchNorm in the LeWM projector, SIGReg over the batch)")
+        unknown = set(self.loss_weights) - {f.name for f in dataclasses.fields(LossWeights)}
+        if unknown:
+            raise ValueError(f"unknown loss weight(s) {sorted(unknown)}")
+
+    def weights(self) -> LossWeights:
+        w = dataclasses.replace(LossWeights(), **self.loss_weights)
+        w = dataclasses.replace(w, **TABLE4_VARIANTS[self.table4])
+        if not self.counterfactual:
+            w = dataclasses.replace(w, counterfactual=0.0)
+        return w
+
+    def to_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["betas"] = list(self.betas)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "TrainConfig":
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(d) - known
+        if unknown:
+            raise ValueError(f"unknown train config field(s) {sorted(unknown)}; known: {sorted(known)}")
+        return cls(**d)
+
+    def sha256(self) -> str:
+        return hashlib.sha256(json.dumps(self.to_dict(), sort_keys=True).encode()).hexdigest()
+
+
+def load_train_config(path: str | Path, **overrides) -> TrainConfig:
+    """A TOML run file: top-level TrainConfig fields, ``[acceptance]``, ``[loss_weights]``,
+    ``[pool_schedule]``. Relative ``data`` paths are taken from the current directory."""
+    path = Path(path)
+    try:
+        d = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{path}: no such train config") from None
+    except tomllib.TOMLDecodeError as e:
+        raise ValueError(f"{path}: not valid TOML ({e})") from None
+    d.update({k: v for k, v in overrides.items() if v is not None})
+    try:
+        return TrainConfig.from_dict(d)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"{path}: {e}") from None

@@ -1,0 +1,142 @@
+"""Validation metrics (appendix "Primary Metrics"), masked labels excluded before aggregation.
+
+* RankAcc = mean 1[S(A+) > S(A-)], ShuffleGap = mean S(A+) - S(A-) over registered pairs
+  (``mask.negative`` = 1: real negatives whose executed outcome differs from the positive);
+* binding accuracy: the role's most-attended patch (at t) lies inside the task-defined
+  target / goal footprint (``target_patch`` / ``goal_patch`` > 0), over defined labels;
+* role error: mean Euclidean distance (normalised image coordinates) between the role's
+  bound centre and the labelled target / goal centre, over defined views;
+* relation AUROC: predicted establish / preserve probabilities against their valid labels
+  (pooled), Mann-Whitney form of the AUROC (``scipy.stats.rankdata``, ties averaged);
+* phase macro-F1 over valid phase labels at the boundaries, macro over the phases present
+  in the labels;
+* FM action error: mean squared error (normalised action units) of one FM sample with a
+  fixed seed against the expert chunk, over rows whose chunk is a positive (``mask.action``).
+
+Undefined metrics (no valid label, one class only for AUROC) are None, never 0.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+from einops import rearrange
+from scipy.stats import rankdata
+
+from srwm.model.config import PHASES
+
+
+def auroc(scores: np.ndarray, labels: np.ndarray) -> float | None:
+    """Area under the ROC curve of ``scores`` for binary ``labels``; None if a class is absent."""
+    labels = np.asarray(labels).astype(bool)
+    n_pos, n_neg = int(labels.sum()), int((~labels).sum())
+    if n_pos == 0 or n_neg == 0:
+        return None
+    r = rankdata(np.asarray(scores, dtype=np.float64))
+    return float((r[labels].sum() - n_pos * (n_pos + 1) / 2) / (n_pos * n_neg))
+
+
+def macro_f1(pred: np.ndarray, true: np.ndarray, num_classes: int) -> float | None:
+    """Macro-F1 over the classes present in ``true``; None when there is no label."""
+    pred, true = np.asarray(pred), np.asarray(true)
+    if true.size == 0:
+        return None
+    f1 = []
+    for c in range(num_classes):
+        if not (true == c).any():
+            continue
+        tp = int(((pred == c) & (true == c)).sum())
+        fp = int(((pred == c) & (true != c)).sum())
+        fn = int(((pred != c) & (true == c)).sum())
+        f1.append(2 * tp / max(2 * tp + fp + fn, 1))
+    return float(np.mean(f1))
+
+
+@dataclass
+class MetricAccumulator:
+    """Collects per-batch evidence; ``result()`` -> the ValidationRecord metric fields + extras."""
+
+    role_names: tuple | None = None
+    num_phases: int = len(PHASES)
+    pos: list = field(default_factory=list)
+    neg: list = field(default_factory=list)
+    bind_hits: list = field(default_factory=list)
+    role_err: list = field(default_factory=list)
+    rel_p: list = field(default_factory=list)
+    rel_y: list = field(default_factory=list)
+    ph_pred: list = field(default_factory=list)
+    ph_true: list = field(default_factory=list)
+    fm_err: list = field(default_factory=list)
+    losses: dict = field(default_factory=dict)
+    n_windows: int = 0
+    episodes: set = field(default_factory=set)
+
+    @torch.no_grad()
+    def add(self, out: dict, labels: dict, fm_sample: torch.Tensor | None, fm_target: torch.Tensor | None,
+            episodes=(), terms: dict | None = None) -> None:
+        b = out["score_pos"].shape[0]
+        self.n_windows += b
+        self.episodes.update(episodes)
+        # ranking pairs
+        if out["score_neg"].numel() and "mask.negative" in labels:
+            m = labels["mask.negative"].bool()
+            sp = out["score_pos"][:, None].expand_as(out["score_neg"])
+            self.pos.append(sp[m].float().cpu())
+            self.neg.append(out["score_neg"][m].float().cpu())
+        # binding and role error at t
+        if self.role_names is not None and "role_patch_attention" in out:
+            for r in ("target", "goal"):
+                if r not in self.role_names or f"{r}_patch" not in labels:
+                    continue
+                i = self.role_names.index(r)
+                att = out["role_patch_attention"][:, i]
+                dist = labels[f"{r}_patch"]
+                ok = labels.get(f"mask.{r}_patch", torch.ones(b, device=att.device)).bool()
+                hit = dist.gather(1, att.argmax(-1, keepdim=True))[:, 0] > 0
+                self.bind_hits.append(hit[ok].float().cpu())
+                if f"{r}_center" in labels:
+                    g = rearrange(out["role_geometry"][:, i], "b (v c) -> b v c", c=5)[..., :2]
+                    err = (g.float() - labels[f"{r}_center"].float()).norm(dim=-1)  # (B, V)
+                    cm = labels.get(f"mask.{r}_center", torch.ones_like(err)).bool()
+                    if cm.dim() == 1:
+                        cm = cm[:, None].expand_as(err)
+                    self.role_err.append(err[cm].cpu())
+        # relation AUROC over valid establish / preserve labels at boundaries 1..J
+        h = out["heads"]
+        for key in ("establish", "preserve"):
+            if key in labels:
+                m = labels.get(f"mask.{key}", torch.ones_like(labels[key])).bool()
+                self.rel_p.append(torch.sigmoid(h[key][:, 1:].float())[m].cpu())
+                self.rel_y.append(labels[key][m].float().cpu())
+        if "phase" in labels:
+            m = labels.get("mask.phase", torch.ones_like(labels["phase"])).bool()
+            self.ph_pred.append(h["phase"][:, 1:].argmax(-1)[m].cpu())
+            self.ph_true.append(labels["phase"].long()[m].cpu())
+        if fm_sample is not None and fm_target is not None:
+            rows = labels["mask.action"].bool().all(-1) if "mask.action" in labels else torch.ones(b, dtype=torch.bool)
+            err = (fm_sample.float() - fm_target.float()).square().mean(dim=(-1, -2))
+            self.fm_err.append(err[rows.to(err.device)].cpu())
+        for k, v in (terms or {}).items():
+            self.losses.setdefault(k, []).append(float(v))
+
+    def result(self) -> dict:
+        cat = lambda xs: torch.cat(xs).numpy() if xs else np.zeros(0)  # noqa: E731
+        pos, neg = cat(self.pos), cat(self.neg)
+        bind, rerr = cat(self.bind_hits), cat(self.role_err)
+        rel_p, rel_y = cat(self.rel_p), cat(self.rel_y)
+        fm = cat(self.fm_err)
+        return {
+            "rank_acc": float((pos > neg).mean()) if pos.size else None,
+            "shuffle_gap": float((pos - neg).mean()) if pos.size else None,
+            "binding_acc": float(bind.mean()) if bind.size else None,
+            "role_error": float(rerr.mean()) if rerr.size else None,
+            "relation_auroc": auroc(rel_p, rel_y) if rel_p.size else None,
+            "phase_macro_f1": macro_f1(cat(self.ph_pred), cat(self.ph_true), self.num_phases),
+            "fm_action_error": float(fm.mean()) if fm.size else None,
+            "n_windows": self.n_windows,
+            "n_pairs": int(pos.size),
+            "n_episodes": len(self.episodes),
+            "losses": {k: float(np.mean(v)) for k, v in self.losses.items()},
+        }

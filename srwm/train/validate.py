@@ -1,0 +1,72 @@
+"""One validation pass over held-out windows: the appendix metrics, a ValidationRecord row.
+
+Runs under a forked RNG with a fixed seed, so validating never changes the training
+run's random stream (exact resume) and two validations of one checkpoint agree.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import torch
+
+from srwm.model.flow_matching import default_seeds
+from srwm.model.losses import srwm_objective
+
+from .metrics import MetricAccumulator
+
+
+def float_outputs(obj):
+    """Cast every floating tensor of a (nested) model output to float32 (losses outside autocast)."""
+    if torch.is_tensor(obj):
+        return obj.float() if obj.is_floating_point() else obj
+    if isinstance(obj, dict):
+        return {k: float_outputs(v) for k, v in obj.items()}
+    return obj
+
+
+def batch_inputs(batch):
+    """ModelInputs of a WindowBatch with the task's leaf mask attached."""
+    lm = batch.labels.get("leaf_mask")
+    return dataclasses.replace(batch.inputs, leaf_mask=None if lm is None else lm.bool())
+
+
+def apply_action_mask(out: dict, labels: dict) -> dict:
+    """Rows / steps that are not an expert positive (deviation windows, a repair window's prefix)
+    contribute no flow-matching target (``mask.action`` (B, H), from the windows)."""
+    m = labels.get("mask.action")
+    if m is not None:
+        out["fm_act_mask"] = out["fm_act_mask"] * m.to(out["fm_act_mask"].dtype)
+        out["fm_suffix_mask"] = out["fm_suffix_mask"] * m.to(out["fm_suffix_mask"].dtype)
+    return out
+
+
+@torch.no_grad()
+def validate(model, loader, weights, device, autocast, seed: int = 0, max_windows: int | None = None) -> dict:
+    """model: the unwrapped WorldModel; loader yields WindowBatch. -> metric dict (see metrics.py)."""
+    was_training = model.training
+    model.eval()
+    acc = MetricAccumulator(getattr(model, "role_names", None), model.config.num_phases)
+    devices = [device] if device.type == "cuda" else []
+    with torch.random.fork_rng(devices=devices):
+        torch.manual_seed(seed)
+        seen = 0
+        for batch in loader:
+            if max_windows is not None and seen >= max_windows:
+                break
+            batch = batch.to(device)
+            inputs = batch_inputs(batch)
+            with autocast():
+                out = model(inputs, repair_prob=0.0)
+                enc = model.encode(inputs)
+                b = inputs.batch_size
+                sample = model.generate(enc, 1, seeds=default_seeds(b, 1, base_seed=seed + seen))[:, 0]
+            out = apply_action_mask(float_outputs(out), batch.labels)
+            _, terms = srwm_objective(out, batch.labels, weights, getattr(model, "role_names", None))
+            norm = model.normalize_actions
+            eps = [f"{d}/{e}" for d, e in zip(batch.meta["dataset"], batch.meta["episode_index"])]
+            acc.add(out, batch.labels, norm(sample.float()), norm(inputs.actions.float()), eps,
+                    {k: float(v) for k, v in terms.items()})
+            seen += b
+    model.train(was_training)
+    return acc.result()
