@@ -250,7 +250,8 @@ def build_table(spec: TableSpec, store: RecordStore) -> Table:
                 avg.text = f"{avg.value:.1f}"
                 avg.extra["of"] = [p.col for p in parts]
             else:
-                avg.problem(None, "missing", "needs every column of its row")
+                avg.problem(None, "missing", "needs every column of its row (missing: "
+                                             f"{', '.join(p.col for p in parts if not p.ok)})")
             cells[(row.id, AVERAGE)] = avg
     table = Table(spec, columns, cells)
     for axis, a, b in spec.comparisons:
