@@ -167,3 +167,61 @@ def test_table4_weight_switches():
     with pytest.raises(KeyError):
         L.table4_weights("nope")
     assert math.isclose(L.LossWeights().sig, 0.09)
+
+
+def _outputs(b=2, j=2, L=2, nn=2, p=8):
+    g = torch.Generator().manual_seed(0)
+    r = lambda *s: torch.randn(*s, generator=g)  # noqa: E731
+    heads = lambda *lead: {  # noqa: E731
+        "contact": r(*lead, j + 1), "grasp": r(*lead, j + 1), "conjunction": r(*lead, j + 1),
+        "establish": r(*lead, j + 1, L), "preserve": r(*lead, j + 1, L), "phase": r(*lead, j + 1, p),
+        "phase_valid": r(*lead, j), "fixture_state": r(*lead, j + 1, L), "fixture_joint": r(*lead, j + 1, L),
+    }
+    return {
+        "lewm_pred": r(b, 3, 4), "lewm_target": r(b, 3, 4), "lewm_latents": r(b, 4, 4),
+        "dyn_pred": r(b, j, 1, 4), "dyn_target": r(b, j, 1, 4), "heads": heads(b), "negative_heads": heads(b, nn),
+        "score_pos": r(b), "score_neg": r(b, nn), "fm_velocity": r(b, 4, 7), "fm_target": r(b, 4, 7),
+        "fm_act_mask": torch.ones(b, 4), "fm_suffix_mask": torch.zeros(b, 4),
+    }
+
+
+def test_objective_ranking_uses_only_outcome_differing_negatives():
+    out = _outputs()
+    m = torch.tensor([[1.0, 0.0], [0.0, 0.0]])
+    _, terms = L.srwm_objective(out, {"mask.negative": m})
+    ref = F.relu(0.5 - out["score_pos"][0] + out["score_neg"][0, 0])
+    torch.testing.assert_close(terms["shuf"], ref)
+    _, none = L.srwm_objective(out, {"mask.negative": torch.zeros(2, 2)})
+    assert none["shuf"] == 0
+
+
+def test_counterfactual_labels_supervise_the_negatives_heads_and_switch_off():
+    out = _outputs()
+    h = out["negative_heads"]
+    y = torch.tensor([[[1.0, 0.0], [0.0, 0.0]], [[1.0, 1.0], [0.0, 1.0]]])  # (B, Nn, J)
+    m = torch.tensor([[[1.0, 1.0], [0.0, 0.0]], [[0.0, 0.0], [0.0, 0.0]]])  # only negative (0, 0) was executed
+    labels = {"negative.contact": y, "mask.negative.contact": m, "negative.grasp": y, "mask.negative.grasp": m}
+    w = L.LossWeights(sig=0.0)  # SIGReg draws fresh directions per call: keep the totals comparable
+    total, terms = L.srwm_objective(out, labels, w)
+    keep = m.bool()
+    ref = F.binary_cross_entropy_with_logits(h["contact"][:, :, 1:][keep], y[keep]) + F.binary_cross_entropy_with_logits(
+        h["grasp"][:, :, 1:][keep], y[keep])
+    torch.testing.assert_close(terms["cf.contact"], ref)
+    torch.testing.assert_close(terms["group.cf"], ref)
+    base = sum(terms[f"group.{g}"] for g in ("rep", "sem", "policy"))
+    torch.testing.assert_close(total, base + ref)
+    off, t_off = L.srwm_objective(out, labels, L.LossWeights(sig=0.0, counterfactual=0.0))
+    assert "cf.contact" not in t_off
+    torch.testing.assert_close(off, base)
+
+
+def test_grouped_weights_and_pluggable_sigreg():
+    out = _outputs()
+    w = L.LossWeights(rep=2.0, sem=0.0, policy=0.5, act=3.0, sig=0.5)
+    calls = []
+    total, terms = L.srwm_objective(out, {}, w, sigreg_fn=lambda x: calls.append(tuple(x.shape)) or torch.tensor(4.0))
+    assert calls == [(4, 2, 4)]  # (T, B, D): one test per time step, batch on dim 1
+    mse = F.mse_loss(out["lewm_pred"], out["lewm_target"])
+    torch.testing.assert_close(terms["lewm"], mse + 0.5 * 4.0)
+    torch.testing.assert_close(total, 2.0 * terms["group.rep"] + 0.5 * terms["group.policy"])
+    torch.testing.assert_close(terms["group.policy"], 3.0 * terms["act"] + terms["shuf"] + terms["suffix"])
