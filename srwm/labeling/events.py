@@ -13,8 +13,9 @@ Rules (paper appendix "Label Construction", "Phase Construction", "Preservation"
   before t-1 (leaves true from the first frame count as established at frame 0).
 - conjunction[t]: the goal tree holds on the per-leaf truth at t.
 - phase: event-driven FSM reading (approach, grasp, transport, align, release,
-  complete; interact / transition for fixture leaves), validated against
-  `LEGAL_TRANSITIONS`; frames next to a phase change are masked.
+  complete; interact / transition for fixture leaves and for the container a relation
+  leaf needs open), validated against `LEGAL_TRANSITIONS`; frames next to a phase change
+  and frames that admit two readings are masked (rules in `phase_fsm`).
 """
 
 from __future__ import annotations
@@ -23,8 +24,9 @@ from dataclasses import dataclass, field, fields
 
 import numpy as np
 
-from srwm.labeling.taskspec import TaskSpec
+from srwm.labeling.taskspec import FIXTURE_KINDS, TaskSpec
 from srwm.vocab import PHASES
+
 APPROACH, GRASP, TRANSPORT, ALIGN, RELEASE, COMPLETE, INTERACT, TRANSITION = range(len(PHASES))
 
 # from-phase -> phases it may go to next (staying is always legal).
@@ -40,6 +42,12 @@ LEGAL_TRANSITIONS: dict[int, frozenset[int]] = {
 }
 
 
+# Fixture kinds whose moving part must open before something goes in (a stove's cook region is no container).
+CONTAINER_KINDS = frozenset({"drawer", "microwave", "door"})
+# Phases that keep the robot on its leaf: the active leaf changes only once its phase leaves them.
+_ENGAGED = frozenset({GRASP, TRANSPORT, ALIGN, RELEASE, INTERACT, TRANSITION})
+
+
 def is_legal(a: int, b: int) -> bool:
     return a == b or b in LEGAL_TRANSITIONS[a]
 
@@ -53,7 +61,18 @@ class EventConfig:
     joint_eps: float = 1e-3  # joint change per frame that counts as a state transition
     complete_window: int = 5  # frames all required predicates must hold before "complete"
     release_window: int = 5  # frames off the target after opening before a release ends
+    retreat_dist: float = 0.03  # m the gripper moves from its last contact before a release ends
     boundary_radius: int = 1  # frames on each side of a phase change that are masked
+    open_eps: float = 3e-4  # m per frame the finger gap widens when the gripper opens (hold jitter ~1e-4)
+    open_lookahead: int = 2  # frames: contact breaks as the grip relaxes, a frame or two before the gap widens
+    regrasp_window: int = 15  # frames: a grasp during a release is a regrasp only if the gap narrowed this recently
+    fall_height: float = 0.03  # m a target let go of sinks below where it was last held, and away from the hand: it fell
+    fall_window: int = 4  # frames ahead to look for that fall (3 cm of free fall take 2)
+    hold_window: int = 10  # frames a grasp may read lost (pads slipping) before it counts as lost
+    rest_speed: float = 1e-3  # m per frame: a target moving slower is at rest
+    rest_after_open: int = 20  # frames after the gap last widened in which a resting target was set down
+    goal_move_eps: float = 5e-4  # m per frame a container's goal site moves when its drawer / door moves
+    interact_radius: float = 0.015  # m: gripper kept this close to where a container's motion starts / ends
 
 
 @dataclass
@@ -71,11 +90,20 @@ class EpisodeSignals:
     fixture_state: np.ndarray  # (T, L) int8: 1 / 0 / -1 unknown / -2 not a fixture leaf
     eef_pos: np.ndarray  # (T, 3)
     predicate_mask: np.ndarray | None = None  # (T, L) bool, False for unsupported leaves
+    # Optional; None where a source does not carry them (the fallbacks are in phase_fsm).
+    gripper_qpos: np.ndarray | None = None  # (T, 2) finger joints, gap = q[:, 0] - q[:, 1]
+    goal_contact: np.ndarray | None = None  # (T, L) bool: gripper on the moving part holding the leaf's goal region
+    goal_joint: np.ndarray | None = None  # (T, L) that part's joint value, nan where the goal has none
+    fixture_rest: np.ndarray | None = None  # (T, L) bool: fixture_state closed / off only by the rest tolerance
 
     @staticmethod
     def stack(frames: list) -> "EpisodeSignals":
-        names = [f.name for f in fields(EpisodeSignals)]
-        return EpisodeSignals(**{n: np.stack([getattr(fr, n) for fr in frames]) for n in names})
+        """Stack FrameSignals; an optional field missing from any frame stays None."""
+        out = {}
+        for f in fields(EpisodeSignals):
+            vals = [getattr(fr, f.name, None) for fr in frames]
+            out[f.name] = None if any(v is None for v in vals) else np.stack(vals)
+        return EpisodeSignals(**out)
 
     @property
     def T(self) -> int:
@@ -192,74 +220,228 @@ def _candidate_leaf(t: int, touch, sat, nxt, last_est: int) -> int:
     return last_est
 
 
+def _moving(x: np.ndarray, eps: float) -> np.ndarray:
+    """(T, ...) -> (T, ...) bool: |x[t] - x[t-1]| > eps (False at t = 0 and where nan)."""
+    out = np.zeros(x.shape, dtype=bool)
+    with np.errstate(invalid="ignore"):
+        out[1:] = np.abs(np.diff(x, axis=0)) > eps
+    return out
+
+
+def _gap_events(sig: EpisodeSignals, cfg: EventConfig):
+    """-> (widen, opens, narrowed) (T,) bool from the finger gap, or Nones without gripper_qpos.
+    widen: the gap grows at t; opens: it grows at t or within `open_lookahead` frames (the
+    pads let go of a held object as the grip relaxes, before the gap visibly widens);
+    narrowed: it shrank within the last `regrasp_window` frames."""
+    if sig.gripper_qpos is None:
+        return None, None, None
+    q = np.asarray(sig.gripper_qpos, dtype=np.float64)
+    d = np.diff(q[:, 0] - q[:, 1], prepend=q[0, 0] - q[0, 1])
+    widen = d > cfg.open_eps
+    opens = widen.copy()
+    for k in range(1, cfg.open_lookahead + 1):
+        opens[:-k] |= widen[k:]
+    narrowed = _run_length(~(d < -cfg.open_eps)) < cfg.regrasp_window
+    return widen, opens, narrowed
+
+
+def _near_goal(sig: EpisodeSignals, touch, sat, widen, cfg: EventConfig) -> np.ndarray:
+    """(T, L) bool: the target is within `align_radius` (xy) of its goal entity, or of the spot
+    where it next comes to rest once let go of (looking ahead). LIBERO regions are wider than
+    the radius (a stove's cook region holds two pots), so the goal's centre alone would read a
+    whole placement as transport. A resting spot counts when the gap widened within
+    `rest_after_open` frames (set down, not dropped) or, without gripper signals, when the
+    leaf holds there."""
+    T, L = sig.T, sig.L
+    xy = sig.target_pos[..., :2]
+    speed = np.zeros((T, L))
+    speed[1:] = np.linalg.norm(np.diff(sig.target_pos, axis=0), axis=-1)
+    rest = ~touch & (speed < cfg.rest_speed)
+    rest &= sat if widen is None else (sat | (_run_length(~widen) <= cfg.rest_after_open)[:, None])
+    place = np.full((T, L, 2), np.nan)
+    cur = np.full((L, 2), np.nan)
+    for t in range(T - 1, -1, -1):
+        cur = np.where(rest[t][:, None], xy[t], cur)
+        place[t] = cur
+    with np.errstate(invalid="ignore"):
+        return (np.linalg.norm(xy - sig.goal_pos[..., :2], axis=-1) < cfg.align_radius) | \
+            (np.linalg.norm(xy - place, axis=-1) < cfg.align_radius)
+
+
+def _beside_runs(mv: np.ndarray, eef: np.ndarray, radius: float) -> np.ndarray:
+    """(T,) bool: frames next to each run of `mv` where the gripper stays within `radius` of
+    where it was when the run started (before it) or ended (after it)."""
+    T = len(mv)
+    out = np.zeros(T, dtype=bool)
+    starts = np.flatnonzero(mv & ~np.r_[False, mv[:-1]])
+    ends = np.flatnonzero(mv & ~np.r_[mv[1:], False])
+    for s, e in zip(starts, ends):
+        for rng, ref in ((range(s - 1, -1, -1), s), (range(e + 1, T), e)):
+            for k in rng:
+                if mv[k] or np.linalg.norm(eef[k] - eef[ref]) >= radius:
+                    break
+                out[k] = True
+    return out
+
+
+def container_signals(spec: TaskSpec, sig: EpisodeSignals, sat, touch, cfg: EventConfig):
+    """Work on the articulated part that holds an `in` leaf's goal region (the drawer a bowl
+    goes into), credited to that leaf while it is unsatisfied: opening the drawer that `In
+    drawer` needs is that leaf's interaction, not its approach.
+
+    -> c_touch, c_move (T, L) bool (set on such relation leaves only), own (T, L) bool: False
+    where touching a fixture leaf's part serves such a leaf instead (a `close` leaf on the
+    same drawer while the object is not in yet).
+
+    Sources, in order: a `close` goal leaf on the same part (its contact and joint); the
+    optional `goal_contact` / `goal_joint` signals; else derived from the goal site, which
+    rides on the drawer: the site moving (target untouched) is the transition, and the frames
+    next to it where the gripper stays within `interact_radius` of where the motion starts or
+    ends (closing on the handle, letting go) are the interaction. A hinged door whose region
+    does not move with it needs one of the first two.
+    """
+    T, L = sig.T, sig.L
+    c_touch, c_move = np.zeros((T, L), dtype=bool), np.zeros((T, L), dtype=bool)
+    own = np.ones((T, L), dtype=bool)
+    leaves = spec.goal_leaves
+    for r, lf in enumerate(leaves):
+        region = spec.regions.get(lf.goal) if lf.predicate == "in" else None
+        if region is None or region.kind != "fixture_site" or \
+                FIXTURE_KINDS.get(spec.fixtures.get(region.target, "")) not in CONTAINER_KINDS:
+            continue
+        unsat = ~sat[:, r]
+        same = [f for f, o in enumerate(leaves) if o.kind == "fixture" and o.fixture is not None
+                and o.fixture.entity in (lf.goal, region.target)]
+        if same:
+            if leaves[same[0]].predicate != "close":
+                continue  # an explicit open leaf: the opening is its own work
+            f = same[0]
+            c_touch[:, r] = touch[:, f] & unsat
+            c_move[:, r] = _moving(sig.fixture_joint[:, f], cfg.joint_eps) & unsat
+            own[:, f] = ~unsat
+        elif sig.goal_contact is not None and sig.goal_joint is not None:
+            c_touch[:, r] = sig.goal_contact[:, r].astype(bool) & unsat
+            c_move[:, r] = _moving(sig.goal_joint[:, r], cfg.joint_eps) & unsat
+        else:
+            step = np.zeros(T)
+            step[1:] = np.nan_to_num(np.linalg.norm(np.diff(sig.goal_pos[:, r], axis=0), axis=-1))
+            mv = (step > cfg.goal_move_eps) & ~touch[:, r]  # carried along with the held target: not the part
+            c_move[:, r] = mv & unsat
+            c_touch[:, r] = _beside_runs(mv, sig.eef_pos, cfg.interact_radius) & unsat
+    return c_touch, c_move, own
+
+
 def phase_fsm(sig: EpisodeSignals, spec: TaskSpec, sat, conj, grasp, grasp_m, cfg: EventConfig):
-    """Event-driven phase reading, one pass over the episode.
+    """Event-driven phase reading, one pass over the episode (offline: may look ahead).
 
     conj: (T,) bool, the goal tree on `sat` (computed once by the caller).
-    -> phase (T,) int, defined (T,) bool (inputs of the reading were defined), active (T,) int.
+    -> phase (T,) int, defined (T,) bool (the frame has one reading), active (T,) int.
 
-    Relation leaf: approach until a stable grasp; grasp until the target has moved
-    `lift_delta`; transport; align once within `align_radius` of the goal (a regrasp there,
-    after carrying, stays align); release from
-    the moment the grasp ends near the goal (or the predicate holds while grasped) until
-    the gripper has been off the target for `release_window` frames; complete once the
-    whole goal has held for `complete_window` frames. A release that leaves the leaf
-    false goes back to approach. Fixture leaf: approach, interact (touching the part),
-    transition (its joint moving), release once the desired state holds.
+    Active leaf: kept while its phase is grasp, transport, align, release, interact or
+    transition, so a leaf established while its object is still held stays active through
+    the release and the retreat; otherwise `_candidate_leaf` (what the gripper works on).
+    Relation leaf: approach until a stable grasp; grasp until the target moved `lift_delta`;
+    transport; align once within `align_radius` of the goal or of where it is set down
+    (`_near_goal`), and while the leaf holds but the gripper has not opened (a stalled
+    placement); release from the gripper opening (finger gap widening) after carrying near
+    the goal, until the gripper has been off the target `release_window` frames, stopped
+    opening and moved `retreat_dist` away. A grasp that ends without opening: dropped
+    (-> approach) only if the target falls `fall_height`; otherwise the reading is held and
+    masked for up to `hold_window` frames (pads slipping), then the grasp counts as lost.
+    The container an `in` leaf needs open (`container_signals`): interact / transition of
+    that leaf. Fixture leaf: approach, interact (touching its part), transition (its joint
+    moving), release once the desired state holds. Complete once the whole goal has held `complete_window` frames.
+    Without `gripper_qpos` the end of a grasp near the goal is the release, and frames where
+    the leaf holds while grasped are align but masked (release cannot be told apart).
     """
-    T = sig.T
+    T, L = sig.T, sig.L
     touch = sig.contact & sig.contact_valid
-    nxt = _next_contact(touch)
+    c_touch, c_move, own = container_signals(spec, sig, sat, touch, cfg)
+    work = (touch & own) | c_touch
+    nxt = _next_contact(work)
     complete = _run_length(conj) >= cfg.complete_window
+    widen, opens, narrowed = _gap_events(sig, cfg)
+    seen = opens is not None
+    near = _near_goal(sig, touch, sat, widen, cfg)
+    eef = sig.eef_pos
+    z, ez = sig.target_pos[..., 2], eef[:, 2]
+    moving = _moving(sig.fixture_joint, cfg.joint_eps)
     phase = np.zeros(T, dtype=np.int64)
     defined = np.ones(T, dtype=bool)
     active = np.zeros(T, dtype=np.int64)
-    grasp_pos, last_est, off_target, carried = None, 0, 0, False
-    prev_phase, prev_leaf = APPROACH, -1
+    last_est, prev, pl = 0, APPROACH, -1
+    grasp_pos, carried, off, lost, anchor = None, False, 0, 0, None
+    z_held = sep_held = 0.0
     for t in range(T):
         if t and (newly := np.flatnonzero(sat[t] & ~sat[t - 1])).size:
             last_est = int(newly[-1])
-        releasing = prev_phase == RELEASE and prev_leaf >= 0 and off_target < cfg.release_window
-        l = prev_leaf if releasing else _candidate_leaf(t, touch, sat, nxt, last_est)
-        if l != prev_leaf:
-            grasp_pos, off_target, carried = None, 0, False
+        stay = pl >= 0 and prev in _ENGAGED
+        if stay and prev == RELEASE:  # done once off the target, no longer opening, and moved away
+            off_t = 0 if touch[t, pl] else off + 1
+            stay = not (off_t >= cfg.release_window and not (seen and widen[t]) and
+                        anchor is not None and np.linalg.norm(eef[t] - anchor) >= cfg.retreat_dist)
+        l = pl if stay else _candidate_leaf(t, work, sat, nxt, last_est)
+        if l != pl:
+            grasp_pos, carried, off, lost, anchor = None, False, 0, 0, None
+        ctx = prev if l == pl and (stay or prev not in _ENGAGED) else APPROACH  # the phase l goes on from
+        if ctx == APPROACH:
+            grasp_pos, carried, lost = None, False, 0
+        off = 0 if touch[t, l] else off + 1
+        if touch[t, l]:
+            anchor = eef[t].copy()
         leaf = spec.goal_leaves[l]
-        off_target = 0 if touch[t, l] else off_target + 1
-        if complete[t]:
-            ph = COMPLETE
-        elif leaf.kind == "fixture":
-            dq = abs(sig.fixture_joint[t, l] - sig.fixture_joint[t - 1, l]) if t else 0.0
+        if leaf.kind == "fixture":
             if sat[t, l]:
                 ph = RELEASE
-            elif dq > cfg.joint_eps:
+            elif moving[t, l]:
                 ph = TRANSITION
             else:
-                ph = INTERACT if touch[t, l] else APPROACH
+                ph = INTERACT if touch[t, l] and own[t, l] else APPROACH
         elif not grasp_m[t, l]:
-            ph, defined[t] = prev_phase, False  # ambiguous contact: keep the reading, masked
-        elif grasp[t, l]:
+            ph, defined[t] = ctx, False  # ambiguous contact: keep the reading, masked
+        elif grasp[t, l] and not (ctx == RELEASE and seen and not narrowed[t]):  # in a release: a regrasp only if the gap closed again
+            lost, z_held, sep_held = 0, z[t, l], ez[t] - z[t, l]
             if grasp_pos is None:
                 grasp_pos = sig.target_pos[t, l].copy()
-            near = bool(np.isfinite(sig.goal_pos[t, l]).all()) and \
-                np.linalg.norm(sig.target_pos[t, l, :2] - sig.goal_pos[t, l, :2]) < cfg.align_radius
             moved = np.linalg.norm(sig.target_pos[t, l] - grasp_pos) > cfg.lift_delta
             carried |= bool(moved)
-            if sat[t, l]:
+            if seen and widen[t] and carried and (near[t, l] or sat[t, l]):  # opening now, pads still on
                 ph = RELEASE
-            elif near and carried:  # a regrasp near the goal after carrying is still aligning
+            elif sat[t, l]:
+                ph, defined[t] = ALIGN, seen  # held in place, not opening (stalled or still lowering)
+            elif near[t, l] and carried:  # a regrasp near the goal after carrying is still aligning
                 ph = ALIGN
             else:
                 ph = TRANSPORT if moved else GRASP
-        else:
-            grasp_pos = None
-            if prev_phase in (ALIGN, RELEASE) and prev_leaf == l and off_target < cfg.release_window:
+        elif ctx == RELEASE:
+            ph = RELEASE
+        elif ctx in (GRASP, TRANSPORT, ALIGN):  # the grasp has ended
+            lost += 1
+            let_go = bool(opens[t]) if seen else True
+            if let_go and (ctx == ALIGN or near[t, l] or sat[t, l]):
                 ph = RELEASE
-            elif sat[t, l]:
-                ph = RELEASE  # established without a grasp (pushed, knocked): approach->release is flagged
+            elif ((z[t:t + cfg.fall_window, l] < z_held - cfg.fall_height) &  # sinks, away from the hand
+                  (ez[t:t + cfg.fall_window] - z[t:t + cfg.fall_window, l] > sep_held + cfg.fall_height)).any():
+                ph = APPROACH  # dropped
+            elif seen and let_go:
+                ph = APPROACH if ctx == GRASP else RELEASE  # let go before lifting / set down short of the goal
+            elif lost <= cfg.hold_window:
+                ph, defined[t] = ctx, False  # pads slipping, not let go: two readings
             else:
-                ph = APPROACH
+                ph = APPROACH  # grasp lost
+        elif sat[t, l]:
+            ph = RELEASE  # established without a grasp (pushed, knocked): approach->release is flagged
+        elif c_move[t, l]:
+            ph = TRANSITION
+        else:
+            ph = INTERACT if c_touch[t, l] else APPROACH
+        let_go_for_good = leaf.kind == "fixture" or off >= cfg.release_window  # a held object may still fall
+        if complete[t] and ph in (RELEASE, COMPLETE) and prev in (RELEASE, COMPLETE) and pl == l and let_go_for_good:
+            ph = COMPLETE
+        if ph == RELEASE and anchor is None:
+            anchor = eef[t].copy()
         phase[t], active[t] = ph, l
-        prev_phase, prev_leaf = ph, l
+        prev, pl = ph, l
     return phase, defined, active
 
 
