@@ -1,0 +1,572 @@
+"""Training windows: what `srwm.model` consumes, cut from built LeRobot v3 datasets (contract 2).
+
+    windows = TrainingWindows(roots, WindowConfig.from_model_config(cfg), split="train")
+    loader = DataLoader(windows, batch_size=B, sampler=WindowSampler(windows.anchor_table(), B),
+                        collate_fn=collate_windows)
+    batch = next(iter(loader))            # WindowBatch(inputs: ModelInputs, labels, meta)
+
+Time base (all in 20 Hz control steps; a stored frame is `stride` = 2 steps at 10 fps):
+an item anchored at frame t has T history frames one segment (segment_len = H / J
+steps = segment_len / stride frames) apart ending at t, the chunk of the H control
+actions from t (`action.substeps` of frames t .. t + H/stride - 1, never the first action
+of each frame), `past_actions` (T-1, segment_len, 7) between the history frames, and J
+future frames at the boundaries t + j * segment_len / stride, j = 1..J, where its labels
+are read. A window needs all of those frames inside its episode: anchors are only the
+frames that have them (nothing is padded or repeated).
+
+Labels at boundary j: states (contact, grasp, conjunction, phase, fixture) are the
+boundary frame's; events are aggregated over the segment's frames -- establish: any
+establishment in the segment; phase_valid: no illegal transition in it; preserve: every
+defined frame still holds. Role binding is the ACTIVE leaf's at t: its target / goal boxes
+per camera as patch distributions (`boxes_to_patch_distribution`) and normalised centres.
+
+Pools (meta/srwm_episodes.jsonl): `deviation` windows (injected off-demo actions) and the
+steps of a `repair` window before its `suffix_start` are never positives: their rows carry
+`mask.action` = 0 (the training loop multiplies the flow-matching masks by it) and no
+ranking negative; their states, frames and labels still train the world model and heads.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from dataclasses import dataclass, fields
+from functools import lru_cache
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from srwm.datasets.frame_cache import open_frame_cache
+from srwm.model.inputs import CAMERA_KEYS, ModelInputs
+from srwm.model.instruction import InstructionVocabulary
+from srwm.model.losses import boxes_to_patch_distribution
+
+log = logging.getLogger(__name__)
+
+LIBERO_SUITES = ("libero_spatial", "libero_object", "libero_goal", "libero_10", "libero_90")
+POOL_OF_SOURCE = {"expert": "expert", "hdf5": "expert", "deviation": "deviation", "repair": "repair"}
+
+
+class WindowError(ValueError):
+    pass
+
+
+@lru_cache(maxsize=1)
+def libero_vocabulary() -> InstructionVocabulary:
+    """The instruction vocabulary of every task language of the LIBERO benchmark (train and eval share it)."""
+    import contextlib
+    import io
+
+    from libero.libero import benchmark
+
+    langs = set()
+    with contextlib.redirect_stdout(io.StringIO()):  # LIBERO prints its task order per suite
+        d = benchmark.get_benchmark_dict()
+        for name in LIBERO_SUITES:
+            suite = d[name]()
+            langs |= {suite.get_task(i).language for i in range(suite.n_tasks)}
+    return InstructionVocabulary.from_instructions(sorted(langs))
+
+
+@dataclass
+class WindowConfig:
+    """What a window holds; `from_model_config` takes every size from the model's config."""
+
+    history: int = 3  # T
+    chunk_len: int = 16  # H control steps
+    num_segments: int = 4  # J
+    image_size: int = 224
+    patch_size: int = 14
+    max_tokens: int = 24
+    vocab_size: int = 512
+    max_leaves: int = 4
+    action_dim: int = 7
+    state_dim: int = 8
+    num_negatives: int = 4  # Nn slots per item, padded with mask 0
+    cache_dir: str | None = None  # frame caches (default: beside each dataset)
+    progress: bool = True
+
+    def __post_init__(self):
+        if self.chunk_len % self.num_segments:
+            raise WindowError(f"chunk_len {self.chunk_len} is not a multiple of num_segments {self.num_segments}")
+
+    @property
+    def segment_len(self) -> int:
+        return self.chunk_len // self.num_segments
+
+    @property
+    def patch_grid(self) -> int:
+        return self.image_size // self.patch_size
+
+    @classmethod
+    def from_model_config(cls, cfg, **overrides) -> "WindowConfig":
+        kw = dict(history=cfg.history, chunk_len=cfg.chunk_len, num_segments=cfg.num_segments,
+                  image_size=cfg.backbone.image_size, patch_size=cfg.backbone.patch_size,
+                  max_tokens=cfg.instruction.max_tokens, vocab_size=cfg.instruction.vocab_size,
+                  max_leaves=cfg.max_leaves, action_dim=cfg.action_dim, state_dim=cfg.state_dim)
+        names = {f.name for f in fields(cls)}
+        bad = sorted(set(overrides) - names)
+        if bad:
+            raise WindowError(f"WindowConfig has no field {bad[0]!r}")
+        return cls(**{**kw, **overrides})
+
+
+@dataclass
+class WindowBatch:
+    inputs: ModelInputs
+    labels: dict  # srwm_objective keys + leaf_mask, mask.action, negatives (see module docstring)
+    meta: dict  # lists: pool, dataset, episode_index, frame_index, task, source_episode
+
+    def to(self, device) -> "WindowBatch":
+        return WindowBatch(self.inputs.to(device), {k: v.to(device) for k, v in self.labels.items()}, self.meta)
+
+
+# ------------------------------------------------------------------------------------------------ reading
+SCALAR_LABELS = ("active_leaf", "contact", "grasp", "conjunction", "phase", "phase_valid")
+LEAF_LABELS = ("predicate", "establish", "preserve", "fixture_state", "fixture_joint")
+#: counterfactual outcome keys of every negative slot, (J,) or (J, L) each
+NEG_SCALAR = ("contact", "grasp", "conjunction", "phase", "phase_valid")
+NEG_LEAF = ("predicate", "establish", "preserve", "fixture_state", "fixture_joint")
+
+
+def read_meta(root: Path) -> dict:
+    """meta/info.json, meta/srwm.json, meta/srwm_episodes.jsonl of a built srwm dataset."""
+    m = root / "meta"
+    out = {}
+    for key, name in (("info", "info.json"), ("srwm", "srwm.json")):
+        try:
+            out[key] = json.loads((m / name).read_text())
+        except FileNotFoundError:
+            raise WindowError(f"{root}: no meta/{name} (not an srwm-label dataset?)") from None
+    try:
+        out["episodes"] = [json.loads(l) for l in (m / "srwm_episodes.jsonl").read_text().splitlines() if l.strip()]
+    except FileNotFoundError:
+        raise WindowError(f"{root}: no meta/srwm_episodes.jsonl (not an srwm-label dataset?)") from None
+    if "stride" not in out["srwm"] or "cameras" not in out["srwm"]:
+        raise WindowError(f"{root}: meta/srwm.json records no 'stride' / 'cameras'")
+    return out
+
+
+def recorded_time_base(root: Path, srwm: dict) -> tuple[int, int, str]:
+    """(H, J, where) as the dataset records them: meta/srwm.json, else its negatives table."""
+    for h, j in (("chunk", "segments"), ("chunk_len", "num_segments"), ("H", "J")):
+        for d in (srwm, srwm.get("negatives") if isinstance(srwm.get("negatives"), dict) else {}, srwm.get("time_base") or {}):
+            if h in d and j in d:
+                return int(d[h]), int(d[j]), "meta/srwm.json"
+    neg = root / "negatives.parquet"
+    if neg.exists():
+        import pyarrow.parquet as pq
+
+        t = pq.read_table(neg)
+        if {"chunk", "segments"} <= set(t.column_names) and t.num_rows:
+            pairs = {(int(a), int(b)) for a, b in zip(t.column("chunk").to_pylist(), t.column("segments").to_pylist())}
+            if len(pairs) > 1:
+                raise WindowError(f"{neg}: rows with different chunk/segments {sorted(pairs)}")
+            (h, j), = pairs
+            return h, j, "negatives.parquet"
+    raise WindowError(f"{root}: the dataset records no chunk length H / segment count J "
+                      "(meta/srwm.json 'chunk'/'segments', or negatives.parquet)")
+
+
+def check_time_base(root: Path, meta: dict, cfg: WindowConfig) -> None:
+    h, j, where = recorded_time_base(root, meta["srwm"])
+    if (h, j) != (cfg.chunk_len, cfg.num_segments):
+        raise WindowError(f"{root}: dataset H={h}, J={j} control steps ({where}) != model config "
+                          f"H={cfg.chunk_len}, J={cfg.num_segments}; rebuild the dataset or use a matching config")
+    stride = int(meta["srwm"]["stride"])
+    if cfg.segment_len % stride:
+        raise WindowError(f"{root}: segment of {cfg.segment_len} control steps is not a whole number of "
+                          f"stored frames (stride {stride})")
+    if int(meta["srwm"].get("max_leaves", cfg.max_leaves)) != cfg.max_leaves:
+        raise WindowError(f"{root}: max_leaves {meta['srwm']['max_leaves']} != model config {cfg.max_leaves}")
+
+
+def _ranges(spec) -> list[int]:
+    """LeRobot split value ("0:40", "0:10,20:30" or a list of them) -> episode indices."""
+    out = []
+    for part in ([spec] if isinstance(spec, str) else list(spec)):
+        for r in str(part).split(","):
+            a, _, b = r.strip().partition(":")
+            out += list(range(int(a), int(b))) if b else [int(a)]
+    return out
+
+
+def split_episodes(root: Path, info: dict, split: str) -> list[int]:
+    splits = info.get("splits") or {"train": f"0:{info['total_episodes']}"}
+    try:
+        sets = {k: set(_ranges(v)) for k, v in splits.items()}
+    except ValueError:
+        raise WindowError(f"{root}: meta/info.json splits are not episode ranges: {splits}") from None
+    mine = sets.get(split, set())
+    for k, v in sets.items():
+        if k != split and mine & v:
+            raise WindowError(f"{root}: episodes {sorted(mine & v)[:5]} are in both splits {split!r} and {k!r}")
+    return sorted(mine)
+
+
+def read_columns(root: Path, ds, cams: list[str]) -> dict[str, np.ndarray]:
+    """The frame table's columns a window reads, as numpy ((N, 1) squeezed to (N,))."""
+    names = ["index", "episode_index", "frame_index", "task_index", "observation.state", "action.substeps"]
+    for k in SCALAR_LABELS + LEAF_LABELS:
+        names += [f"label.{k}", f"mask.{k}"]
+    for cam in cams:
+        for role in ("target", "goal"):
+            for g in ("box", "center"):
+                names += [f"label.{role}_{g}.{cam}", f"mask.{role}_{g}.{cam}"]
+    hf = ds.hf_dataset.with_format("numpy")
+    if "mask.action" in hf.column_names:  # optional: older builds mark positives in the episode records
+        names.append("mask.action")
+    missing = [n for n in names if n not in hf.column_names]
+    if missing:
+        raise WindowError(f"{root}: the frame table has no feature {missing[0]!r} (missing: {missing})")
+    out = {}
+    for n in names:
+        v = np.asarray(hf[n])
+        if v.ndim == 2 and v.shape[1] == 1:
+            v = v[:, 0]
+        out[n] = v.astype(np.float32) if v.dtype == np.float64 else v
+    return out
+
+
+def segment_labels(c: dict, sf: int) -> dict[str, np.ndarray]:
+    """Event labels of the segment ending at each frame f (frames f-sf+1 .. f): see module docstring."""
+    def lag(x):
+        return np.stack([np.roll(x, k, axis=0) for k in range(sf)])  # rows before an episode's start are never read
+
+    out = {}
+    for k, rule in (("establish", "any"), ("phase_valid", "all"), ("preserve", "hold")):
+        v, m = lag(c[f"label.{k}"] > 0.5), lag(c[f"mask.{k}"] > 0.5)
+        if rule == "any":
+            seen = (v & m).any(0)
+            lab, mask = seen, seen | m.all(0)
+        elif rule == "all":
+            bad = (~v & m).any(0)
+            lab, mask = ~bad, bad | m.all(0)
+        else:
+            lab, mask = ~(~v & m).any(0) & m.any(0), m.any(0)
+        out[f"label.{k}"], out[f"mask.{k}"] = lab.astype(np.float32), mask.astype(np.float32)
+    return out
+
+
+def boundary_labels(c: dict, seg: dict, fut: np.ndarray) -> dict[str, torch.Tensor]:
+    """Labels at the J boundary frames `fut`: (J,) scalar keys, (J, L) per-leaf keys, each with its mask."""
+    out = {}
+    for k in ("contact", "grasp", "conjunction", "phase", "fixture_state", "fixture_joint"):
+        v = c[f"label.{k}"][fut]
+        out[k] = torch.from_numpy(v.astype(np.int64) if k == "phase" else v.astype(np.float32))
+        out[f"mask.{k}"] = torch.from_numpy(c[f"mask.{k}"][fut].astype(np.float32))
+    for k in ("establish", "phase_valid", "preserve"):
+        out[k] = torch.from_numpy(seg[f"label.{k}"][fut])
+        out[f"mask.{k}"] = torch.from_numpy(seg[f"mask.{k}"][fut])
+    return out
+
+
+def read_negatives(root: Path, cfg: WindowConfig, episodes: list[int]) -> dict:
+    """(episode, anchor frame) -> [negative]: actions (H, 7), rank (outcome differs), executed, outcomes."""
+    path = root / "negatives.parquet"
+    if not path.exists():
+        raise WindowError(f"{root}: no negatives.parquet")
+    import pyarrow.parquet as pq
+
+    rows = pq.read_table(path).to_pylist()
+    want, out = set(episodes), {}
+    J, L, H = cfg.num_segments, cfg.max_leaves, cfg.chunk_len
+    bounds = [cfg.segment_len * (j + 1) for j in range(J)]
+    for r in rows:
+        if r["episode_index"] not in want:
+            continue
+        if list(r["boundaries"]) != bounds:
+            raise WindowError(f"{path}: negative boundaries {r['boundaries']} != the model's {bounds}")
+        executed = bool(r.get("executed"))
+        neg = dict(type=r["type"], actions=np.asarray(r["actions"], np.float32).reshape(H, -1), executed=executed,
+                   rank=executed and r.get("same_outcome") is False, outcome={})
+        for k in NEG_SCALAR + NEG_LEAF:
+            if executed and r.get(f"neg_{k}") is not None and r.get(f"neg_{k}_mask") is not None:
+                shape = (J, L) if k in NEG_LEAF else (J,)
+                neg["outcome"][k] = (np.asarray(r[f"neg_{k}"]).reshape(shape), np.asarray(r[f"neg_{k}_mask"]).reshape(shape))
+        out.setdefault((r["episode_index"], r["anchor_frame"]), []).append(neg)
+    return out
+
+
+def negative_slots(negs: dict, episode: int, frame: int, positive: bool, c: dict, t: int, cfg: WindowConfig):
+    """Nn slots at the anchor -> negative_actions (Nn, H, 7) and the negative labels (see contract 2).
+
+    establish / preserve of a negative are read from its predicate truth at the boundaries
+    (with the anchor frame's as boundary 0): established = false -> true between two
+    boundaries; preserved = still true where true at the previous boundary.
+    """
+    n, J, L = cfg.num_negatives, cfg.num_segments, cfg.max_leaves
+    acts = np.zeros((n, cfg.chunk_len, cfg.action_dim), np.float32)
+    lab = {"mask.negative": np.zeros(n, np.float32), "negative_executed": np.zeros(n, np.float32)}
+    for k in NEG_SCALAR + NEG_LEAF:
+        shape = (n, J, L) if k in NEG_LEAF else (n, J)
+        lab[f"negative.{k}"] = np.zeros(shape, np.int64 if k == "phase" else np.float32)
+        lab[f"mask.negative.{k}"] = np.zeros(shape, np.float32)
+    rows = negs.get((episode, frame), []) if positive else []
+    for s, neg in enumerate(rows[:n]):
+        acts[s] = neg["actions"]
+        lab["mask.negative"][s] = float(neg["rank"])
+        lab["negative_executed"][s] = float(neg["executed"])
+        o = dict(neg["outcome"])
+        for k, (v, m) in o.items():
+            lab[f"negative.{k}"][s] = v
+            lab[f"mask.negative.{k}"][s] = m
+        if "predicate" in o and "establish" not in o:
+            p, m = o["predicate"][0] > 0.5, o["predicate"][1] > 0.5
+            p0 = np.concatenate([(c["label.predicate"][t] > 0.5)[None], p[:-1]])
+            m0 = np.concatenate([(c["mask.predicate"][t] > 0.5)[None], m[:-1]])
+            lab["negative.establish"][s], lab["mask.negative.establish"][s] = ~p0 & p, m0 & m
+            lab["negative.preserve"][s], lab["mask.negative.preserve"][s] = p, p0 & m0 & m
+    out = {k: torch.from_numpy(v) for k, v in lab.items()}
+    return torch.from_numpy(acts), out
+
+
+def anchors(root: Path, cfg: WindowConfig, part, ep_rows: dict) -> dict[str, np.ndarray]:
+    """Every frame of the split's episodes that has a full window, with its pool, stratum and masks."""
+    T, J, sf, c = cfg.history, cfg.num_segments, part.sf, part.cols
+    cols = {k: [] for k in ("row", "episode", "frame", "pool", "positive", "stratum", "has_negative", "leaf_mask")}
+    for e in part.episodes:
+        rec = part.records.get(e)
+        if rec is None:
+            raise WindowError(f"{root}: episode {e} has no record in meta/srwm_episodes.jsonl")
+        pool = POOL_OF_SOURCE.get(rec.get("pool"))
+        if pool is None:
+            raise WindowError(f"{root}: episode {e} has unknown pool {rec.get('pool')!r}")
+        a, b = ep_rows[e]
+        leaves = [l["predicate"] for l in rec["taskspec"]["goal_leaves"]]
+        leaf_mask = (np.arange(cfg.max_leaves) < len(leaves)).astype(np.float32)
+        # positive chunks: the builder's per-frame `mask.action` (or its positive_frame_start);
+        # none in a deviation window, a repair window's from its suffix_start on
+        valid = c.get("mask.action")
+        if valid is None:
+            first = rec.get("positive_frame_start")
+            if first is None and pool == "repair":
+                w = rec.get("window") or {}
+                if w.get("suffix_start") is None:
+                    raise WindowError(f"{root}: repair episode {e} records no window.suffix_start")
+                first = -(-(int(w["suffix_start"]) - int(w["frame_start"]) * part.stride) // part.stride)
+            first = b - a if pool == "deviation" else int(first or 0)
+            valid = np.zeros(len(c["index"]), np.float32)
+            valid[a + first:b] = 1
+        for t in range(a + (T - 1) * sf, b - J * sf):
+            f = t - a
+            positive = pool != "deviation" and bool((valid[t:t + cfg.chunk_len // part.stride] > 0.5).all())
+            bnd = t + sf * np.arange(J + 1)
+            fx, fm = c["label.fixture_state"][bnd], c["mask.fixture_state"][bnd] > 0.5
+            event = bool(((fx[1:] != fx[:-1]) & fm[1:] & fm[:-1]).any())
+            leaf = int(c["label.active_leaf"][t]) if c["mask.active_leaf"][t] > 0.5 else -1
+            pred = leaves[leaf] if 0 <= leaf < len(leaves) else "none"
+            phase = int(c["label.phase"][t]) if c["mask.phase"][t] > 0.5 else -1
+            negs = part.negatives.get((e, f), []) if positive else []
+            for k, v in (("row", t), ("episode", e), ("frame", f), ("pool", pool), ("positive", positive),
+                         ("stratum", f"{rec.get('language', '')}|{pred}|{phase}|{event}"),
+                         ("has_negative", any(n["rank"] for n in negs[:cfg.num_negatives])), ("leaf_mask", leaf_mask)):
+                cols[k].append(v)
+    out = {k: np.array(v) for k, v in cols.items()}
+    out["leaf_mask"] = out["leaf_mask"].reshape(-1, cfg.max_leaves).astype(np.float32)
+    for k in ("row", "episode", "frame"):
+        out[k] = out[k].astype(np.int64)
+    out["positive"] = out["positive"].astype(bool)
+    out["has_negative"] = out["has_negative"].astype(bool)
+    return out
+
+
+def episode_stats(root: Path, episodes: list[int]) -> list[dict]:
+    """LeRobot's per-episode statistics (meta/episodes/*.parquet) of the action substeps and state."""
+    import pyarrow.parquet as pq
+
+    want, out = set(episodes), []
+    feats = ("action.substeps", "observation.state")
+    for f in sorted((root / "meta" / "episodes").rglob("*.parquet")):
+        t = pq.read_table(f)
+        for r in t.to_pylist():
+            if r["episode_index"] not in want:
+                continue
+            st = {}
+            for feat in feats:
+                try:
+                    st[feat] = {s: np.asarray(r[f"stats/{feat}/{s}"], np.float64).reshape(-1)
+                                for s in ("min", "max", "mean", "std", "count")}
+                except KeyError:
+                    raise WindowError(f"{f}: no per-episode statistics of {feat!r}") from None
+            out.append(st)
+    if len(out) != len(want):
+        raise WindowError(f"{root}: per-episode statistics found for {len(out)} of {len(want)} episodes")
+    return out
+
+
+def aggregate_norm_stats(parts: list[list[dict]]) -> dict:
+    """Count-weighted statistics over all episodes -> {"action", "observation.state"} of {mean, std, min, max} lists."""
+    from lerobot.datasets.compute_stats import aggregate_stats
+
+    agg = aggregate_stats([s for p in parts for s in p])
+    return {name: {s: [float(x) for x in agg[feat][s]] for s in ("mean", "std", "min", "max")}
+            for name, feat in (("action", "action.substeps"), ("observation.state", "observation.state"))}
+
+
+# ------------------------------------------------------------------------------------------------ dataset
+class _Part:
+    """One dataset: its arrays, frame cache, episode records, negatives and anchors of one split."""
+
+    def __init__(self, root: Path, cfg: WindowConfig, split: str, vocab: InstructionVocabulary):
+        from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+        self.root = root
+        meta = read_meta(root)
+        self.name = meta["srwm"].get("repo_id", root.name)
+        check_time_base(root, meta, cfg)
+        self.stride = int(meta["srwm"]["stride"])
+        self.sf = cfg.segment_len // self.stride  # frames per segment
+        self.episodes = split_episodes(root, meta["info"], split)
+        ds = LeRobotDataset(self.name, root=root)
+        cams = meta["srwm"]["cameras"]  # LeRobot image suffix -> simulator camera
+        self.cams = [cams[k.rsplit(".", 1)[1]] for k in CAMERA_KEYS]
+        self.cols = read_columns(root, ds, self.cams)
+        n = len(self.cols["index"])
+        if not np.array_equal(self.cols["index"], np.arange(n)):
+            raise WindowError(f"{root}: frame rows are not in `index` order")
+        self.frames = open_frame_cache(ds, CAMERA_KEYS, cfg.image_size, cfg.cache_dir, cfg.progress) \
+            if self.episodes else None
+        self.size = ds.meta.features[CAMERA_KEYS[0]]["shape"][1]  # stored width (= height)
+        self.seg = segment_labels(self.cols, self.sf)
+        tasks = ds.meta.tasks
+        self.language = {int(r.task_index): str(t) for t, r in tasks.iterrows()}
+        self.tokens = {ti: vocab.encode([s], cfg.max_tokens) for ti, s in self.language.items()}
+        self.records = {r["dataset_episode"]: r for r in meta["episodes"]}
+        ep_rows = {int(e["episode_index"]): (int(e["dataset_from_index"]), int(e["dataset_to_index"]))
+                   for e in ds.meta.episodes}
+        self.negatives = read_negatives(root, cfg, self.episodes)
+        self.anchors = anchors(root, cfg, self, ep_rows)
+        self.norm_parts = episode_stats(root, [e for e in self.episodes
+                                                  if self.records[e]["pool"] != "deviation"] or self.episodes)
+
+    def __getstate__(self):  # DataLoader workers (spawn) re-map the cache instead of copying it
+        d = dict(self.__dict__)
+        d["frames"] = None if self.frames is None else str(self.frames.filename)
+        return d
+
+    def __setstate__(self, d):
+        if isinstance(d.get("frames"), str):
+            d["frames"] = np.load(d["frames"], mmap_mode="r")
+        self.__dict__.update(d)
+
+
+class TrainingWindows(torch.utils.data.Dataset):
+    """Windows of one split over one or more built datasets (`roots`); items are deterministic.
+
+    `norm_stats` {"action", "observation.state"} -> {"mean", "std", "min", "max"} (lists) are
+    the split's own statistics (actions over the 20 Hz substeps, deviation windows excluded).
+    """
+
+    def __init__(self, roots, cfg: WindowConfig, split: str = "train", vocabulary: InstructionVocabulary | None = None):
+        if split not in ("train", "val"):
+            raise WindowError(f"split must be 'train' or 'val', got {split!r}")
+        roots = [Path(roots)] if isinstance(roots, (str, Path)) else [Path(r) for r in roots]
+        if not roots:
+            raise WindowError("TrainingWindows: no dataset roots given")
+        self.cfg, self.split = cfg, split
+        self.vocabulary = vocabulary or libero_vocabulary()
+        if len(self.vocabulary) > cfg.vocab_size:
+            raise WindowError(f"instruction vocabulary has {len(self.vocabulary)} words > the model config's "
+                              f"vocab_size {cfg.vocab_size}")
+        self.parts = [_Part(r, cfg, split, self.vocabulary) for r in roots]
+        empty = [str(p.root) for p in self.parts if not p.episodes]
+        if len(empty) == len(self.parts):
+            raise WindowError(f"no dataset has {split!r} episodes: {', '.join(empty)}")
+        for r in empty:
+            log.warning("%s: no %r episodes in meta/info.json splits; it adds no windows", r, split)
+        self.index = np.concatenate([np.stack([np.full(len(p.anchors["row"]), k), np.arange(len(p.anchors["row"]))], 1)
+                                     for k, p in enumerate(self.parts)])
+        if not len(self.index):
+            need = (cfg.history - 1 + cfg.num_segments) * self.parts[0].sf + 1
+            raise WindowError(f"no {split!r} window in {', '.join(map(str, roots))}: an episode needs at least "
+                              f"{need} frames (T={cfg.history} history, J={cfg.num_segments} segments)")
+        self.norm_stats = aggregate_norm_stats([p.norm_parts for p in self.parts if p.episodes])
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def anchor_table(self) -> dict:
+        """Per window: pool, stratum id (task, predicate, phase, fixture event), segment keys (N, J), has_negative."""
+        keys, strata, seg, pools, neg = {}, [], [], [], []
+        offset = 0
+        for p in self.parts:
+            a = p.anchors
+            for s in a["stratum"]:
+                strata.append(keys.setdefault(s, len(keys)))
+            rows = a["row"][:, None] + np.arange(self.cfg.num_segments)[None] * p.sf
+            seg.append(rows + offset)
+            pools += list(a["pool"])
+            neg.append(a["has_negative"])
+            offset += len(p.cols["index"])
+        return dict(pool=np.array(pools), stratum=np.array(strata), segments=np.concatenate(seg),
+                    has_negative=np.concatenate(neg), strata=list(keys))
+
+    def __getitem__(self, i: int) -> dict:
+        k, j = self.index[i]
+        p = self.parts[k]
+        a = {key: v[j] for key, v in p.anchors.items()}
+        cfg, sf = self.cfg, p.sf
+        t = int(a["row"])
+        hist = t - sf * np.arange(cfg.history - 1, -1, -1)
+        fut = t + sf * np.arange(1, cfg.num_segments + 1)
+        c = p.cols
+        n_chunk = cfg.chunk_len // p.stride
+        ids, mask = p.tokens[int(c["task_index"][t])]
+        inputs = {
+            "images": torch.from_numpy(np.ascontiguousarray(p.frames[hist])),
+            "state": torch.from_numpy(c["observation.state"][hist]),
+            "instruction_ids": ids[0],
+            "instruction_mask": mask[0],
+            "actions": torch.from_numpy(c["action.substeps"][t:t + n_chunk].reshape(cfg.chunk_len, -1)),
+            "past_actions": torch.from_numpy(np.stack([c["action.substeps"][h:h + sf].reshape(cfg.segment_len, -1)
+                                                       for h in hist[:-1]]).reshape(cfg.history - 1, cfg.segment_len, -1)),
+            "future_images": torch.from_numpy(np.ascontiguousarray(p.frames[fut])),
+            "future_state": torch.from_numpy(c["observation.state"][fut]),
+            "leaf_mask": torch.from_numpy(p.anchors["leaf_mask"][j] > 0.5),
+        }
+        labels = boundary_labels(c, p.seg, fut)
+        labels.update(self._binding(p, t))
+        labels["leaf_mask"] = torch.from_numpy(p.anchors["leaf_mask"][j])
+        labels["mask.action"] = torch.full((cfg.chunk_len,), float(a["positive"]))
+        neg_actions, neg_labels = negative_slots(p.negatives, int(a["episode"]), int(a["frame"]),
+                                                    bool(a["positive"]), c, t, cfg)
+        inputs["negative_actions"] = neg_actions
+        labels.update(neg_labels)
+        rec = p.records[int(a["episode"])]
+        meta = dict(pool=str(a["pool"]), dataset=p.name, episode_index=int(a["episode"]), frame_index=int(a["frame"]),
+                    task=p.language[int(c["task_index"][t])],
+                    source_episode=rec.get("source_episode") or f"episode{rec['episode']['index']}")
+        return {"inputs": inputs, "labels": labels, "meta": meta}
+
+    def _binding(self, p: _Part, t: int) -> dict:
+        """The active leaf's target / goal at frame t: patch distribution (V*P), centres (V, 2) in [0, 1]."""
+        c, out = p.cols, {}
+        leaf = int(c["label.active_leaf"][t])
+        active = bool(c["mask.active_leaf"][t]) and 0 <= leaf < self.cfg.max_leaves
+        leaf = max(leaf, 0)
+        for role in ("target", "goal"):
+            boxes = np.stack([c[f"label.{role}_box.{cam}"][t, leaf] for cam in p.cams]) / p.size
+            centre = np.stack([c[f"label.{role}_center.{cam}"][t, leaf] for cam in p.cams]) / p.size
+            valid = np.array([bool(c[f"mask.{role}_box.{cam}"][t, leaf]) and bool(c[f"mask.{role}_center.{cam}"][t, leaf])
+                              for cam in p.cams]) & active
+            boxes, centre = torch.from_numpy(np.clip(boxes, 0, 1)).float(), torch.from_numpy(np.clip(centre, 0, 1)).float()
+            dist = boxes_to_patch_distribution(boxes[None], torch.from_numpy(valid)[None], self.cfg.patch_grid)[0]
+            out[f"{role}_patch"] = dist
+            out[f"mask.{role}_patch"] = torch.tensor(float(valid.all()))
+            out[f"{role}_center"] = centre
+            out[f"mask.{role}_center"] = torch.from_numpy(valid.astype(np.float32))
+        return out
+
+
+def collate_windows(items: list[dict]) -> WindowBatch:
+    """Items of `TrainingWindows` -> WindowBatch: tensors stacked on a new batch axis, meta as lists."""
+    inputs = {k: torch.stack([it["inputs"][k] for it in items]) for k in items[0]["inputs"]}
+    labels = {k: torch.stack([it["labels"][k] for it in items]) for k in items[0]["labels"]}
+    meta = {k: [it["meta"][k] for it in items] for k in items[0]["meta"]}
+    return WindowBatch(ModelInputs(**inputs), labels, meta)
+
+
+__all__ = ["WindowConfig", "WindowBatch", "WindowError", "TrainingWindows", "collate_windows", "libero_vocabulary",
+           "LIBERO_SUITES"]

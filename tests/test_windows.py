@@ -1,0 +1,213 @@
+"""Training windows (srwm.datasets.windows) over the real smoke build, and the window sampler.
+
+Pure logic (sampler, schedule, segment aggregation, splits) runs without the simulator;
+the `sim` tests read the session's smoke dataset back through LeRobotDataset.
+"""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from srwm.datasets.sampler import PoolSchedule, WindowSampler
+from srwm.datasets.windows import (
+    TrainingWindows, WindowConfig, WindowError, collate_windows, segment_labels, split_episodes,
+)
+from srwm.model.config import cpu_config, paper_config
+from srwm.model.inputs import CAMERA_KEYS, prepare_images
+
+
+# ------------------------------------------------------------------------------------------ pure logic
+def _table(n=300, seed=0):
+    rng = np.random.default_rng(seed)
+    pool = np.array(["expert"] * (n // 2) + ["deviation"] * (n // 4) + ["repair"] * (n - n // 2 - n // 4))
+    stratum = np.where(rng.random(n) < 0.05, 1, 0) + 2 * (pool == "repair")  # a rare stratum 1 in expert
+    rows = np.arange(n)
+    return dict(pool=pool, stratum=stratum, segments=rows[:, None] + 2 * np.arange(4)[None],
+                has_negative=rng.random(n) < 0.1)
+
+
+def test_sampler_resume_gives_the_identical_order():
+    t = _table()
+    a = WindowSampler(t, batch_size=4, seed=3)
+    full = [list(a) for _ in range(2)]  # two epochs
+    b = WindowSampler(t, batch_size=4, seed=3)
+    it = iter(b)
+    head = [next(it) for _ in range(37)]
+    state = json.loads(json.dumps(b.state_dict()))  # what a checkpoint stores
+    c = WindowSampler(t, batch_size=4, seed=3)
+    c.load_state_dict(state)
+    assert head + list(c) == full[0]
+    assert list(c) == full[1]
+    assert list(WindowSampler(t, batch_size=4, seed=4)) != full[0]
+    d = WindowSampler(t, batch_size=4, seed=3, segment_cap=2)
+    with pytest.raises(ValueError, match="segment_cap"):
+        d.load_state_dict(state)
+
+
+def test_sampler_caps_segments_mixes_pools_and_stratifies():
+    t = _table(1200)
+    sched = PoolSchedule(start={"expert": 1.0}, end={"expert": 0.5, "repair": 0.5}, ramp_steps=40)
+    s = WindowSampler(t, batch_size=4, seed=0, schedule=sched, segment_cap=3, negative_fraction=0.0, epoch_len=2000)
+    order = np.array(list(s))
+    assert 400 < len(order) < 2000  # the cap ends the epoch early
+    counts = np.bincount(t["segments"][order].ravel())
+    assert counts.max() <= 3  # the per-epoch duplicate cap
+    pools = t["pool"][order]
+    assert (pools[:4] == "expert").all()  # step 0: the schedule's start is expert only
+    assert (pools[:40] == "repair").mean() < 0.2  # steps 0..9: repair weight <= 0.11
+    assert not (pools == "deviation").any()  # the schedule never gives the deviation pool weight
+    late = pools[160:400]
+    assert 0.3 < (late == "repair").mean() < 0.7
+    exp = order[pools == "expert"]
+    rare = (t["stratum"][exp] == 1).mean()
+    assert rare > 3 * (t["stratum"][t["pool"] == "expert"] == 1).mean()  # strata drawn uniformly
+    assert sched(0) == {"expert": 1.0, "deviation": 0.0, "repair": 0.0} and sched(80)["repair"] == 0.5
+
+
+def test_segment_events_are_kept_at_any_frame_of_the_segment():
+    n = 8
+    c = {f"{p}.{k}": np.zeros((n, 4) if k in ("establish", "preserve") else n, np.float32)
+         for k in ("establish", "phase_valid", "preserve") for p in ("label", "mask")}
+    for k in ("establish", "phase_valid", "preserve"):
+        c[f"mask.{k}"][:] = 1
+    c["label.phase_valid"][:] = 1
+    c["label.establish"][5, 1] = 1  # an event on the segment's first frame (frames 5, 6)
+    c["label.phase_valid"][3] = 0  # an illegal transition inside segment (3, 4)
+    c["label.preserve"][:, 2] = 1
+    c["label.preserve"][6, 2] = 0
+    seg = segment_labels(c, sf=2)
+    assert seg["label.establish"][6, 1] == 1 and seg["label.establish"][4].sum() == 0
+    assert seg["label.phase_valid"][4] == 0 and seg["label.phase_valid"][6] == 1
+    assert seg["label.preserve"][6, 2] == 0 and seg["label.preserve"][4, 2] == 1
+
+
+def test_splits_are_read_from_info_and_must_not_overlap(tmp_path):
+    info = {"total_episodes": 10, "splits": {"train": "0:7", "val": "7:10"}}
+    assert split_episodes(tmp_path, info, "val") == [7, 8, 9]
+    assert split_episodes(tmp_path, {"total_episodes": 3, "splits": {"train": "0:2,2:3"}}, "train") == [0, 1, 2]
+    with pytest.raises(WindowError, match="both splits"):
+        split_episodes(tmp_path, {"total_episodes": 5, "splits": {"train": "0:4", "val": "3:5"}}, "val")
+
+
+# ------------------------------------------------------------------------------------------ smoke dataset
+@pytest.fixture(scope="module")
+def cpu_windows(smoke_dataset, tmp_path_factory):
+    cfg = WindowConfig.from_model_config(cpu_config(), cache_dir=str(tmp_path_factory.mktemp("frames")), progress=False)
+    return TrainingWindows(smoke_dataset, cfg)
+
+
+def _lerobot(root):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    return LeRobotDataset("srwm/smoke", root=root)
+
+
+@pytest.mark.sim
+def test_cpu_batch_trains_the_real_model(cpu_windows):
+    from srwm.model.factory import build_model
+    from srwm.model.losses import srwm_objective
+
+    torch.manual_seed(0)
+    mc = cpu_config()
+    sampler = WindowSampler(cpu_windows.anchor_table(), batch_size=4, seed=0)
+    loader = torch.utils.data.DataLoader(cpu_windows, batch_size=4, sampler=sampler, collate_fn=collate_windows)
+    batch = next(iter(loader))
+    x, s, b = batch.inputs, mc.backbone.image_size, 4
+    assert x.images.shape == (b, mc.history, 2, 3, s, s) and x.images.dtype == torch.uint8
+    assert x.future_images.shape == (b, mc.num_segments, 2, 3, s, s)
+    assert x.actions.shape == (b, mc.chunk_len, 7) and x.past_actions.shape == (b, mc.history - 1, mc.segment_len, 7)
+    assert x.state.shape == (b, mc.history, 8) and x.future_state.shape == (b, mc.num_segments, 8)
+    assert x.instruction_ids.shape == (b, mc.instruction.max_tokens) and int(x.instruction_ids.max()) < mc.instruction.vocab_size
+    assert x.negative_actions.shape == (b, 4, mc.chunk_len, 7) and batch.labels["mask.negative"].shape == (b, 4)
+    assert batch.labels["target_patch"].shape == (b, 2 * mc.patches_per_view)
+    assert batch.labels["establish"].shape == (b, mc.num_segments, mc.max_leaves)
+    assert set(batch.meta) >= {"pool", "dataset", "episode_index", "frame_index", "task"} and batch.meta["pool"] == ["expert"] * b
+    model = build_model(mc, "srwm")
+    model.set_norm_stats(cpu_windows.norm_stats)
+    out = model(batch.inputs)
+    loss, terms = srwm_objective(out, batch.labels, role_names=model.role_names)
+    assert torch.isfinite(loss) and float(terms["role"].detach()) > 0 and float(terms["contact"].detach()) > 0
+    loss.backward()
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in model.parameters())
+
+
+@pytest.mark.sim
+def test_paper_config_shapes(smoke_dataset, tmp_path):
+    mc = paper_config()
+    w = TrainingWindows(smoke_dataset, WindowConfig.from_model_config(mc, cache_dir=str(tmp_path), progress=False))
+    batch = collate_windows([w[0], w[len(w) - 1]])
+    x = batch.inputs
+    assert x.images.shape == (2, mc.history, 2, 3, 224, 224) and x.past_actions.shape == (2, 2, 4, 7)
+    assert x.future_images.shape == (2, 4, 2, 3, 224, 224) and x.instruction_ids.shape == (2, 24)
+    assert batch.labels["goal_patch"].shape == (2, 2 * 16 * 16)
+    n = len(w.parts[0].cols["index"])  # one episode
+    assert len(w) == n - (mc.history - 1) * 2 - mc.num_segments * 2  # no window runs past the episode end
+
+
+@pytest.mark.sim
+def test_windows_align_with_the_stored_frames(cpu_windows, smoke_dataset):
+    import pyarrow.parquet as pq
+
+    ds = _lerobot(smoke_dataset)
+    negs = pq.read_table(smoke_dataset / "negatives.parquet").to_pylist()
+    by_frame = {}
+    for r in negs:
+        by_frame.setdefault(r["anchor_frame"], []).append(r)
+    frames = cpu_windows.parts[0].anchors["frame"]
+    picks = sorted({0, len(cpu_windows) - 1} | {int(np.flatnonzero(frames == f)[0]) for f in by_frame if f in frames})
+    assert len(picks) >= 3 and any(int(frames[i]) in by_frame for i in picks)
+    for i in picks:
+        it = cpu_windows[i]
+        t = it["meta"]["frame_index"]
+        fut = [t + 2 * j for j in range(1, 5)]
+        rows = [ds[f] for f in fut]
+        np.testing.assert_array_equal(it["inputs"]["future_state"].numpy(), np.stack([r["observation.state"].numpy() for r in rows]))
+        for v, key in enumerate(CAMERA_KEYS):
+            raw = np.stack([(r[key].permute(1, 2, 0).numpy() * 255).round().astype(np.uint8) for r in rows])
+            np.testing.assert_array_equal(it["inputs"]["future_images"][:, v].numpy(), prepare_images(raw, 64).numpy())
+        chunk = np.concatenate([ds[f]["action.substeps"].numpy() for f in range(t, t + 8)])
+        np.testing.assert_array_equal(it["inputs"]["actions"].numpy(), chunk)  # 16 control steps, not 8 frame actions
+        assert not np.allclose(chunk[0::2], chunk[1::2])
+        for k in ("contact", "grasp", "conjunction", "phase"):
+            np.testing.assert_array_equal(it["labels"][k].numpy(), np.array([float(r[f"label.{k}"]) for r in rows]))
+        if t in by_frame:  # the builder's own record of the positive chunk at this anchor
+            for slot, r in enumerate(by_frame[t][:4]):
+                np.testing.assert_allclose(it["inputs"]["actions"].numpy().ravel(), r["positive_actions"], atol=1e-6)
+                np.testing.assert_allclose(it["inputs"]["negative_actions"][slot].numpy().ravel(), r["actions"], atol=1e-6)
+                j = [int(k) for k in np.flatnonzero(np.asarray(r["pos_phase_mask"]) > 0)]
+                np.testing.assert_array_equal(it["labels"]["phase"].numpy()[j], np.asarray(r["pos_phase"])[j])
+                assert it["labels"]["negative_executed"][slot] == 1
+                assert it["labels"]["mask.negative"][slot] == float(not r["same_outcome"])
+                np.testing.assert_array_equal(it["labels"]["negative.contact"][slot].numpy(), r["neg_contact"])
+            assert it["labels"]["mask.negative"][len(by_frame[t]):].sum() == 0  # padded slots
+    it2 = cpu_windows[picks[0]]
+    assert torch.equal(it2["inputs"]["images"], cpu_windows[picks[0]]["inputs"]["images"])  # deterministic
+
+
+@pytest.mark.sim
+def test_time_base_mismatch_is_refused(smoke_dataset):
+    for kw, want in (({"chunk_len": 8, "num_segments": 2}, "H=8, J=2"), ({"num_segments": 2}, "H=16, J=2")):
+        cfg = WindowConfig.from_model_config(cpu_config(), **kw)
+        with pytest.raises(WindowError) as e:
+            TrainingWindows(smoke_dataset, cfg)
+        assert "H=16, J=4" in str(e.value) and want in str(e.value) and str(smoke_dataset) in str(e.value)
+    with pytest.raises(WindowError, match="no 'val' episodes|no dataset has 'val'"):
+        TrainingWindows(smoke_dataset, WindowConfig.from_model_config(cpu_config()), split="val")
+
+
+@pytest.mark.sim
+def test_norm_stats_are_the_datasets_own_without_padding(cpu_windows, smoke_dataset):
+    import pyarrow.parquet as pq
+
+    t = pq.read_table(next((smoke_dataset / "data").rglob("*.parquet"))).to_pydict()
+    sub = np.asarray(t["action.substeps"], np.float64).reshape(-1, 7)  # every 20 Hz control action
+    state = np.asarray(t["observation.state"], np.float64)
+    st = cpu_windows.norm_stats
+    assert set(st) == {"action", "observation.state"} and all(set(v) == {"mean", "std", "min", "max"} for v in st.values())
+    assert len(st["action"]["mean"]) == 7 and len(st["observation.state"]["std"]) == 8
+    np.testing.assert_allclose(st["action"]["mean"], sub.mean(0), atol=1e-5)
+    np.testing.assert_allclose(st["action"]["std"], sub.std(0), atol=1e-4)
+    np.testing.assert_allclose(st["observation.state"]["max"], state.max(0), atol=1e-6)
+    json.dumps(st)  # travels with the checkpoint as JSON
