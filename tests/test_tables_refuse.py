@@ -108,8 +108,13 @@ def test_best_fixed_without_selection_split(tmp_path):
 
 
 def test_rollouts_on_sampled_inits_in_a_test_table(tmp_path):
-    _default_runs(tmp_path, init_kind="sampled", split="val")
-    _has(_refusal(tmp_path), "unregistered", OBJ_SEL, "eval-srwm-obj", "on split 'val' / sampled inits")
+    _default_runs(tmp_path, init_kind="sampled")
+    _has(_refusal(tmp_path), "unregistered", OBJ_SEL, "eval-srwm-obj", "4 test rollout(s) on sampled placements")
+    # validation rollouts beside the test ones are not read; with no test rows the cell is missing
+    root = tmp_path / "v"
+    _default_runs(root, init_kind="sampled", split="val")
+    _has(_refusal(root), "missing", OBJ_SEL, "eval-srwm-obj", "no rollouts with variant=srwm, rule=selector, K=4, "
+                                                             "mask=none, split=test")
 
 
 def test_mismatched_init_or_seed_lists_across_compared_rows(tmp_path):

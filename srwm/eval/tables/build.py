@@ -129,7 +129,7 @@ def _cost_cells(spec: TableSpec, store: RecordStore) -> dict[tuple[str, str], Ce
             probe.problem(runs[0], "missing", f"no cost records of variant {sel.variant!r}")
         if spec.repeats and len(g) and len(g) != spec.repeats:
             probe.problem(runs[0], "missing", f"{len(g)} repeats recorded, the spec registers {spec.repeats}")
-        for hw, prec in {(r.hardware, r.precision) for r in g.itertuples()}:
+        for hw, prec in set(zip(g.hardware, g.precision)):
             if first_hw is None:
                 first_hw = (hw, prec, row.id)
             elif (hw, prec) != first_hw[:2]:
@@ -139,7 +139,7 @@ def _cost_cells(spec: TableSpec, store: RecordStore) -> dict[tuple[str, str], Ce
             cell = Cell(spec.table, row.id, col.id, runs=tuple(runs), files=tuple(sorted(set(g.record_file))))
             cell.problems = [Problem(p.table, cell.id, p.run, p.kind, p.message) for p in probe.problems]
             cell.counts = {"repeats": len(g)}
-            cell.extra["hardware"] = sorted({f"{r.hardware} ({r.precision})" for r in g.itertuples()})
+            cell.extra["hardware"] = sorted({f"{h} ({p})" for h, p in zip(g.hardware, g.precision)})
             vals = list(g[col.metric]) if len(g) else []
             present = [v for v in vals if v is not None and not (isinstance(v, float) and np.isnan(v))]
             if col.metric.startswith("params"):

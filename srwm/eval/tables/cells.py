@@ -5,9 +5,10 @@ Every check that can refuse a cell is here, as a ``Problem`` naming table, cell 
 - ``missing``      an expected run, rollout, stream, repeat or metric has no record (only this kind may be shown
                    as a marked gap with ``--partial``);
 - ``duplicated``   a run whose manifest, rollouts, validation rows or cost repeats appear more than once;
-- ``test-selected`` a checkpoint, threshold or fixed id chosen on test inits, or rollouts that are not on the
-                   registered split/official inits;
-- ``unregistered`` rollouts on units that neither the table spec nor the run's manifest registered;
+- ``test-selected`` a checkpoint, threshold or fixed id chosen on test inits (or a best fixed id whose
+                   selection split is not recorded);
+- ``unregistered`` test rollouts on units that the table spec or the run's manifest did not register, or on
+                   sampled placements instead of the official init states;
 - ``mismatch``     compared cells on different inits/seeds/noise seeds, or records that disagree with the
                    run's manifest (checkpoint hash) or with each other (parameter counts);
 - ``budget``       more generation calls than the registered budget, or compared repair/resampling rows under
@@ -82,6 +83,11 @@ def _units_text(units, limit: int = 4) -> str:
     return shown + (f" and {len(units) - limit} more" if len(units) > limit else "")
 
 
+def _units(df: pd.DataFrame) -> list[tuple[str, int, int, int]]:
+    """(suite, task, init, env seed) of each row."""
+    return [(s, int(t), int(i), int(e)) for s, t, i, e in zip(df.suite, df.task_index, df.init_index, df.env_seed)]
+
+
 def check_runs(cell: Cell, store: RecordStore, runs: tuple[str, ...], need_manifest: bool) -> list[str]:
     """The runs of a cell that exist and are not duplicated; problems for the others."""
     good = []
@@ -105,7 +111,10 @@ def check_runs(cell: Cell, store: RecordStore, runs: tuple[str, ...], need_manif
 
 
 def select_rows(df: pd.DataFrame, sel: Selection, runs: list[str]) -> pd.DataFrame:
-    m = df.run_id.isin(runs) & (df.mask_condition == sel.mask_condition) & df.suite.isin(sel.suites)
+    # validation rollouts (split "val", sampled placements) may sit in the same run dir: a test table reads
+    # only split "test"; whether those are all on official inits is checked after
+    m = (df.run_id.isin(runs) & (df.mask_condition == sel.mask_condition) & df.suite.isin(sel.suites)
+         & (df.split == sel.split))
     if sel.variant:
         m &= df.variant == sel.variant
     if sel.rule == ORACLE:
@@ -127,12 +136,12 @@ def select_rows(df: pd.DataFrame, sel: Selection, runs: list[str]) -> pd.DataFra
 def _check_rollout_rows(cell: Cell, store: RecordStore, sel: Selection, rows: pd.DataFrame) -> None:
     registered = sel.units()
     for run, g in rows.groupby("run_id"):
-        wrong = g[(g.split != sel.split) | ((g.init_kind != "official") & (sel.split == "test"))]
+        wrong = g[(g.init_kind != "official") & (sel.split == "test")]
         if len(wrong):
             r = wrong.iloc[0]
-            cell.problem(run, "test-selected" if sel.split != "test" else "unregistered",
-                         f"{len(wrong)} rollout(s) on split {r.split!r} / {r.init_kind} inits where this table "
-                         f"reads {sel.split!r} (e.g. task {r.task_index} init {r.init_index}, {r.record_file})")
+            cell.problem(run, "unregistered", f"{len(wrong)} test rollout(s) on {r.init_kind} placements, not the "
+                                              f"official init states (e.g. task {r.task_index} init "
+                                              f"{r.init_index}, {r.record_file})")
         for col in ("checkpoint_selection_split", "threshold_selection_split", "fixed_id_selection_split"):
             bad = g[g[col] == "test"]
             if len(bad):
@@ -154,7 +163,7 @@ def _check_rollout_rows(cell: Cell, store: RecordStore, sel: Selection, rows: pd
             if reg is not None and any(s != reg for s in sha):
                 cell.problem(run, "mismatch", f"records of variant {variant!r} carry checkpoint "
                                               f"{', '.join(s[:12] for s in sha)} but the manifest registered {reg[:12]}")
-        units = {(r.suite, int(r.task_index), int(r.init_index), int(r.env_seed)) for r in g.itertuples()}
+        units = set(_units(g))
         extra = {u for u in units if u not in registered}
         if extra:
             cell.problem(run, "unregistered", f"rollouts on units the table spec does not register: "
@@ -185,7 +194,7 @@ def rollout_cell(cell: Cell, store: RecordStore, sel: Selection) -> None:
     for run in runs:
         if not (rows.run_id == run).any():
             cell.problem(run, "missing", f"no rollouts with variant={sel.variant}, rule={sel.rule}, K={sel.K}, "
-                                         f"mask={sel.mask_condition}, suite in {list(sel.suites)}")
+                                         f"mask={sel.mask_condition}, split={sel.split}, suite in {list(sel.suites)}")
     if not len(rows):
         return
     _check_rollout_rows(cell, store, sel, rows)
@@ -196,13 +205,13 @@ def rollout_cell(cell: Cell, store: RecordStore, sel: Selection) -> None:
     outcomes: dict[tuple, bool] = {}
     if sel.rule == ORACLE:
         streams: dict[tuple, dict[int, bool]] = {}
-        for r in rows.itertuples():
-            u = (r.suite, int(r.task_index), int(r.init_index), int(r.env_seed))
-            k = 0 if r.rule == R.CANDIDATE0 else int(r.candidate_id)
-            if r.rule == R.CANDIDATE0 and k in streams.get(u, {}):
+        for u, rule, cid, y, noise in zip(_units(rows), rows.rule, rows.candidate_id, rows.success,
+                                          rows.candidate_noise_seeds):
+            k = 0 if rule == R.CANDIDATE0 else int(cid)
+            if rule == R.CANDIDATE0 and k in streams.get(u, {}):
                 continue  # fixed stream 0 recorded too: it is the same stream
-            streams.setdefault(u, {})[k] = bool(r.success)
-            cell.noise[u] = tuple(r.candidate_noise_seeds)
+            streams.setdefault(u, {})[k] = bool(y)
+            cell.noise[u] = tuple(noise)
         for u, s in streams.items():
             lacking = [k for k in range(sel.K) if k not in s]
             if lacking:
@@ -211,10 +220,9 @@ def rollout_cell(cell: Cell, store: RecordStore, sel: Selection) -> None:
             else:
                 outcomes[u] = any(s.values())
     else:
-        for r in rows.itertuples():
-            u = (r.suite, int(r.task_index), int(r.init_index), int(r.env_seed))
-            outcomes[u] = bool(r.success)
-            cell.noise[u] = tuple(r.candidate_noise_seeds)
+        for u, y, noise in zip(_units(rows), rows.success, rows.candidate_noise_seeds):
+            outcomes[u] = bool(y)
+            cell.noise[u] = tuple(noise)
     lacking = cell.units - set(outcomes)
     if lacking:
         cell.problem(",".join(cell.runs), "missing", f"{len(lacking)} of {len(cell.units)} registered rollouts "
