@@ -150,6 +150,6 @@ def test_run_configs_parse_and_bad_keys_name_the_file(tmp_path):
     bad.write_text((root / "smoke_random.toml").read_text().replace("prefix_steps = 8", "prefix_step = 8"))
     with pytest.raises(RunConfigError, match=r"bad.toml: unknown key 'prefix_step'"):
         load_run_config(bad)
-    bad.write_text((root / "smoke_random.toml").read_text().replace('calibration = "data_manifests/runs/calibration/smoke_random.json"\n', ""))
+    bad.write_text((root / "smoke_random.toml").read_text().replace('calibration = "outputs/eval/smoke_random.calibration.json"\n', ""))
     with pytest.raises(RunConfigError, match="need a calibration file"):
         load_run_config(bad)

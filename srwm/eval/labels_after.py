@@ -128,7 +128,7 @@ def plot_timeline(path: Path, labels, replans: list[dict], truths: list[ReplanTr
             ax[3].plot(t.step, 0.1, "k^", ms=4)
     ax[3].set_ylabel("choice / viol.\n(red v pred, ^ true)", fontsize=7)
     ax[3].set_xlabel("control step")
-    fig.tight_layout()
+    fig.subplots_adjust(left=0.12, right=0.98, top=0.95, bottom=0.07, hspace=0.25)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=90)
     plt.close(fig)

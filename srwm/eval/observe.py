@@ -49,6 +49,10 @@ class Observer:
 
     def observe(self, step: int) -> Observation:
         t0 = time.perf_counter()
+        # after mj_step the kinematics (xpos, site_xpos) still belong to the pre-step qpos; the
+        # dataset renders restored states after mj_forward, so recompute them the same way
+        # (mj_forward derives quantities only: the next step's physics is unchanged)
+        self.renderer.sim.forward()
         imgs = np.stack([self.renderer.render(c) for c in self.cameras])
         state = self.renderer.robot_state()
         masks = self._masks() if self._entity_geoms is not None else None

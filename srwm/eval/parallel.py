@@ -38,7 +38,7 @@ def _groups(jobs: list[Job]) -> list[tuple[str, int, list[Job]]]:
     return [(ck, t, js) for (ck, t), js in out.items()]
 
 
-def _execute(cfg, cal, jobs: list[Job], out: Path, workers: int, video: bool, desc: str) -> None:
+def _execute(cfg, cal, jobs: list[Job], out: Path, workers: int, video: bool, desc: str, envs=None) -> None:
     groups = _groups(jobs)
     bar = tqdm(total=len(jobs), desc=desc, unit="rollout")
     if workers <= 1 or len(groups) == 1:
@@ -48,14 +48,14 @@ def _execute(cfg, cal, jobs: list[Job], out: Path, workers: int, video: bool, de
                 bar.set_postfix_str(item[0][-30:])
 
         for ck, t, js in groups:
-            run_group((cfg, cal, ck, t, js, str(out), video, _Q()))
+            run_group((cfg, cal, ck, t, js, str(out), video, _Q(), envs))
         bar.close()
         return
     ctx = mp.get_context("spawn")  # EGL and torch do not survive a fork
     with ctx.Manager() as mgr:
         q = mgr.Queue()
         with ctx.Pool(min(workers, len(groups))) as pool:
-            res = pool.map_async(run_group, [(cfg, cal, ck, t, js, str(out), video, q) for ck, t, js in groups])
+            res = pool.map_async(run_group, [(cfg, cal, ck, t, js, str(out), video, q, None) for ck, t, js in groups])
             seen = 0
             while seen < len(jobs):
                 if res.ready() and q.empty():
@@ -132,7 +132,10 @@ def _generator_ids(cfg: RunConfig) -> tuple[dict[str, str], dict[str, str]]:
     return shas, variants
 
 
-def evaluate(cfg: RunConfig, out: Path, workers: int = 1, resume: bool = False, video: bool = False) -> dict:
+def evaluate(cfg: RunConfig, out: Path, workers: int = 1, resume: bool = False, video: bool = False,
+             envs: dict | None = None) -> dict:
+    """Run (or continue) a registered run in `out`; `envs`: an optional caller-owned TaskEnv cache
+    (single process only), see ``runner.run_group``."""
     out = Path(out)
     _check_run_dir(cfg, out, resume)
     cal = load_calibration(cfg.resolve(cfg.calibration), cfg) if cfg.calibration else None
@@ -150,7 +153,7 @@ def evaluate(cfg: RunConfig, out: Path, workers: int = 1, resume: bool = False, 
     todo = _todo(jobs, out)
     t0 = time.time()
     if todo:
-        _execute(cfg, cal, todo, out, workers, video or cfg.video, cfg.name)
+        _execute(cfg, cal, todo, out, workers, video or cfg.video, cfg.name, envs)
     n_derived = derived_records(out, derived, cal, cfg)
     rows = R.read_rollouts(sorted((out / RUNS_SUBDIR).glob(f"*{R.ROLLOUTS_SUFFIX}")))
     write_mcap_manifest(out / MCAP_NAME, cfg, manifest, rows)
@@ -158,7 +161,7 @@ def evaluate(cfg: RunConfig, out: Path, workers: int = 1, resume: bool = False, 
                 rows=len(rows), wall_s=time.time() - t0)
 
 
-def calibrate(cfg: RunConfig, out: Path, workers: int = 1) -> Path:
+def calibrate(cfg: RunConfig, out: Path, workers: int = 1, envs: dict | None = None) -> Path:
     """Fixed streams 0..K-1 and the selector on sampled validation placements -> calibration JSON."""
     out = Path(out)
     v, d = cfg.validation, cfg.decision
@@ -170,7 +173,7 @@ def calibrate(cfg: RunConfig, out: Path, workers: int = 1) -> Path:
             for ck in cfg.checkpoints for t in tasks for s in v.placement_seeds for r in rules]
     todo = _todo(jobs, out)
     if todo:
-        _execute(vcfg, None, todo, out, workers, False, f"{cfg.name} calibrate")
+        _execute(vcfg, None, todo, out, workers, False, f"{cfg.name} calibrate", envs)
     gens = {}
     for ck in cfg.checkpoints:
         mine = [j for j in jobs if j.checkpoint == ck.name]

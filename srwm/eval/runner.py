@@ -86,7 +86,8 @@ def rollout_record(cfg: RunConfig, job: Job, gen, te, res, st, s: dict, mask: st
         run_id=cfg.name, checkpoint_sha256=gen.sha256, variant=gen.variant, rule=rule.name, K=st.K,
         suite=cfg.suite, task_index=job.task, task_name=te.task_name, init_index=job.init, env_seed=job.seed,
         success=bool(res.success), steps=int(res.steps), step_limit=st.step_limit,
-        generation_calls=int(res.generation_calls), call_budget=int(st.max_calls or st.K),
+        generation_calls=int(res.generation_calls),
+        call_budget=int(st.max_calls or st.K) if uses_eta else 0,  # records: 0 = no extra calls allowed
         replans=len(res.replans), candidate_id=rule.stream, candidate_noise_seeds=tuple(res.seeds_first),
         init_kind=job.init_kind, split=job.split, wait_steps=st.wait_steps, clips=res.safety.clips,
         fallbacks=res.safety.fallbacks, safe_stops=res.safety.safe_stops,
@@ -117,8 +118,11 @@ def write_log(path: Path, job: Job, res, te, timings: dict, segment_len: int) ->
 
 
 def run_group(args) -> list[str]:
-    """Worker: every job of one (checkpoint, task) group. Returns the keys it finished."""
-    cfg, cal, ck_name, task, jobs, out, video, queue = args
+    """Worker: every job of one (checkpoint, task) group. Returns the keys it finished.
+
+    ``envs``: None in a worker process (the env is made and closed here), or a dict the
+    caller owns and closes, so one process can reuse a task's env across groups and runs."""
+    cfg, cal, ck_name, task, jobs, out, video, queue, envs = args
     import torch
 
     torch.set_num_threads(int(os.environ.get("SRWM_EVAL_THREADS", "1")))
@@ -130,7 +134,12 @@ def run_group(args) -> list[str]:
     _check_generator(cfg, gen)
     p = cfg.protocol
     size = p.render_size or _render_size_of(gen)
-    te = TaskEnv.make(cfg.suite, task, size, p.cameras, p.fast_render, p.mask_condition, p.mask_corruption)
+    env_key = (cfg.suite, task, size, tuple(p.cameras), p.fast_render, p.mask_condition, p.mask_corruption)
+    te = envs.get(env_key) if envs is not None else None
+    if te is None:
+        te = TaskEnv.make(cfg.suite, task, size, p.cameras, p.fast_render, p.mask_condition, p.mask_corruption)
+        if envs is not None:  # a caller-owned cache (single process): the caller closes them
+            envs[env_key] = te
     s = generator_settings(cfg, cal, ck_name)
     d = cfg.decision
     done = []
@@ -157,7 +166,8 @@ def run_group(args) -> list[str]:
             if queue is not None:
                 queue.put((job.key, bool(res.success)))
     finally:
-        te.close()
+        if envs is None:
+            te.close()
     return done
 
 
