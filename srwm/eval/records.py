@@ -81,7 +81,8 @@ class RolloutRecord:
     steps: int  # control steps executed after the no-op wait
     step_limit: int
     generation_calls: int  # every FM call, extra repair/resampling calls included
-    call_budget: int  # the registered maximum generation calls per replan (0 = no extra calls allowed)
+    call_budget: int  # registered max FM generation calls per replan, the first K included (0 = none recorded);
+    # srwm-tables refuses rows with generation_calls > call_budget * replans
     replans: int
     candidate_id: int | None = None  # executed stream for fixed / best_fixed
     candidate_noise_seeds: tuple[int, ...] = ()
@@ -205,6 +206,11 @@ class RunManifest:
 
     ``run_config`` is the parsed registered run config (``data_manifests/runs/*.toml``) itself, so a table can
     be built from what was registered rather than from whatever records are on disk.
+
+    srwm-tables reads: ``run_id`` (a run id seen in two manifests is a duplicated run), ``checkpoints``
+    (variant -> sha256; records carrying another hash are refused), ``init_indices`` (test rollouts on an init
+    not registered here are refused), and, for ``table1_for_runs``, ``suite``, ``tasks``, ``env_seeds``,
+    ``rules``, ``K`` and ``mask_conditions``, which become that table's expectation.
     """
 
     run_id: str
