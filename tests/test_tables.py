@@ -15,7 +15,7 @@ import pytest
 
 from srwm.cli.tables import main as tables_main
 from srwm.eval import records as R
-from srwm.eval.tables import build_table, check, load_store, table1_for_runs, write_outputs
+from srwm.eval.tables import build_table, check, load_store, table1_for_runs, to_markdown, write_outputs
 from srwm.eval.tables.specs import default_spec_dir, load_table_spec, table_spec_from_dict
 
 SUITES = ("libero_object", "libero_spatial")
@@ -251,7 +251,8 @@ def test_table6_regimes_compared_along_rows(tmp_path):
 def _costs(root, run, variant, n=3, hardware="H100", **kw):
     rows = [R.TrainCostRecord(run_id=run, variant=variant, repeat=i, params_total=45_400_000,
                               params_trainable=45_000_000, hardware=hardware, peak_train_memory_gb=9.0 + i,
-                              generation_ms=None if variant == "world" else 30.0 + 2 * i, scoring_ms=7.0, **kw)
+                              generation_ms=None if variant == "world" else 30.0 + 2 * i, scoring_ms=7.0,
+                              checkpoint_sha256=f"{variant}-sha", **kw)
             for i in range(n)]
     R.write_costs(root / run / "c.cost.parquet", rows)
 
@@ -275,6 +276,8 @@ def test_table7_costs(tmp_path):
     assert c["total"].text == "45.4M" and c["memory"].text == "10.0 ± 1.0" and c["gen"].text == "32.0 ± 2.0"
     assert c["score"].text == "7.0 ± 0.0"
     assert table.cells[("SR-WM world", "gen")].text == "n/a"
+    assert c["total"].checkpoints == ("srwm-sha",) and c["total"].runs == ("cost-srwm",)
+    assert "Mean ± sample std over 3 repetitions" in to_markdown(table) and "H100 (fp32)" in to_markdown(table)
 
 
 def test_ksweep_regret_and_oracle(tmp_path):

@@ -189,6 +189,7 @@ class TrainCostRecord:
     train_step_ms: float | None = None
     generation_ms: float | None = None  # None: the model has no generator (world model only)
     scoring_ms: float | None = None
+    checkpoint_sha256: str | None = None  # the checkpoint whose module was counted and timed
     record_schema_version: int = RECORD_SCHEMA_VERSION
 
     def key(self) -> tuple:

@@ -136,7 +136,8 @@ def _cost_cells(spec: TableSpec, store: RecordStore) -> dict[tuple[str, str], Ce
                 probe.problem(",".join(runs), "hardware", f"measured on {hw} ({prec}) but row {first_hw[2]!r} "
                                                           f"on {first_hw[0]} ({first_hw[1]})")
         for col in spec.columns:
-            cell = Cell(spec.table, row.id, col.id, runs=tuple(runs), files=tuple(sorted(set(g.record_file))))
+            cell = Cell(spec.table, row.id, col.id, runs=tuple(runs), files=tuple(sorted(set(g.record_file))),
+                        checkpoints=tuple(sorted({h for h in g.checkpoint_sha256 if h})) if len(g) else ())
             cell.problems = [Problem(p.table, cell.id, p.run, p.kind, p.message) for p in probe.problems]
             cell.counts = {"repeats": len(g)}
             cell.extra["hardware"] = sorted({f"{h} ({p})" for h, p in zip(g.hardware, g.precision)})

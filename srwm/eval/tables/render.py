@@ -10,6 +10,10 @@ import re
 from srwm.eval.tables.build import AVERAGE, Table
 
 
+def _n(k: int, noun: str) -> str:
+    return f"{k} {noun}{'' if k == 1 else 's'}"
+
+
 def meaning(table: Table) -> str:
     """What every number and ± of the table means, with the counts it rests on (caption text)."""
     spec, n = table.spec, table.counts()
@@ -23,9 +27,9 @@ def meaning(table: Table) -> str:
         return f"Mean ± sample std (ddof 1) over {seeds} training seeds per row ({n['runs']} runs), validation split."
     lo, hi = n["rollouts_min"], n["rollouts_max"]
     per_cell = f"{lo}" if lo == hi else f"{lo}-{hi}"
-    text = (f"Success in % over rollouts, [lo, hi]: 95% Wilson interval per cell; {n['tasks']} tasks, "
-            f"{n['inits']} (task, init) pairs, {n['seeds']} env seed(s), {per_cell} rollouts per cell "
-            f"(Oracle@K: per (task, init, seed), any of K fixed streams), {n['runs']} runs.")
+    text = (f"Success in % over rollouts, [lo, hi]: 95% Wilson interval per cell; {_n(n['tasks'], 'task')}, "
+            f"{_n(n['inits'], '(task, init) pair')}, {_n(n['seeds'], 'env seed')}, {per_cell} rollouts per cell "
+            f"(Oracle@K: per (task, init, seed), any of K fixed streams), {_n(n['runs'], 'run')}.")
     if spec.kind == "metrics":
         seeds = max((c.counts.get("seeds", 0) for c in table.cells.values() if "n_seeds" in c.extra), default=0)
         text += f" Validation metrics: mean ± sample std over {seeds} training seeds."
