@@ -63,6 +63,8 @@ def test_manifest_round_trip_and_discovery(tmp_path):
     found = R.find_records([tmp_path / "run-a"])
     assert [p.name for p in found.rollouts] == ["t0.rollouts.parquet"]
     assert [p.name for p in found.manifests] == [R.MANIFEST_NAME]
+    again = R.find_records([tmp_path / "run-a", tmp_path, tmp_path / "run-a" / "records"])
+    assert len(again.rollouts) == 1 and len(again.manifests) == 1  # overlapping dirs: each file once
     with pytest.raises(R.RecordError, match="no such run directory"):
         R.find_records([tmp_path / "nope"])
     bad = json.loads(path.read_text())

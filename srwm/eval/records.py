@@ -511,13 +511,15 @@ def find_records(run_dirs: Path | str | Iterable[Path | str]) -> RecordFiles:
     if isinstance(run_dirs, (str, Path)):
         run_dirs = [run_dirs]
     found = RecordFiles()
+    seen: set[Path] = set()  # a dir given twice (or inside another given one) is not a duplicated run
     for d in map(Path, run_dirs):
         if not d.exists():
             raise RecordError(f"{d}: no such run directory")
         files = [d] if d.is_file() else sorted(p for p in d.rglob("*") if p.is_file())
         for p in files:
-            if p.name.startswith("."):
-                continue  # temp files of an interrupted atomic write
+            if p.name.startswith(".") or p.resolve() in seen:
+                continue  # temp files of an interrupted atomic write; files already found
+            seen.add(p.resolve())
             if p.name.endswith(ROLLOUTS_SUFFIX):
                 found.rollouts.append(p)
             elif p.name.endswith(VALIDATION_SUFFIX):
