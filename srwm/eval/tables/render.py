@@ -118,7 +118,7 @@ def to_latex(table: Table, partial: bool = False) -> str:
     nlab = len(table.spec.label_headers)
     cols = "l" * nlab + "c" * (len(header) - nlab)
     caption = " ".join(x for x in (table.spec.title + ".", table.spec.caption, meaning(table)) if x)
-    out = [r"\begin{table}[t]", r"\centering", rf"\caption{{{tex_escape(caption)}}}",
+    out = [r"% srwm-tables; needs \usepackage{booktabs}", r"\begin{table}[t]", r"\centering", rf"\caption{{{tex_escape(caption)}}}",
            rf"\label{{tab:srwm-{re.sub('[^A-Za-z0-9-]', '-', table.id)}}}", r"\small",
            rf"\begin{{tabular}}{{{cols}}}", r"\toprule",
            " & ".join(rf"\textbf{{{tex_escape(h)}}}" for h in header) + r" \\", r"\midrule"]
