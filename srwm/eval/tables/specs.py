@@ -110,10 +110,10 @@ class TableSpec:
                 return r
         raise KeyError(row_id)
 
-    def selection(self, row: RowSpec, col: ColumnSpec, run_key: str | None = None) -> Selection:
+    def selection(self, row: RowSpec, col: ColumnSpec) -> Selection:
         """The resolved selection of cell (row, col)."""
         merged = {**self.fields, **col.fields, **row.fields}
-        runs = row.runs.get(run_key or col.id, row.runs.get(col.source, row.runs.get("*", ())))
+        runs = row.runs.get(col.id, row.runs.get(col.source, row.runs.get("*", ())))
         suite = merged.get("suite")
         suites = tuple(suite) if isinstance(suite, list) else ((suite,) if suite else ())
         tasks_all, inits_all = merged.get("tasks", {}), merged.get("inits", {})
