@@ -211,3 +211,60 @@ def test_norm_stats_are_the_datasets_own_without_padding(cpu_windows, smoke_data
     np.testing.assert_allclose(st["action"]["std"], sub.std(0), atol=1e-4)
     np.testing.assert_allclose(st["observation.state"]["max"], state.max(0), atol=1e-6)
     json.dumps(st)  # travels with the checkpoint as JSON
+
+
+def _fake_part(with_mask_action: bool):
+    """Three episodes of 20 / 20 / 30 frames: expert, deviation, repair (positives from frame 10)."""
+    from types import SimpleNamespace
+
+    lens, pools = (20, 20, 30), ("expert", "deviation", "repair")
+    n = sum(lens)
+    starts = np.cumsum((0,) + lens[:-1])
+    c = {"index": np.arange(n), "label.active_leaf": np.zeros(n, np.int64), "mask.active_leaf": np.ones(n, np.float32),
+         "label.phase": np.zeros(n, np.int64), "mask.phase": np.ones(n, np.float32),
+         "label.fixture_state": np.zeros((n, 4), np.int64), "mask.fixture_state": np.zeros((n, 4), np.float32)}
+    c["mask.fixture_state"][:, 0] = 1
+    c["label.fixture_state"][starts[0] + 12:starts[0] + 20, 0] = 1  # a drawer opens at expert frame 12
+    valid = np.ones(n, np.float32)
+    valid[starts[1]:starts[2]] = 0
+    valid[starts[2]:starts[2] + 10] = 0
+    if with_mask_action:
+        c["mask.action"] = valid
+    spec = {"goal_leaves": [{"predicate": "open"}]}
+    records = {e: {"pool": p, "taskspec": spec, "language": "open the drawer",
+                   "window": {"frame_start": 5, "suffix_start": 5 * 2 + 19}} for e, p in enumerate(pools)}
+    negs = {(0, 4): [{"rank": True}], (2, 4): [{"rank": True}], (2, 12): [{"rank": False}], (2, 14): [{"rank": True}]}
+    ep_rows = {e: (int(s), int(s) + l) for e, (s, l) in enumerate(zip(starts, lens))}
+    return SimpleNamespace(sf=2, stride=2, cols=c, records=records, episodes=[0, 1, 2], negatives=negs), ep_rows
+
+
+@pytest.mark.parametrize("with_mask_action", [True, False])
+def test_anchors_keep_deviations_out_of_positives(with_mask_action, tmp_path):
+    from srwm.datasets.windows import anchors
+
+    cfg = WindowConfig.from_model_config(cpu_config())  # T = 2, J = 4, 2 frames a segment
+    part, ep_rows = _fake_part(with_mask_action)
+    a = anchors(tmp_path, cfg, part, ep_rows)
+    for e, (s, b) in ep_rows.items():
+        fr = a["frame"][a["episode"] == e]
+        np.testing.assert_array_equal(fr, np.arange(2, b - s - 8))  # full history and J future frames inside
+    assert not a["positive"][a["pool"] == "deviation"].any()
+    rep = a["pool"] == "repair"
+    np.testing.assert_array_equal(a["positive"][rep], a["frame"][rep] >= 10)  # from the suffix on
+    assert a["positive"][a["pool"] == "expert"].all()
+    has = {(int(e), int(f)) for e, f in zip(a["episode"][a["has_negative"]], a["frame"][a["has_negative"]])}
+    assert has == {(0, 4), (2, 14)}  # a ranking negative only where the positive is one
+    ev = [s.endswith("True") for s in a["stratum"][a["episode"] == 0]]
+    fr0 = a["frame"][a["episode"] == 0]
+    np.testing.assert_array_equal(ev, (fr0 < 12) & (fr0 + 8 >= 12))  # windows whose boundaries see the opening
+
+
+@pytest.mark.sim
+def test_several_datasets_are_one_window_set(cpu_windows, smoke_dataset):
+    two = TrainingWindows([smoke_dataset, smoke_dataset], cpu_windows.cfg, vocabulary=cpu_windows.vocabulary)
+    assert len(two) == 2 * len(cpu_windows)
+    tab = two.anchor_table()
+    assert len(np.unique(tab["segments"][:, 0])) == len(two)  # the second copy's segments are its own
+    np.testing.assert_allclose(two.norm_stats["action"]["std"], cpu_windows.norm_stats["action"]["std"], rtol=1e-6)
+    last = two[len(two) - 1]
+    assert torch.equal(last["inputs"]["actions"], cpu_windows[len(cpu_windows) - 1]["inputs"]["actions"])

@@ -274,7 +274,7 @@ def read_negatives(root: Path, cfg: WindowConfig, episodes: list[int]) -> dict:
     J, L, H = cfg.num_segments, cfg.max_leaves, cfg.chunk_len
     bounds = [cfg.segment_len * (j + 1) for j in range(J)]
     for r in rows:
-        if r["episode_index"] not in want:
+        if r["episode_index"] not in want or r.get("dropped"):
             continue
         if list(r["boundaries"]) != bounds:
             raise WindowError(f"{path}: negative boundaries {r['boundaries']} != the model's {bounds}")
