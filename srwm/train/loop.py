@@ -234,8 +234,8 @@ def train(cfg: TrainConfig, run_dir: str | Path, resume: bool = False, log=print
                     runlog.log_batch({"step": step, **{k: batch.meta[k] for k in ("pool", "dataset", "episode_index",
                                                                                "frame_index", "source_episode")
                                                       if k in batch.meta}})
-                    bar.set_postfix(loss=f"{float(total.detach()):.3f}", act=f"{float(terms['act']):.3f}",
-                                    sem=f"{float(terms['group.sem']):.3f}", shuf=f"{float(terms['shuf']):.3f}")
+                    bar.set_postfix(loss=f"{row['total']:.3f}", act=f"{row['act']:.3f}",
+                                    sem=f"{row['group.sem']:.3f}", shuf=f"{row['shuf']:.3f}")
                     bar.update(1)
                 if stop.signal:
                     status = "interrupted"
