@@ -188,6 +188,15 @@ def test_mixed_hardware_in_table7(tmp_path):
                                                                    "'SR-WM + FM' on H100 (fp32)")
 
 
+def test_table7_matched_protocol(tmp_path):
+    _costs(tmp_path, "cost-srwm", "srwm")
+    _costs(tmp_path, "cost-world", "world", train_batch_size=16)
+    with pytest.raises(TableRefused) as e:
+        check(build_table(_table7(), load_store([tmp_path])))
+    _has(e.value, "mismatch", "SR-WM world / memory", "cost-world", "= (16, 1, 100, 4) but row 'SR-WM + FM' with "
+                                                                    "(32, 1, 100, 4)")
+
+
 def test_table7_repeats_and_parameter_counts(tmp_path):
     _costs(tmp_path, "cost-srwm", "srwm", n=2)
     _costs(tmp_path, "cost-world", "world")
@@ -195,6 +204,12 @@ def test_table7_repeats_and_parameter_counts(tmp_path):
     with pytest.raises(TableRefused) as e:
         check(table)
     _has(e.value, "missing", "SR-WM + FM / memory", "cost-srwm", "2 repeats recorded, the spec registers 3")
+    rows = R.read_costs(tmp_path / "cost-world" / "c.cost.parquet")
+    rows[1] = R.TrainCostRecord(**{**rows[1].__dict__, "params_total": 1_000_000_000})
+    R.write_costs(tmp_path / "cost-world" / "c.cost.parquet", rows)
+    with pytest.raises(TableRefused) as e:
+        check(build_table(_table7(), load_store([tmp_path])))
+    _has(e.value, "mismatch", "SR-WM world / total", "cost-world", "params_total differs between repeats")
 
 
 def test_validation_tables_refuse(tmp_path):

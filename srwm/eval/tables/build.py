@@ -118,6 +118,7 @@ def _cost_cells(spec: TableSpec, store: RecordStore) -> dict[tuple[str, str], Ce
     cells: dict[tuple[str, str], Cell] = {}
     df = store.costs
     first_hw: tuple[str, str, str] | None = None  # (hardware, precision, row)
+    first_proto: tuple[tuple, str] | None = None  # ((train batch, infer batch, warm-up, K), row)
     for row in spec.rows:
         probe = Cell(spec.table, row.id, "*")
         sel = spec.selection(row, spec.columns[0])
@@ -135,6 +136,13 @@ def _cost_cells(spec: TableSpec, store: RecordStore) -> dict[tuple[str, str], Ce
             elif (hw, prec) != first_hw[:2]:
                 probe.problem(",".join(runs), "hardware", f"measured on {hw} ({prec}) but row {first_hw[2]!r} "
                                                           f"on {first_hw[0]} ({first_hw[1]})")
+        for proto in set(zip(g.train_batch_size, g.infer_batch_size, g.warmup_replans, g.K)):
+            if first_proto is None:
+                first_proto = (proto, row.id)
+            elif proto != first_proto[0]:
+                names = "train batch, infer batch, warm-up replans, K"
+                probe.problem(",".join(runs), "mismatch", f"measured with ({names}) = {proto} but row "
+                                                          f"{first_proto[1]!r} with {first_proto[0]}")
         for col in spec.columns:
             cell = Cell(spec.table, row.id, col.id, runs=tuple(runs), files=tuple(sorted(set(g.record_file))),
                         checkpoints=tuple(sorted({h for h in g.checkpoint_sha256 if h})) if len(g) else ())
