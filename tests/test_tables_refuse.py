@@ -223,6 +223,11 @@ def test_validation_tables_refuse(tmp_path):
     spec["rows"][0]["run"] = ["train-s0", "train-s1"]
     _has(_refusal(tmp_path, spec), "mismatch", "Full / rank", None, "training seeds [0, 1], the spec registers "
                                                                      "[0, 1, 2]")
+    # two rows compared on different seed lists (each as its own row registers)
+    _validation(tmp_path, "train-b-s0", 0, {"rank_acc": 0.5})
+    spec["rows"] = [{"label": ["Full"], "run": ["train-s0", "train-s1"], "seeds": [0, 1]},
+                    {"label": ["Ablated"], "run": ["train-b-s0"], "seeds": [0]}]
+    _has(_refusal(tmp_path, spec), "mismatch", "Ablated / rank", "train-b-s0", "compared with [Full / rank]")
 
 
 def test_bad_specs_are_named(tmp_path):

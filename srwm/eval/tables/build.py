@@ -210,7 +210,9 @@ def _cross_checks(spec: TableSpec, cells: dict[tuple[str, str], Cell]) -> None:
     """Compared cells must share units and candidate noise; repair vs resampling the call budget."""
     groups: dict[str, list[Cell]] = {}
     for (rid, cid), c in cells.items():
-        if not c.units or cid in (AVERAGE, "regret", "effective") or not c.outcomes:
+        # rollout cells: their registered units; validation cells: the training seeds they did average over
+        rollout = len(next(iter(c.units), ())) == 4
+        if not c.units or cid in (AVERAGE, "regret", "effective") or (c.problems and not rollout):
             continue
         key = {"column": cid, "row": rid, "table": "*"}[spec.compare]
         groups.setdefault(key, []).append(c)
