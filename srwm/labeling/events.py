@@ -60,8 +60,7 @@ class EventConfig:
     align_radius: float = 0.06  # m: target-goal xy distance that counts as "near the goal"
     joint_eps: float = 1e-3  # joint change per frame that counts as a state transition
     complete_window: int = 5  # frames all required predicates must hold before "complete"
-    release_window: int = 5  # frames off the target after opening before a release ends
-    retreat_dist: float = 0.03  # m the gripper moves from its last contact before a release ends
+    release_window: int = 5  # frames off the target, gripper done opening, before a release ends
     boundary_radius: int = 1  # frames on each side of a phase change that are masked
     open_eps: float = 3e-4  # m per frame the finger gap widens when the gripper opens (hold jitter ~1e-4)
     open_lookahead: int = 2  # frames: contact breaks as the grip relaxes, a frame or two before the gap widens
@@ -209,7 +208,7 @@ def _next_contact(touch: np.ndarray) -> np.ndarray:
 def _candidate_leaf(t: int, touch, sat, nxt, last_est: int) -> int:
     """The leaf the robot works on at t, offline (may look ahead): the unsatisfied leaf
     whose target the gripper touches; else the unsatisfied leaf touched next; else the
-    first unsatisfied leaf; else the last one established."""
+    first unsatisfied leaf; else `last_est` (all hold)."""
     unsat = np.flatnonzero(~sat[t])
     touching = [i for i in np.flatnonzero(touch[t]) if not sat[t, i]]
     if touching:
@@ -249,23 +248,31 @@ def _near_goal(sig: EpisodeSignals, touch, sat, widen, cfg: EventConfig) -> np.n
     """(T, L) bool: the target is within `align_radius` (xy) of its goal entity, or of the spot
     where it next comes to rest once let go of (looking ahead). LIBERO regions are wider than
     the radius (a stove's cook region holds two pots), so the goal's centre alone would read a
-    whole placement as transport. A resting spot counts when the gap widened within
-    `rest_after_open` frames (set down, not dropped) or, without gripper signals, when the
-    leaf holds there."""
+    whole placement as transport. A resting spot counts where the leaf holds, or where it was
+    set down: the gap widened within `rest_after_open` frames and it rests less than
+    `fall_height` below where the gripper last touched it (dropped from high up: no spot)."""
     T, L = sig.T, sig.L
-    xy = sig.target_pos[..., :2]
+    pos = sig.target_pos
     speed = np.zeros((T, L))
-    speed[1:] = np.linalg.norm(np.diff(sig.target_pos, axis=0), axis=-1)
+    speed[1:] = np.linalg.norm(np.diff(pos, axis=0), axis=-1)
     rest = ~touch & (speed < cfg.rest_speed)
-    rest &= sat if widen is None else (sat | (_run_length(~widen) <= cfg.rest_after_open)[:, None])
+    if widen is None:
+        rest &= sat
+    else:
+        z_touch, cur = np.full((T, L), np.inf), np.full(L, np.inf)
+        for t in range(T):
+            cur = np.where(touch[t], pos[t, :, 2], cur)
+            z_touch[t] = cur
+        set_down = (_run_length(~widen) <= cfg.rest_after_open)[:, None] & (pos[..., 2] > z_touch - cfg.fall_height)
+        rest &= sat | set_down
     place = np.full((T, L, 2), np.nan)
     cur = np.full((L, 2), np.nan)
     for t in range(T - 1, -1, -1):
-        cur = np.where(rest[t][:, None], xy[t], cur)
+        cur = np.where(rest[t][:, None], pos[t, :, :2], cur)
         place[t] = cur
     with np.errstate(invalid="ignore"):
-        return (np.linalg.norm(xy - sig.goal_pos[..., :2], axis=-1) < cfg.align_radius) | \
-            (np.linalg.norm(xy - place, axis=-1) < cfg.align_radius)
+        return (np.linalg.norm(pos[..., :2] - sig.goal_pos[..., :2], axis=-1) < cfg.align_radius) | \
+            (np.linalg.norm(pos[..., :2] - place, axis=-1) < cfg.align_radius)
 
 
 def _beside_runs(mv: np.ndarray, eef: np.ndarray, radius: float) -> np.ndarray:
@@ -344,14 +351,15 @@ def phase_fsm(sig: EpisodeSignals, spec: TaskSpec, sat, conj, grasp, grasp_m, cf
     transport; align once within `align_radius` of the goal or of where it is set down
     (`_near_goal`), and while the leaf holds but the gripper has not opened (a stalled
     placement); release from the gripper opening (finger gap widening) after carrying near
-    the goal, until the gripper has been off the target `release_window` frames, stopped
-    opening and moved `retreat_dist` away. A grasp that ends without opening: dropped
+    the goal, until the gripper has been off the target `release_window` frames and stopped
+    opening (the retreat). A grasp that ends without opening: dropped
     (-> approach) only if the target falls `fall_height`; otherwise the reading is held and
     masked for up to `hold_window` frames (pads slipping), then the grasp counts as lost.
     The container an `in` leaf needs open (`container_signals`): interact / transition of
     that leaf. Fixture leaf: approach, interact (touching its part), transition (its joint
-    moving), release once the desired state holds. Complete once the whole goal has held `complete_window` frames.
-    Without `gripper_qpos` the end of a grasp near the goal is the release, and frames where
+    moving), release once the desired state holds. Complete: the whole goal has held
+    `complete_window` frames and the last release is under way (an object released
+    `release_window` frames ago; a fixture at once). Without `gripper_qpos` the end of a grasp near the goal is the release, and frames where
     the leaf holds while grasped are align but masked (release cannot be told apart).
     """
     T, L = sig.T, sig.L
@@ -370,25 +378,21 @@ def phase_fsm(sig: EpisodeSignals, spec: TaskSpec, sat, conj, grasp, grasp_m, cf
     defined = np.ones(T, dtype=bool)
     active = np.zeros(T, dtype=np.int64)
     last_est, prev, pl = 0, APPROACH, -1
-    grasp_pos, carried, off, lost, anchor = None, False, 0, 0, None
+    grasp_pos, carried, off, lost = None, False, 0, 0
     z_held = sep_held = 0.0
     for t in range(T):
         if t and (newly := np.flatnonzero(sat[t] & ~sat[t - 1])).size:
             last_est = int(newly[-1])
         stay = pl >= 0 and prev in _ENGAGED
-        if stay and prev == RELEASE:  # done once off the target, no longer opening, and moved away
-            off_t = 0 if touch[t, pl] else off + 1
-            stay = not (off_t >= cfg.release_window and not (seen and widen[t]) and
-                        anchor is not None and np.linalg.norm(eef[t] - anchor) >= cfg.retreat_dist)
-        l = pl if stay else _candidate_leaf(t, work, sat, nxt, last_est)
+        if stay and prev == RELEASE:  # done once off the target for a while and no longer opening
+            stay = (0 if touch[t, pl] else off + 1) < cfg.release_window or bool(seen and widen[t])
+        l = pl if stay else _candidate_leaf(t, work, sat, nxt, pl if pl >= 0 and sat[t, pl] else last_est)
         if l != pl:
-            grasp_pos, carried, off, lost, anchor = None, False, 0, 0, None
+            grasp_pos, carried, off, lost = None, False, 0, 0
         ctx = prev if l == pl and (stay or prev not in _ENGAGED) else APPROACH  # the phase l goes on from
         if ctx == APPROACH:
             grasp_pos, carried, lost = None, False, 0
         off = 0 if touch[t, l] else off + 1
-        if touch[t, l]:
-            anchor = eef[t].copy()
         leaf = spec.goal_leaves[l]
         if leaf.kind == "fixture":
             if sat[t, l]:
@@ -438,8 +442,6 @@ def phase_fsm(sig: EpisodeSignals, spec: TaskSpec, sat, conj, grasp, grasp_m, cf
         let_go_for_good = leaf.kind == "fixture" or off >= cfg.release_window  # a held object may still fall
         if complete[t] and ph in (RELEASE, COMPLETE) and prev in (RELEASE, COMPLETE) and pl == l and let_go_for_good:
             ph = COMPLETE
-        if ph == RELEASE and anchor is None:
-            anchor = eef[t].copy()
         phase[t], active[t] = ph, l
         prev, pl = ph, l
     return phase, defined, active
