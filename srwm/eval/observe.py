@@ -17,8 +17,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from srwm.labeling.sim.env import flat_state
-
 
 @dataclass
 class Observation:
@@ -44,7 +42,7 @@ class Observer:
         self.rng = np.random.default_rng(seed)
         self.render_seconds = 0.0
         self.renders = 0
-        self._last: tuple[bytes, bytes] | None = None
+        self._last: tuple[bytes, np.ndarray] | None = None
         self._entity_geoms = self._object_geoms(spec) if mask_condition != "none" else None
 
     def observe(self, step: int) -> Observation:
@@ -58,9 +56,11 @@ class Observer:
         masks = self._masks() if self._entity_geoms is not None else None
         self.render_seconds += time.perf_counter() - t0
         self.renders += 1
-        # stale: the pictures did not change although the simulator state did
-        key = (imgs.tobytes(), flat_state(self.env).tobytes())
-        stale = self._last is not None and key[0] == self._last[0] and key[1] != self._last[1]
+        # stale: the pictures did not change although the scene moved (qpos by more than 0.1 mm / mrad)
+        qpos = np.array(self.renderer._d.qpos, dtype=np.float64)
+        key = (imgs.tobytes(), qpos)
+        stale = (self._last is not None and key[0] == self._last[0]
+                 and float(np.abs(qpos - self._last[1]).max()) > 1e-4)
         self._last = key
         return Observation(step, imgs, state, masks, stale)
 

@@ -95,6 +95,8 @@ class ReplanLog:
     executed: int  # control steps executed
     model_ms: float
     effective: float | None = None  # distinct candidates after the delta_dup collapse
+    render_ms: float = 0.0  # renders during this cycle (the next replan's frames; see run_rollout)
+    physics_ms: float = 0.0  # simulating the steps it executed
     heads: dict = field(default_factory=dict)  # chosen chunk: per-boundary probabilities (lists)
 
 
@@ -200,6 +202,7 @@ def run_rollout(te: TaskEnv, gen, rule: Rule, init_state: np.ndarray, init_index
     seeds_first: tuple[int, ...] = tuple(noise_seed(st.noise_seed, te.task, init_index, env_seed, 0, k)
                                          for k in range(st.K))
     model_s, t, success, r = 0.0, 0, te.success(), 0
+    render_mark, physics_mark = 0.0, 0.0
     while t < st.step_limit and not success:
         window, past = hist.window(t)
         if window[-1].stale:
@@ -257,6 +260,11 @@ def run_rollout(te: TaskEnv, gen, rule: Rule, init_state: np.ndarray, init_index
             if t in need:
                 hist.add_obs(obs.observe(t))
         replans[-1].executed = t - replans[-1].step
+        # one control cycle: decide, then execute the prefix, rendering on the way the frames the next
+        # replan reads (replan 0 also carries the reset, the wait and its first frames); cycles sum to the episode
+        replans[-1].render_ms = (obs.render_seconds - render_mark) * 1e3
+        replans[-1].physics_ms = (physics - physics_mark) * 1e3
+        render_mark, physics_mark = obs.render_seconds, physics
         r += 1
     return RolloutResult(success, t, replans, np.asarray(states), np.asarray(actions).reshape(-1, 7),
                          seeds_first, safety, obs.render_seconds, model_s, physics, time.perf_counter() - t_start)
