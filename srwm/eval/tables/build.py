@@ -230,7 +230,8 @@ def _cross_checks(spec: TableSpec, cells: dict[tuple[str, str], Cell]) -> None:
                     b.problem(",".join(b.runs), "mismatch", f"candidate noise seeds differ from [{a.id}] on "
                                                             f"{len(diff)} rollouts, e.g. {diff[0]}")
             rules = {a.rule, b.rule}
-            if rules == {R.FULL_RESAMPLING, R.SUFFIX_REPAIR} and a.budgets != b.budgets:
+            if (rules == {R.FULL_RESAMPLING, R.SUFFIX_REPAIR} and a.variant == b.variant and a.budgets and b.budgets
+                    and a.budgets != b.budgets):  # same base model: matched maximum generation calls
                 b.problem(",".join(b.runs), "budget", f"call budget {sorted(b.budgets)} vs {sorted(a.budgets)} "
                                                       f"of [{a.id}]: repair and resampling need the same budget")
 
