@@ -551,12 +551,12 @@ class TrainingWindows(torch.utils.data.Dataset):
             centre = np.stack([c[f"label.{role}_center.{cam}"][t, leaf] for cam in p.cams]) / p.size
             valid = np.array([bool(c[f"mask.{role}_box.{cam}"][t, leaf]) and bool(c[f"mask.{role}_center.{cam}"][t, leaf])
                               for cam in p.cams]) & active
-            boxes, centre = torch.from_numpy(np.clip(boxes, 0, 1)).float(), torch.from_numpy(np.clip(centre, 0, 1)).float()
-            dist = boxes_to_patch_distribution(boxes[None], torch.from_numpy(valid)[None], self.cfg.patch_grid)[0]
-            out[f"{role}_patch"] = dist
+            # boxes become patch distributions in collate_windows, one batched call
+            out[f"_box.{role}"] = torch.from_numpy(np.clip(boxes, 0, 1).astype(np.float32))
             out[f"mask.{role}_patch"] = torch.tensor(float(valid.all()))
-            out[f"{role}_center"] = centre
+            out[f"{role}_center"] = torch.from_numpy(np.clip(centre, 0, 1).astype(np.float32))
             out[f"mask.{role}_center"] = torch.from_numpy(valid.astype(np.float32))
+        out["_grid"] = torch.tensor(self.cfg.patch_grid)
         return out
 
 
@@ -564,6 +564,10 @@ def collate_windows(items: list[dict]) -> WindowBatch:
     """Items of `TrainingWindows` -> WindowBatch: tensors stacked on a new batch axis, meta as lists."""
     inputs = {k: torch.stack([it["inputs"][k] for it in items]) for k in items[0]["inputs"]}
     labels = {k: torch.stack([it["labels"][k] for it in items]) for k in items[0]["labels"]}
+    grid = int(labels.pop("_grid")[0])
+    for role in ("target", "goal"):
+        labels[f"{role}_patch"] = boxes_to_patch_distribution(labels.pop(f"_box.{role}"),
+                                                              labels[f"mask.{role}_center"] > 0.5, grid)
     meta = {k: [it["meta"][k] for it in items] for k in items[0]["meta"]}
     return WindowBatch(ModelInputs(**inputs), labels, meta)
 
