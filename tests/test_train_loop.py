@@ -121,3 +121,11 @@ def test_cli_errors_and_table4_variant(smoke_dataset, tmp_path, capsys):
     assert "finished at step 2" in out and "curves:" in out
     saved = json.loads((tmp_path / "z" / "train_config.json").read_text())["config"]
     assert saved["table4"] == "no_phase" and saved["acceptance"]["min_shuffle_gap"] == 0.05
+
+
+def test_a_non_finite_loss_stops_naming_step_and_term(smoke_dataset, tmp_path):
+    from srwm.train.loop import NonFiniteLoss
+
+    with pytest.raises(NonFiniteLoss, match=r"step \d+: non-finite loss term\(s\) \[.+\]"):
+        train(_cfg(smoke_dataset, lr=1e30, warmup_steps=0, max_steps=6, grad_clip=0.0), tmp_path / "nan", log=lambda *a: None)
+    assert (tmp_path / "nan" / "checkpoints" / "last").exists()  # the state before it is kept for diagnosis

@@ -213,11 +213,13 @@ def train(cfg: TrainConfig, run_dir: str | Path, resume: bool = False, log=print
                     out = model(batch_inputs(batch), repair_prob=cfg.repair_prob)
                 out = apply_action_mask(float_outputs(out), batch.labels)
                 total, terms = srwm_objective(out, batch.labels, weights, role_names, sigreg_fn=sig)
-                bad = [k for k, v in terms.items() if not bool(torch.isfinite(v))]
-                if bad or not bool(torch.isfinite(total)):
+                bad = [k for k, v in terms.items() if not bool(torch.isfinite(v.detach()))]
+                if bad or not bool(torch.isfinite(total.detach())):
+                    named = [k for k in bad if "." not in k] or bad or ["total"]  # the terms, not their group sums
                     save("non_finite")
-                    raise NonFiniteLoss(f"step {step}: non-finite loss term(s) {bad or ['total']} "
-                                        f"({ {k: float(terms[k]) for k in bad} }); checkpoint before it: {last_ckpt}")
+                    raise NonFiniteLoss(f"step {step}: non-finite loss term(s) {named} "
+                                        f"({', '.join(f'{k}={float(terms[k].detach())}' for k in named if k in terms)}); "
+                                        f"the weights that produced it are saved in {last_ckpt}")
                 opt.zero_grad(set_to_none=True)
                 acc.backward(total)
                 if cfg.grad_clip:
