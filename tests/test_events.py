@@ -291,6 +291,14 @@ def test_dropped_only_when_the_object_falls():
     assert order(lab.phase) == [ev.APPROACH, ev.GRASP, ev.TRANSPORT, ev.ALIGN, ev.RELEASE, ev.COMPLETE]
     assert lab.phase[30] == ev.RELEASE and lab.phase_valid[lab.phase_valid_mask].all()
 
+    # (d) opened in mid-air 5 cm up, far from the goal: the object falls, no spot to align to
+    sig = pick_place_signals(T=T, near_at=18, place_at=T, release_at=26)
+    sig.gripper_qpos = gripper(T, close_at=8, open_at=25)
+    sig.goal_pos[:, 0, 0] = 1.0
+    lab = label_episode(spec, sig)
+    assert ev.ALIGN not in lab.phase and ev.RELEASE not in lab.phase
+    assert lab.phase[25] == ev.TRANSPORT and (lab.phase[26:] == ev.APPROACH).all()
+
 
 def drawer_then_bowl(T: int = 110):
     """One `In drawer` leaf; the drawer must be opened first: the gripper closes on the handle
