@@ -12,7 +12,7 @@ import torch
 
 from srwm.datasets.sampler import PoolSchedule, WindowSampler
 from srwm.datasets.windows import (
-    TrainingWindows, WindowConfig, WindowError, collate_windows, segment_labels, split_episodes,
+    TrainingWindows, WindowConfig, WindowError, collate_windows, split_episodes,
 )
 from srwm.model.config import cpu_config, paper_config
 from srwm.model.inputs import CAMERA_KEYS, prepare_images
@@ -67,20 +67,27 @@ def test_sampler_caps_segments_mixes_pools_and_stratifies():
 
 
 def test_segment_events_are_kept_at_any_frame_of_the_segment():
-    n = 8
-    c = {f"{p}.{k}": np.zeros((n, 4) if k in ("establish", "preserve") else n, np.float32)
-         for k in ("establish", "phase_valid", "preserve") for p in ("label", "mask")}
-    for k in ("establish", "phase_valid", "preserve"):
-        c[f"mask.{k}"][:] = 1
-    c["label.phase_valid"][:] = 1
-    c["label.establish"][5, 1] = 1  # an event on the segment's first frame (frames 5, 6)
-    c["label.phase_valid"][3] = 0  # an illegal transition inside segment (3, 4)
-    c["label.preserve"][:, 2] = 1
-    c["label.preserve"][6, 2] = 0
-    seg = segment_labels(c, sf=2)
-    assert seg["label.establish"][6, 1] == 1 and seg["label.establish"][4].sum() == 0
-    assert seg["label.phase_valid"][4] == 0 and seg["label.phase_valid"][6] == 1
-    assert seg["label.preserve"][6, 2] == 0 and seg["label.preserve"][4, 2] == 1
+    from srwm.datasets.windows import aggregate_segments
+
+    ones = np.ones((3, 2, 4), np.float32)  # J = 3 segments of 2 frames, 4 leaves
+    est = np.zeros_like(ones)
+    est[1, 0, 1] = 1  # an establishment on the first frame of segment 1 (an odd frame)
+    lab, mask = aggregate_segments(est, ones, "any")
+    assert lab[1, 1] == 1 and lab[0].sum() == 0 and lab[2].sum() == 0 and mask.all()
+    undefined = ones.copy()
+    undefined[2, 1] = 0  # one frame of segment 2 undefined: no event seen -> undefined, not 0
+    lab, mask = aggregate_segments(est, undefined, "any")
+    assert (mask[2] == 0).all() and (mask[:2] == 1).all()
+    valid = np.ones((3, 2), np.float32)
+    valid[0, 1] = 0  # an illegal transition inside segment 0
+    lab, mask = aggregate_segments(valid, np.ones_like(valid), "all")
+    np.testing.assert_array_equal(lab, [0, 1, 1])
+    hold = np.ones_like(ones)
+    hold[2, 0, 3] = 0  # leaf 3 lost for one frame of segment 2, back by its boundary
+    m = ones.copy()
+    m[0, :, 0] = 0  # leaf 0 not established yet in segment 0
+    lab, mask = aggregate_segments(hold, m, "hold")
+    assert lab[2, 3] == 0 and lab[1, 3] == 1 and mask[0, 0] == 0 and lab[0, 0] == 0
 
 
 def test_splits_are_read_from_info_and_must_not_overlap(tmp_path):
@@ -213,11 +220,11 @@ def test_norm_stats_are_the_datasets_own_without_padding(cpu_windows, smoke_data
     json.dumps(st)  # travels with the checkpoint as JSON
 
 
-def _fake_part(with_mask_action: bool):
-    """Three episodes of 20 / 20 / 30 frames: expert, deviation, repair (positives from frame 10)."""
+def _fake_part(with_mask_action: bool, lens=(20, 20, 30), one_rollout=False, frame_starts=(5, 5, 5)):
+    """Three episodes: expert, deviation, repair (positives from frame 10); by default each its own rollout."""
     from types import SimpleNamespace
 
-    lens, pools = (20, 20, 30), ("expert", "deviation", "repair")
+    pools = ("expert", "deviation", "repair")
     n = sum(lens)
     starts = np.cumsum((0,) + lens[:-1])
     c = {"index": np.arange(n), "label.active_leaf": np.zeros(n, np.int64), "mask.active_leaf": np.ones(n, np.float32),
@@ -231,8 +238,9 @@ def _fake_part(with_mask_action: bool):
     if with_mask_action:
         c["mask.action"] = valid
     spec = {"goal_leaves": [{"predicate": "open"}]}
-    records = {e: {"pool": p, "taskspec": spec, "language": "open the drawer",
-                   "window": {"frame_start": 5, "suffix_start": 5 * 2 + 19}} for e, p in enumerate(pools)}
+    records = {e: {"pool": p, "taskspec": spec, "language": "open the drawer", "episode": {"index": 0 if one_rollout else e},
+                   "window": {"frame_start": fs, "suffix_start": fs * 2 + 19}}
+               for e, (p, fs) in enumerate(zip(pools, frame_starts))}
     negs = {(0, 4): [{"rank": True}], (2, 4): [{"rank": True}], (2, 12): [{"rank": False}], (2, 14): [{"rank": True}]}
     ep_rows = {e: (int(s), int(s) + l) for e, (s, l) in enumerate(zip(starts, lens))}
     return SimpleNamespace(sf=2, stride=2, cols=c, records=records, episodes=[0, 1, 2], negatives=negs), ep_rows
@@ -268,3 +276,20 @@ def test_several_datasets_are_one_window_set(cpu_windows, smoke_dataset):
     np.testing.assert_allclose(two.norm_stats["action"]["std"], cpu_windows.norm_stats["action"]["std"], rtol=1e-6)
     last = two[len(two) - 1]
     assert torch.equal(last["inputs"]["actions"], cpu_windows[len(cpu_windows) - 1]["inputs"]["actions"])
+
+
+def test_a_short_deviation_window_borrows_its_rollouts_frames(tmp_path):
+    """Expert [0, 20), deviation [20, 26), repair [15, 50) source frames of ONE rollout (as the builder writes them)."""
+    from srwm.datasets.windows import anchors
+
+    cfg = WindowConfig.from_model_config(cpu_config())
+    part, ep_rows = _fake_part(True, lens=(20, 6, 35), one_rollout=True, frame_starts=(0, 20, 15))
+    a = anchors(tmp_path, cfg, part, ep_rows)
+    dev = a["pool"] == "deviation"
+    np.testing.assert_array_equal(a["source_frame"][dev], np.arange(20, 26))  # none without the neighbours
+    assert not a["positive"][dev].any()
+    s0 = ep_rows[2][0]  # repair rows hold source frames 15..49
+    np.testing.assert_array_equal(a["span"][dev][0], list(range(18, 26)) + [s0 + k for k in range(11, 14)])
+    exp = a["pool"] == "expert"
+    np.testing.assert_array_equal(a["source_frame"][exp], np.arange(2, 20))  # futures run on into the rollout
+    np.testing.assert_array_equal(a["positive"][exp], a["source_frame"][exp] + 8 <= 20)  # no deviation step in a positive

@@ -11,8 +11,10 @@ steps = segment_len / stride frames) apart ending at t, the chunk of the H contr
 actions from t (`action.substeps` of frames t .. t + H/stride - 1, never the first action
 of each frame), `past_actions` (T-1, segment_len, 7) between the history frames, and J
 future frames at the boundaries t + j * segment_len / stride, j = 1..J, where its labels
-are read. A window needs all of those frames inside its episode: anchors are only the
-frames that have them (nothing is padded or repeated).
+are read. A window needs all of those frames in its source rollout -- its own dataset
+episode first, then the neighbouring pool windows of the same rollout, which the builder
+writes as separate episodes: anchors are only the frames that have them (nothing is padded
+or repeated).
 
 Labels at boundary j: states (contact, grasp, conjunction, phase, fixture) are the
 boundary frame's; events are aggregated over the segment's frames -- establish: any
@@ -229,36 +231,34 @@ def read_columns(root: Path, ds, cams: list[str]) -> dict[str, np.ndarray]:
     return out
 
 
-def segment_labels(c: dict, sf: int) -> dict[str, np.ndarray]:
-    """Event labels of the segment ending at each frame f (frames f-sf+1 .. f): see module docstring."""
-    def lag(x):
-        return np.stack([np.roll(x, k, axis=0) for k in range(sf)])  # rows before an episode's start are never read
+def aggregate_segments(v: np.ndarray, m: np.ndarray, rule: str) -> tuple[np.ndarray, np.ndarray]:
+    """Frame labels (J, sf, ...) of each segment's frames -> segment labels (J, ...) and masks (see module docstring).
 
-    out = {}
-    for k, rule in (("establish", "any"), ("phase_valid", "all"), ("preserve", "hold")):
-        v, m = lag(c[f"label.{k}"] > 0.5), lag(c[f"mask.{k}"] > 0.5)
-        if rule == "any":
-            seen = (v & m).any(0)
-            lab, mask = seen, seen | m.all(0)
-        elif rule == "all":
-            bad = (~v & m).any(0)
-            lab, mask = ~bad, bad | m.all(0)
-        else:
-            lab, mask = ~(~v & m).any(0) & m.any(0), m.any(0)
-        out[f"label.{k}"], out[f"mask.{k}"] = lab.astype(np.float32), mask.astype(np.float32)
-    return out
+    any: establish -- an event on any frame; all: phase_valid -- no illegal transition on any
+    frame; hold: preserve -- every defined frame still holds. Undefined frames never decide a 0/1
+    the defined ones do not already decide.
+    """
+    v, m = v > 0.5, m > 0.5
+    if rule == "any":
+        seen = (v & m).any(1)
+        return seen.astype(np.float32), (seen | m.all(1)).astype(np.float32)
+    bad = (~v & m).any(1)
+    if rule == "all":
+        return (~bad).astype(np.float32), (bad | m.all(1)).astype(np.float32)
+    return (~bad & m.any(1)).astype(np.float32), m.any(1).astype(np.float32)
 
 
-def boundary_labels(c: dict, seg: dict, fut: np.ndarray) -> dict[str, torch.Tensor]:
-    """Labels at the J boundary frames `fut`: (J,) scalar keys, (J, L) per-leaf keys, each with its mask."""
+def boundary_labels(c: dict, fut: np.ndarray, seg: np.ndarray) -> dict[str, torch.Tensor]:
+    """Labels at the J boundary rows `fut` (J,), events over each segment's rows `seg` (J, sf):
+    (J,) scalar keys, (J, L) per-leaf keys, each with its mask."""
     out = {}
     for k in ("contact", "grasp", "conjunction", "phase", "fixture_state", "fixture_joint"):
         v = c[f"label.{k}"][fut]
         out[k] = torch.from_numpy(v.astype(np.int64) if k == "phase" else v.astype(np.float32))
         out[f"mask.{k}"] = torch.from_numpy(c[f"mask.{k}"][fut].astype(np.float32))
-    for k in ("establish", "phase_valid", "preserve"):
-        out[k] = torch.from_numpy(seg[f"label.{k}"][fut])
-        out[f"mask.{k}"] = torch.from_numpy(seg[f"mask.{k}"][fut])
+    for k, rule in (("establish", "any"), ("phase_valid", "all"), ("preserve", "hold")):
+        lab, mask = aggregate_segments(c[f"label.{k}"][seg], c[f"mask.{k}"][seg], rule)
+        out[k], out[f"mask.{k}"] = torch.from_numpy(lab), torch.from_numpy(mask)
     return out
 
 
@@ -322,10 +322,38 @@ def negative_slots(negs: dict, episode: int, frame: int, positive: bool, c: dict
     return torch.from_numpy(acts), out
 
 
+def _positive_frames(root: Path, c: dict, rec: dict, pool: str, a: int, b: int, stride: int) -> np.ndarray:
+    """(b - a,) 1 where a frame's actions may be a positive: the builder's per-frame `mask.action`,
+    else its positive_frame_start (a repair window's suffix_start); never in a deviation window."""
+    if pool == "deviation":
+        return np.zeros(b - a, np.float32)
+    if "mask.action" in c:
+        return c["mask.action"][a:b].astype(np.float32)
+    first = rec.get("positive_frame_start")
+    if first is None and pool == "repair":
+        w = rec.get("window") or {}
+        if w.get("suffix_start") is None:
+            raise WindowError(f"{root}: repair episode {rec.get('dataset_episode')} records no window.suffix_start")
+        first = -(-(int(w["suffix_start"]) - int(w["frame_start"]) * stride) // stride)
+    out = np.zeros(b - a, np.float32)
+    out[int(first or 0):] = 1
+    return out
+
+
 def anchors(root: Path, cfg: WindowConfig, part, ep_rows: dict) -> dict[str, np.ndarray]:
-    """Every frame of the split's episodes that has a full window, with its pool, stratum and masks."""
-    T, J, sf, c = cfg.history, cfg.num_segments, part.sf, part.cols
-    cols = {k: [] for k in ("row", "episode", "frame", "pool", "positive", "stratum", "has_negative", "leaf_mask")}
+    """Every frame of the split's episodes that has a full window, with its rows, pool, stratum and masks.
+
+    The builder writes each pool window of a source rollout (expert prefix, deviation, repair)
+    as its own episode, with the same labels and frames where windows overlap. A window's
+    history and future frames may lie in a neighbouring window of the same rollout (a
+    deviation window is shorter than one window): `span` (N, S) holds the rows of the
+    source frames t - (T-1) * sf .. t + J * sf, from the anchor's own episode where it has
+    them. An anchor needs every one of them; nothing is padded or repeated.
+    """
+    T, J, sf, c, stride = cfg.history, cfg.num_segments, part.sf, part.cols, part.stride
+    d = np.arange(-(T - 1) * sf, J * sf + 1)  # span offsets (source frames) around the anchor
+    n_chunk = cfg.chunk_len // stride
+    eps = []
     for e in part.episodes:
         rec = part.records.get(e)
         if rec is None:
@@ -334,25 +362,32 @@ def anchors(root: Path, cfg: WindowConfig, part, ep_rows: dict) -> dict[str, np.
         if pool is None:
             raise WindowError(f"{root}: episode {e} has unknown pool {rec.get('pool')!r}")
         a, b = ep_rows[e]
+        rollout = (rec.get("episode") or {}).get("index", f"dataset episode {e}")
+        fs = int((rec.get("window") or {}).get("frame_start", 0))
+        eps.append((e, rec, pool, a, b, rollout, fs))
+    valid = np.zeros(len(c["index"]), np.float32)
+    timeline: dict = {}  # rollout -> source frame -> a row holding it
+    for e, rec, pool, a, b, rollout, fs in eps:
+        valid[a:b] = _positive_frames(root, c, rec, pool, a, b, stride)
+        tl = timeline.setdefault(rollout, {})
+        for k in range(b - a):
+            tl.setdefault(fs + k, a + k)
+    rollout_ids = {r: i for i, r in enumerate(timeline)}
+    cols = {k: [] for k in ("row", "episode", "frame", "pool", "positive", "stratum", "has_negative", "leaf_mask",
+                            "span", "rollout", "source_frame")}
+    for e, rec, pool, a, b, rollout, fs in eps:
         leaves = [l["predicate"] for l in rec["taskspec"]["goal_leaves"]]
         leaf_mask = (np.arange(cfg.max_leaves) < len(leaves)).astype(np.float32)
-        # positive chunks: the builder's per-frame `mask.action` (or its positive_frame_start);
-        # none in a deviation window, a repair window's from its suffix_start on
-        valid = c.get("mask.action")
-        if valid is None:
-            first = rec.get("positive_frame_start")
-            if first is None and pool == "repair":
-                w = rec.get("window") or {}
-                if w.get("suffix_start") is None:
-                    raise WindowError(f"{root}: repair episode {e} records no window.suffix_start")
-                first = -(-(int(w["suffix_start"]) - int(w["frame_start"]) * part.stride) // part.stride)
-            first = b - a if pool == "deviation" else int(first or 0)
-            valid = np.zeros(len(c["index"]), np.float32)
-            valid[a + first:b] = 1
-        for t in range(a + (T - 1) * sf, b - J * sf):
-            f = t - a
-            positive = pool != "deviation" and bool((valid[t:t + cfg.chunk_len // part.stride] > 0.5).all())
-            bnd = t + sf * np.arange(J + 1)
+        tl = timeline[rollout]
+        for f in range(b - a):
+            span = [a + f + k if 0 <= f + k < b - a else tl.get(fs + f + k, -1) for k in d]
+            if min(span) < 0:
+                continue
+            span = np.array(span, np.int64)
+            t = a + f
+            chunk = span[(T - 1) * sf:(T - 1) * sf + n_chunk]
+            positive = pool != "deviation" and bool((valid[chunk] > 0.5).all())
+            bnd = span[(T - 1) * sf::sf]
             fx, fm = c["label.fixture_state"][bnd], c["mask.fixture_state"][bnd] > 0.5
             event = bool(((fx[1:] != fx[:-1]) & fm[1:] & fm[:-1]).any())
             leaf = int(c["label.active_leaf"][t]) if c["mask.active_leaf"][t] > 0.5 else -1
@@ -361,11 +396,13 @@ def anchors(root: Path, cfg: WindowConfig, part, ep_rows: dict) -> dict[str, np.
             negs = part.negatives.get((e, f), []) if positive else []
             for k, v in (("row", t), ("episode", e), ("frame", f), ("pool", pool), ("positive", positive),
                          ("stratum", f"{rec.get('language', '')}|{pred}|{phase}|{event}"),
-                         ("has_negative", any(n["rank"] for n in negs[:cfg.num_negatives])), ("leaf_mask", leaf_mask)):
+                         ("has_negative", any(n["rank"] for n in negs[:cfg.num_negatives])), ("leaf_mask", leaf_mask),
+                         ("span", span), ("rollout", rollout_ids[rollout]), ("source_frame", fs + f)):
                 cols[k].append(v)
     out = {k: np.array(v) for k, v in cols.items()}
     out["leaf_mask"] = out["leaf_mask"].reshape(-1, cfg.max_leaves).astype(np.float32)
-    for k in ("row", "episode", "frame"):
+    out["span"] = out["span"].reshape(-1, len(d)).astype(np.int64)
+    for k in ("row", "episode", "frame", "rollout", "source_frame"):
         out[k] = out[k].astype(np.int64)
     out["positive"] = out["positive"].astype(bool)
     out["has_negative"] = out["has_negative"].astype(bool)
@@ -429,7 +466,6 @@ class _Part:
         self.frames = open_frame_cache(ds, CAMERA_KEYS, cfg.image_size, cfg.cache_dir, cfg.progress) \
             if self.episodes else None
         self.size = ds.meta.features[CAMERA_KEYS[0]]["shape"][1]  # stored width (= height)
-        self.seg = segment_labels(self.cols, self.sf)
         tasks = ds.meta.tasks
         self.language = {int(r.task_index): str(t) for t, r in tasks.iterrows()}
         self.tokens = {ti: vocab.encode([s], cfg.max_tokens) for ti, s in self.language.items()}
@@ -490,17 +526,19 @@ class TrainingWindows(torch.utils.data.Dataset):
     def anchor_table(self) -> dict:
         """Per window: pool, stratum id (task, predicate, phase, fixture event), segment keys (N, J), has_negative."""
         keys, strata, seg, pools, neg = {}, [], [], [], []
-        offset = 0
-        for p in self.parts:
+        for k, p in enumerate(self.parts):
             a = p.anchors
             for s in a["stratum"]:
                 strata.append(keys.setdefault(s, len(keys)))
-            rows = a["row"][:, None] + np.arange(self.cfg.num_segments)[None] * p.sf
-            seg.append(rows + offset)
+            # a positive segment is (dataset, source rollout, first source frame): overlapping
+            # pool windows of one rollout share it
+            src = a["source_frame"][:, None] + np.arange(self.cfg.num_segments)[None] * p.sf
+            seg.append(np.stack(np.broadcast_arrays(k, a["rollout"][:, None], src), -1))
             pools += list(a["pool"])
             neg.append(a["has_negative"])
-            offset += len(p.cols["index"])
-        return dict(pool=np.array(pools), stratum=np.array(strata), segments=np.concatenate(seg),
+        seg = np.concatenate(seg)
+        _, ids = np.unique(seg.reshape(-1, 3), axis=0, return_inverse=True)
+        return dict(pool=np.array(pools), stratum=np.array(strata), segments=ids.reshape(seg.shape[:2]),
                     has_negative=np.concatenate(neg), strata=list(keys))
 
     def __getitem__(self, i: int) -> dict:
@@ -508,10 +546,10 @@ class TrainingWindows(torch.utils.data.Dataset):
         p = self.parts[k]
         a = {key: v[j] for key, v in p.anchors.items()}
         cfg, sf = self.cfg, p.sf
-        t = int(a["row"])
-        hist = t - sf * np.arange(cfg.history - 1, -1, -1)
-        fut = t + sf * np.arange(1, cfg.num_segments + 1)
-        c = p.cols
+        t, span = int(a["row"]), a["span"]  # span: rows of source frames t - (T-1)*sf .. t + J*sf
+        h0 = (cfg.history - 1) * sf  # the anchor's place in the span
+        hist, fut = span[:h0 + 1:sf], span[h0 + sf::sf]
+        c, sub = p.cols, p.cols["action.substeps"]
         n_chunk = cfg.chunk_len // p.stride
         ids, mask = p.tokens[int(c["task_index"][t])]
         inputs = {
@@ -519,14 +557,13 @@ class TrainingWindows(torch.utils.data.Dataset):
             "state": torch.from_numpy(c["observation.state"][hist]),
             "instruction_ids": ids[0],
             "instruction_mask": mask[0],
-            "actions": torch.from_numpy(c["action.substeps"][t:t + n_chunk].reshape(cfg.chunk_len, -1)),
-            "past_actions": torch.from_numpy(np.stack([c["action.substeps"][h:h + sf].reshape(cfg.segment_len, -1)
-                                                       for h in hist[:-1]]).reshape(cfg.history - 1, cfg.segment_len, -1)),
+            "actions": torch.from_numpy(sub[span[h0:h0 + n_chunk]].reshape(cfg.chunk_len, -1)),
+            "past_actions": torch.from_numpy(sub[span[:h0]].reshape(cfg.history - 1, cfg.segment_len, -1)),
             "future_images": torch.from_numpy(np.ascontiguousarray(p.frames[fut])),
             "future_state": torch.from_numpy(c["observation.state"][fut]),
             "leaf_mask": torch.from_numpy(p.anchors["leaf_mask"][j] > 0.5),
         }
-        labels = boundary_labels(c, p.seg, fut)
+        labels = boundary_labels(c, fut, span[h0 + 1:].reshape(cfg.num_segments, sf))
         labels.update(self._binding(p, t))
         labels["leaf_mask"] = torch.from_numpy(p.anchors["leaf_mask"][j])
         labels["mask.action"] = torch.full((cfg.chunk_len,), float(a["positive"]))
