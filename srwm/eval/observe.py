@@ -90,9 +90,10 @@ class Observer:
                 mk = np.isin(geom, ids).astype(np.float32)
                 mk = cv2.resize(mk, (self.mask_size, self.mask_size), interpolation=cv2.INTER_AREA)
                 out[v, p] = (mk > 0.25).astype(np.float32)
-        if self.mask_condition == "corrupt":
-            flip = self.rng.random(out.shape) < self.corruption
-            out = np.where(flip, 1.0 - out, out).astype(np.float32)
+        if self.mask_condition == "corrupt":  # flip pixels of the real proposals only (padding stays absent)
+            n = len(self._entity_geoms)
+            flip = self.rng.random(out[:, :n].shape) < self.corruption
+            out[:, :n] = np.where(flip, 1.0 - out[:, :n], out[:, :n])
         return out
 
 

@@ -242,7 +242,7 @@ def run_rollout(te: TaskEnv, gen, rule: Rule, init_state: np.ndarray, init_index
         eff = effective_count(cands[0].numpy(), norm, st.delta_dup) if len(ks) > 1 else None
         replans.append(ReplanLog(t, origin, dec.calls, dec.accepted, dec.repaired,
                                  None if dec.chosen is None else dec.chosen.score, dec.first_violation,
-                                 chosen_first.violation, 0, elapsed * 1e3, eff, summary))
+                                 chosen_first.violation, 0, elapsed * 1e3, eff, heads=summary))
         t_next = t + n
         need = set(hist.needed_steps(t_next))
         for a in chunk:
