@@ -292,20 +292,17 @@ def _beside_runs(mv: np.ndarray, eef: np.ndarray, radius: float) -> np.ndarray:
 
 
 def container_signals(spec: TaskSpec, sig: EpisodeSignals, sat, touch, cfg: EventConfig):
-    """Work on the articulated part that holds an `in` leaf's goal region (the drawer a bowl
-    goes into), credited to that leaf while it is unsatisfied: opening the drawer that `In
-    drawer` needs is that leaf's interaction, not its approach.
+    """Work on the articulated part holding an `in` leaf's goal region (the drawer a bowl goes
+    into), credited to that leaf while it is unsatisfied: opening the drawer `In drawer` needs
+    is that leaf's interaction, not its approach.
 
-    -> c_touch, c_move (T, L) bool (set on such relation leaves only), own (T, L) bool: False
-    where touching a fixture leaf's part serves such a leaf instead (a `close` leaf on the
-    same drawer while the object is not in yet).
-
+    -> c_touch, c_move (T, L) bool (on such leaves), own (T, L) bool: False where touching a
+    `close` leaf's part serves such a leaf instead (the object is not in yet).
     Sources, in order: a `close` goal leaf on the same part (its contact and joint); the
-    optional `goal_contact` / `goal_joint` signals; else derived from the goal site, which
-    rides on the drawer: the site moving (target untouched) is the transition, and the frames
-    next to it where the gripper stays within `interact_radius` of where the motion starts or
-    ends (closing on the handle, letting go) are the interaction. A hinged door whose region
-    does not move with it needs one of the first two.
+    optional `goal_contact` / `goal_joint`; else the goal site, which rides on a drawer: it
+    moving (target untouched) is the transition, the frames beside that where the gripper stays
+    within `interact_radius` of where the motion starts / ends are the interaction. A door
+    whose region does not move with it needs one of the first two.
     """
     T, L = sig.T, sig.L
     c_touch, c_move = np.zeros((T, L), dtype=bool), np.zeros((T, L), dtype=bool)
@@ -352,15 +349,16 @@ def phase_fsm(sig: EpisodeSignals, spec: TaskSpec, sat, conj, grasp, grasp_m, cf
     (`_near_goal`), and while the leaf holds but the gripper has not opened (a stalled
     placement); release from the gripper opening (finger gap widening) after carrying near
     the goal, until the gripper has been off the target `release_window` frames and stopped
-    opening (the retreat). A grasp that ends without opening: dropped
-    (-> approach) only if the target falls `fall_height`; otherwise the reading is held and
-    masked for up to `hold_window` frames (pads slipping), then the grasp counts as lost.
-    The container an `in` leaf needs open (`container_signals`): interact / transition of
-    that leaf. Fixture leaf: approach, interact (touching its part), transition (its joint
-    moving), release once the desired state holds. Complete: the whole goal has held
-    `complete_window` frames and the last release is under way (an object released
-    `release_window` frames ago; a fixture at once). Without `gripper_qpos` the end of a grasp near the goal is the release, and frames where
-    the leaf holds while grasped are align but masked (release cannot be told apart).
+    opening (the retreat). A grasp that ends without opening: dropped (-> approach) only if
+    the target sinks `fall_height` below where it was last held, away from the gripper;
+    otherwise the reading is held and masked for up to `hold_window` frames (pads slipping),
+    then the grasp counts as lost. The container an `in` leaf needs open
+    (`container_signals`): interact / transition of that leaf. Fixture leaf: approach,
+    interact (touching its part), transition (its joint moving), release once the desired
+    state holds. Complete: the whole goal has held `complete_window` frames and the last
+    release is under way (an object let go of `release_window` frames ago; a fixture at once).
+    Without `gripper_qpos` the end of a grasp near the goal is the release, and frames where
+    the leaf holds while grasped read align but are masked (release cannot be told apart).
     """
     T, L = sig.T, sig.L
     touch = sig.contact & sig.contact_valid
@@ -403,7 +401,7 @@ def phase_fsm(sig: EpisodeSignals, spec: TaskSpec, sat, conj, grasp, grasp_m, cf
                 ph = INTERACT if touch[t, l] and own[t, l] else APPROACH
         elif not grasp_m[t, l]:
             ph, defined[t] = ctx, False  # ambiguous contact: keep the reading, masked
-        elif grasp[t, l] and not (ctx == RELEASE and seen and not narrowed[t]):  # in a release: a regrasp only if the gap closed again
+        elif grasp[t, l] and not (ctx == RELEASE and seen and not narrowed[t]):  # regrasp: the gap closed again
             lost, z_held, sep_held = 0, z[t, l], ez[t] - z[t, l]
             if grasp_pos is None:
                 grasp_pos = sig.target_pos[t, l].copy()
@@ -478,29 +476,12 @@ def label_episode(spec: TaskSpec, sig: EpisodeSignals, cfg: EventConfig | None =
     fj_m = np.isfinite(sig.fixture_joint)
     contact_m = sig.contact_valid.astype(bool)
     return EpisodeLabels(
-        active_leaf=active,
-        contact=sig.contact[idx, active] & contact_m[idx, active],
-        contact_mask=contact_m[idx, active],
-        grasp=grasp[idx, active],
-        grasp_mask=grasp_m[idx, active],
-        contact_leaf=sig.contact & contact_m,
-        contact_leaf_mask=contact_m,
-        grasp_leaf=grasp,
-        grasp_leaf_mask=grasp_m,
-        predicate=sat,
-        predicate_mask=pmask,
-        establish=est,
-        establish_mask=est_m,
-        preserve=pres,
-        preserve_mask=pres_m,
-        conjunction=conj & conj_m,
-        conjunction_mask=conj_m,
-        phase=phase,
-        phase_mask=phase_m,
-        phase_valid=valid,
-        phase_valid_mask=valid_m,
-        fixture_state=np.where(fx_m, fx, 0).astype(np.int64),
-        fixture_state_mask=fx_m,
-        fixture_joint=np.nan_to_num(sig.fixture_joint, nan=0.0),
-        fixture_joint_mask=fj_m,
+        active_leaf=active, contact=sig.contact[idx, active] & contact_m[idx, active],
+        contact_mask=contact_m[idx, active], grasp=grasp[idx, active], grasp_mask=grasp_m[idx, active],
+        contact_leaf=sig.contact & contact_m, contact_leaf_mask=contact_m, grasp_leaf=grasp, grasp_leaf_mask=grasp_m,
+        predicate=sat, predicate_mask=pmask, establish=est, establish_mask=est_m, preserve=pres, preserve_mask=pres_m,
+        conjunction=conj & conj_m, conjunction_mask=conj_m,
+        phase=phase, phase_mask=phase_m, phase_valid=valid, phase_valid_mask=valid_m,
+        fixture_state=np.where(fx_m, fx, 0).astype(np.int64), fixture_state_mask=fx_m,
+        fixture_joint=np.nan_to_num(sig.fixture_joint, nan=0.0), fixture_joint_mask=fj_m,
     )
