@@ -14,7 +14,8 @@ from __future__ import annotations
 from types import MappingProxyType
 
 from .config import ModelConfig, get_config
-from .world_model import LatentStateModel, RoleStateModel, SlotStateModel, WorldModel
+from .variants import LatentStateModel, RoleStateModel, SlotStateModel
+from .world_model import WorldModel
 
 #: variant name -> (description, paper table row)
 VARIANTS = MappingProxyType(

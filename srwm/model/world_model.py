@@ -3,7 +3,7 @@
 Every variant shares the LeWM backbone (and its objective), the FM action head,
 the semantic heads and the selector; only the state construction differs:
 
-* ``RoleStateModel``: soft entities -> role binder -> typed gated dynamics (SR-WM and the
+* ``RoleStateModel`` (``variants``): soft entities -> role binder -> typed gated dynamics (SR-WM and the
   Table 5 role rungs, which keep a subset of the five roles);
 * ``SlotStateModel``: soft entities used directly as exchangeable instance slots
   (optionally with a global instruction token, Table 5 second rung);
@@ -31,14 +31,12 @@ from einops import rearrange, repeat
 from torch import nn
 
 from .backbone import BackboneOutput, LeWMBackbone
-from .config import ROLES, ModelConfig
-from .dynamics import ActionEncoder, GatedStateDynamics
-from .entities import GEOM_PER_VIEW, PatchTokenAugmenter, SoftEntities, SoftEntityEncoder
+from .config import ModelConfig
+from .entities import PatchTokenAugmenter, SoftEntityEncoder
 from .flow_matching import FlowMatchingHead, default_seeds
 from .heads import SemanticHeads
 from .inputs import ModelInputs
 from .instruction import InstructionEncoder
-from .roles import RoleBinder
 from .selector import StageAwareSelector
 
 #: smallest std used to normalise (a constant dimension, e.g. an unused gripper joint, stays finite)
@@ -384,129 +382,3 @@ class WorldModel(nn.Module, abc.ABC):
         for k, v in enc.extras.items():
             out[k] = v
         return out
-
-
-class RoleStateModel(WorldModel):
-    """SR-WM: soft entities bound to (a subset of) the five roles; typed gated role dynamics."""
-
-    def __init__(self, config: ModelConfig, roles: tuple[str, ...] = ROLES, variant: str = "srwm"):
-        self.role_names = tuple(r for r in ROLES if r in roles)
-        super().__init__(config, num_state_types=len(self.role_names))
-        self.variant = variant
-        d, bc = self._init_entity_encoder(config)
-        self.binder = RoleBinder(
-            d,
-            self.entities.entity_dim,
-            GEOM_PER_VIEW * bc.num_views,
-            config.state_dim,
-            config.entity.heads,
-            config.history,
-            self.role_names,
-        )
-        self.role_embed = nn.Parameter(torch.randn(len(self.role_names), d) * 0.02)
-        self.action_encoder = ActionEncoder(config.dynamics, d, config.action_dim, config.segment_len, config.num_segments)
-        self.dynamics = GatedStateDynamics(config.dynamics, d, len(self.role_names))
-
-    def soft_entities(self, bb: BackboneOutput, proposals, proposal_mask, lambda_seg) -> SoftEntities:
-        """-> SoftEntities with leading dims (B, T)."""
-        b = bb.patch_tokens.shape[0]
-        tokens, diff = self.augment(self.patch_proj(bb.patch_tokens))
-        flat = lambda x: None if x is None else rearrange(x, "b t ... -> (b t) ...")  # noqa: E731
-        ents = self.entities(flat(tokens), flat(diff), flat(proposals), flat(proposal_mask), lambda_seg)
-        return ents.map(lambda x: rearrange(x, "(b t) ... -> b t ...", b=b))
-
-    def frame_states(self, bb, state, instruction, instruction_mask, proposals, proposal_mask, lambda_seg, leaf_mask=None):
-        ents = self.soft_entities(bb, proposals, proposal_mask, lambda_seg)
-        leaves = frame_ctx = None
-        if instruction is not None and ("target" in self.role_names or "goal" in self.role_names):
-            leaves = self.heads.leaf_context(state.shape[0], instruction, instruction_mask)
-            frame_ctx = self.latent_to_model(bb.latent)
-        roles = self.binder(ents, state, instruction, instruction_mask, leaves, leaf_mask, frame_ctx)
-        extras = {
-            "binding": roles.binding,
-            "role_geometry": roles.geometry,
-            "role_patch_attention": roles.patch_attention,
-            "entity_confidence": ents.confidence[..., 0],
-        }
-        if roles.active_leaf is not None:
-            extras["active_leaf"] = roles.active_leaf
-        return FrameStates(tokens=roles.tokens, extras=extras)
-
-    def state_condition(self, z, history_latents):
-        return z + self.role_embed
-
-    def predict_states(self, enc, z0, actions):
-        out = self.dynamics(z0, self.action_encoder(actions), enc.instruction, enc.instruction_mask)
-        return out.states, out.gates
-
-
-class SlotStateModel(WorldModel):
-    """Instance-slot baselines: the soft entities themselves are the (exchangeable) state.
-
-    As in every variant, the instruction conditions the FM head and the semantic heads
-    (the downstream FM / selector structure is held fixed, paper appendix
-    "Representation Comparisons"); only the state construction changes. With
-    ``state_instruction`` (Table 5 "instance slots + instruction") a global
-    instruction token (the encoder's CLS summary) is appended to the slots and the
-    slot dynamics cross-attend to the instruction; without it (Table 5 "five
-    instance slots", Table 1 "instance slots + FM") the state and its dynamics see
-    the image evidence and the actions only, like the LeWM latent baseline.
-    """
-
-    def __init__(
-        self,
-        config: ModelConfig,
-        num_slots: int | None = None,
-        state_instruction: bool = False,
-        variant: str = "instance_slots_fm",
-    ):
-        if num_slots is not None:
-            config = dataclasses.replace(config, entity=dataclasses.replace(config.entity, num_entities=num_slots))
-        super().__init__(config, num_state_types=None)
-        self.variant = variant
-        self.state_instruction = state_instruction
-        d, bc = self._init_entity_encoder(config)
-        self.slot_proj = nn.Sequential(nn.LayerNorm(self.entities.entity_dim), nn.Linear(self.entities.entity_dim, d))
-        if state_instruction:
-            self.instruction_slot = nn.Linear(d, d)
-            self.instruction_slot_embed = nn.Parameter(torch.randn(d) * 0.02)
-        self.action_encoder = ActionEncoder(config.dynamics, d, config.action_dim, config.segment_len, config.num_segments)
-        self.dynamics = GatedStateDynamics(config.dynamics, d, None)
-
-    soft_entities = RoleStateModel.soft_entities
-
-    def frame_states(self, bb, state, instruction, instruction_mask, proposals, proposal_mask, lambda_seg, leaf_mask=None):
-        """-> tokens (B, T, N, D), or (B, T, N + 1, D) with the instruction token last."""
-        ents = self.soft_entities(bb, proposals, proposal_mask, lambda_seg)
-        tokens = self.slot_proj(ents.vector)
-        if self.state_instruction:
-            tok = self.instruction_slot(instruction[:, 0]) + self.instruction_slot_embed  # (B, D)
-            tokens = torch.cat([tokens, repeat(tok, "b d -> b t 1 d", t=tokens.shape[1])], dim=2)
-        return FrameStates(tokens=tokens, extras={"entity_confidence": ents.confidence[..., 0]})
-
-    def predict_states(self, enc, z0, actions):
-        instr, imask = (enc.instruction, enc.instruction_mask) if self.state_instruction else (None, None)
-        out = self.dynamics(z0, self.action_encoder(actions), instr, imask)
-        return out.states, out.gates
-
-
-class LatentStateModel(WorldModel):
-    """LeWM latent + FM baseline: the monolithic CLS latent, rolled out by the LeWM predictor."""
-
-    variant = "lewm_fm"
-
-    def __init__(self, config: ModelConfig):
-        super().__init__(config, num_state_types=1)
-        self.history_embed = nn.Parameter(torch.randn(config.history, config.d_model) * 0.02)
-
-    def frame_states(self, bb, state, instruction, instruction_mask, proposals, proposal_mask, lambda_seg, leaf_mask=None):
-        return FrameStates(tokens=self.latent_to_model(bb.latent)[:, :, None])
-
-    def state_condition(self, z, history_latents):
-        h = self.latent_to_model(history_latents)
-        return h + self.history_embed[-h.shape[1] :]
-
-    def predict_states(self, enc, z0, actions):
-        seg = rearrange(actions, "b (j s) a -> b j s a", j=self.config.num_segments)
-        pred = self.backbone.predictor.rollout(enc.history_latents, enc.history_actions, self.backbone.action_embedder(seg))
-        return self.latent_to_model(pred)[:, :, None], None
