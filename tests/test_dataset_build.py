@@ -1,6 +1,6 @@
 """`srwm-label build` on the smoke manifest, end to end through the simulator.
 
-One smoke build per session; a second, interrupted-then-resumed build checks that an
+The session's smoke build (conftest `smoke_dataset`); a second, interrupted-then-resumed build checks that an
 interrupted build leaves nothing at the output path and that rebuilding is deterministic.
 """
 
@@ -22,12 +22,8 @@ pytestmark = pytest.mark.sim
 
 
 @pytest.fixture(scope="module")
-def smoke(tmp_path_factory):
-    from srwm.datasets.writer import build_dataset
-
-    out = tmp_path_factory.mktemp("ds") / "smoke"
-    build_dataset(load_manifest(SMOKE), out)
-    return out
+def smoke(smoke_dataset):
+    return smoke_dataset  # conftest's session build of data_manifests/smoke.toml
 
 
 def _load(root):
@@ -180,3 +176,42 @@ def test_unsupported_predicate_fails_before_writing(tmp_path, bddl_root):
 
     assert main(["build", str(man), "--out", str(out)]) == 2
     assert not out.exists() and not staging_dir(out).exists()
+
+
+def test_sampled_placement_splits_and_episode_records(smoke):
+    """The smoke episode starts from LIBERO's sampler under seed 0: the seed alone reproduces
+    its placement (reset twice), which is none of the task's official init states."""
+    from srwm.labeling.sim.env import flat_state, load_init_states, make_env, sample_placement, task_ref
+    from srwm.labeling.sim.scene import load_episode_scene
+
+    info = json.loads((smoke / "meta" / "info.json").read_text())
+    meta = json.loads((smoke / "meta" / "srwm.json").read_text())
+    assert info["splits"] == {"train": "0:1"} and meta["splits"] == info["splits"]
+    assert meta["chunk"] == 16 and meta["segments"] == 4 and meta["test_inits"] == list(range(10))
+    e = json.loads((smoke / "meta" / "srwm_episodes.jsonl").read_text().splitlines()[0])
+    assert (e["split"], e["placement"], e["placement_seed"], e["init_index"], e["source"]) == \
+        ("train", "sampled", 0, None, "expert")
+    assert e["success"] and e["retries"] == 0 and e["scene"] == "meta/srwm_scenes/episode_000000.npz"
+    ref = task_ref("libero_spatial", 0)
+    assert e["task_language"] == ref.language and e["bddl_language"] != ref.language
+    assert _load(smoke).meta.tasks.index[0] == ref.language  # the frame `task` is the benchmark's language
+    first = load_episode_scene(smoke, 0).states[0]
+    env = make_env(ref.bddl_path, render=False)
+    try:
+        for _ in range(2):
+            sample_placement(env, 0)
+            np.testing.assert_array_equal(flat_state(env), first)
+    finally:
+        env.close()
+    inits = load_init_states(ref)
+    nq = len(first) // 2
+    # object poses (free joints after the robot's 9 qpos) differ from every official init by > 1 cm
+    assert np.abs(inits[:, 10:1 + nq] - first[10:1 + nq]).max(axis=1).min() > 0.01
+
+
+def test_stats_only_for_continuous_features(smoke):
+    stats = json.loads((smoke / "meta" / "stats.json").read_text())
+    assert "action" in stats and "observation.state" in stats and "label.fixture_joint" in stats
+    for k in ("label.phase", "label.target_id", "mask.predicate", "observation.sim_state_len",
+              "observation.sim_state", "label.contact"):
+        assert k not in stats, k

@@ -19,7 +19,7 @@ pytestmark = pytest.mark.sim
 
 HEAD = """name = "{name}"
 source = "{source}"
-label_schema_version = "1.1"
+label_schema_version = "1.2"
 fps = 10
 image_size = 32
 cameras = ["agentview", "robot0_eye_in_hand"]
@@ -29,6 +29,7 @@ suite = "{suite}"
 indices = {indices}
 
 [splits]
+placement = "official"  # fixed official init 0: the tests check what its expert rollout does
 train = [0]
 
 [episodes]

@@ -17,8 +17,8 @@ def test_registered_manifests_load(path):
     assert m.name == path.stem
     assert m.label_schema_version == SCHEMA_VERSION
     assert m.init_splits() and len(m.hash()) == 64
-    splits = [set(getattr(m.splits, s)) for s in ("train", "val", "test")]
-    assert not (splits[0] & splits[2]) and not (splits[1] & splits[2])
+    assert m.splits.placement == "sampled"  # training and validation never start from a test init
+    assert not set(m.splits.train) & set(m.splits.val)
 
 
 def _write(tmp_path, text, name="m.toml"):
@@ -43,8 +43,10 @@ def test_unknown_nested_key_names_table(tmp_path):
 def test_bad_values(tmp_path):
     for old, new, msg in [("fps = 10", "fps = 7", "fps 7"), ('source = "expert"', 'source = "magic"', "source"),
                           ("seed = 0", 'seed = "zero"', "seed must be int"),
-                          ('label_schema_version = "1.1"', 'label_schema_version = "0.1"', "label_schema_version"),
-                          ("test = []", "test = [0]", "both split")]:
+                          ('label_schema_version = "1.2"', 'label_schema_version = "0.1"', "label_schema_version"),
+                          ("val = []", "val = [0]", "seed 0 is in both split"),
+                          ("train = [0]", "train = [10000]", "seed 10000 >= 10000"),
+                          ('placement = "sampled"', 'placement = "random"', "splits.placement")]:
         with pytest.raises(ManifestError, match=msg):
             load_manifest(_write(tmp_path, SMOKE.replace(old, new)))
 
@@ -74,3 +76,31 @@ def test_cli_rejects_unknown_key_without_writing(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "unknown key 'wrokers'" in err and str(man) in err
     assert not out.exists() and not (tmp_path / ".out.partial").exists()
+
+
+def test_official_test_init_in_training_is_refused_and_nothing_written(tmp_path, capsys):
+    from srwm.cli.label import main
+
+    text = SMOKE.replace('placement = "sampled"', 'placement = "official"').replace("train = [0]", "train = [3]")
+    man = _write(tmp_path, text)
+    with pytest.raises(ManifestError) as e:
+        load_manifest(man)
+    assert str(man) in str(e.value) and "official init index 3" in str(e.value) and "libero_spatial" in str(e.value)
+    out = tmp_path / "out"
+    assert main(["build", str(man), "--out", str(out)]) == 2
+    assert "official init index 3" in capsys.readouterr().err
+    assert not out.exists() and not (tmp_path / ".out.partial").exists()
+    # the same index outside the test list is a legal official training init
+    ok = load_manifest(_write(tmp_path, text.replace("test = [0, 1, 2, 3, 4, 5, 6, 7, 8, 9]", "test = [0, 1]"), "ok.toml"))
+    assert ok.placement == "official" and ok.init_splits() == [("train", 3)]
+
+
+def test_sampled_placements_plan_seeds_and_keep_test_inits_apart(tmp_path):
+    from srwm.datasets.writer import plan_build
+
+    m = load_manifest(_write(tmp_path, SMOKE.replace("val = []", "val = [7]")))
+    assert m.require_success  # on by default for the expert
+    eps = plan_build(m)[0].episodes
+    assert [(e.split, e.placement, e.placement_seed, e.init_index) for e in eps] == \
+        [("train", "sampled", 0, None), ("val", "sampled", 7, None)]
+    assert all(e.split != "test" for e in eps)  # test inits are recorded, never built

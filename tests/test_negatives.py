@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from srwm.labeling.negatives import _perturb
+from srwm.labeling.negatives import _perturb, compare_outcomes
 
 
 def _episode(T=80, close_at=30, open_at=60, index=0):
@@ -62,3 +62,52 @@ def test_inadmissible_episode_gives_none():
     assert _perturb("release_timing", ep, [], 0, H, J, STRIDE, rng) is None
     with pytest.raises(ValueError):
         _perturb("nope", ep, [], 0, H, J, STRIDE, rng)
+
+
+def test_event_anchors_cover_the_event():
+    """segment_shuffle / cross_trajectory sit on the establishment, reversed grasp on the close onset."""
+    ep = _episode()
+    sat = np.zeros((81, 1), bool)
+    sat[50:] = True  # the leaf becomes true at step 50
+    ep["signals"] = {"satisfied": sat}
+    for kind in ("segment_shuffle", "cross_trajectory"):
+        a, neg, p = _perturb(kind, ep, [_episode(T=100, index=1)], 0, H, J, STRIDE, np.random.default_rng(4))
+        assert p["event_step"] == 50 and a < 50 < a + H - 1 and a % STRIDE == 0
+    a, _, p = _perturb("reversed_approach_grasp", ep, [], 0, H, J, STRIDE, np.random.default_rng(5))
+    assert abs((p["grasp_onset"] - a) - H // 4) <= STRIDE  # room after the onset for the fingers to close
+    a, neg, p = _perturb("release_timing", ep, [], 0, H, J, STRIDE, np.random.default_rng(6))
+    assert abs(p["delta"]) >= H // J  # a boundary sees the shifted release
+
+
+def _outcome(J=4, L=4, **over):
+    o = {}
+    for k in ("contact", "grasp"):
+        o[k], o[f"{k}_mask"] = np.zeros(J, np.float32), np.ones(J, np.float32)
+    for k in ("predicate", "fixture_state", "fixture_joint"):
+        o[k], o[f"{k}_mask"] = np.zeros((J, L), np.float32), np.ones((J, L), np.float32)
+    o["goal_dist"] = np.full((J, L), 0.2, np.float32)
+    for k, v in over.items():
+        o[k] = v
+    return o
+
+
+def test_compare_outcomes_sees_what_a_chunk_changes():
+    assert compare_outcomes(_outcome(), _outcome()) == []
+    c = np.zeros(4, np.float32)
+    c[2] = 1  # contact at an intermediate boundary only
+    assert compare_outcomes(_outcome(), _outcome(contact=c)) == ["contact"]
+    d = np.full((4, 4), 0.2, np.float32)
+    d[-1, 0] = 0.15  # 5 cm closer to the goal at the end
+    assert compare_outcomes(_outcome(), _outcome(goal_dist=d)) == ["goal_distance"]
+    m = np.ones(4, np.float32)
+    m[2] = 0  # a masked boundary is not compared
+    assert compare_outcomes(_outcome(), _outcome(contact=c, contact_mask=m)) == []
+
+
+def test_cross_trajectory_never_takes_injected_deviation_steps():
+    ep, other = _episode(index=0), _episode(T=100, index=1)
+    other["windows"] = [(0, 0, 30), (2, 60, 100)]  # steps 30-59: an injected deviation (no window)
+    for s in range(20):
+        _, neg, p = _perturb("cross_trajectory", ep, [other], 40, H, J, STRIDE, np.random.default_rng(s))
+        st = p["source_step"]
+        assert p["source_episode"] == 1 and (st + H <= 30 or st >= 60), st

@@ -54,15 +54,44 @@ def summary(root: str | Path) -> str:
     for i, name in enumerate(schema.PHASES):
         if cnt.get(i):
             lines.append(f"  {name:<12} {cnt[i]:6d}")
+    splits = meta.get("splits") or {}
+    if splits:
+        lines.append("splits    " + "   ".join(f"{k} {v}" for k, v in splits.items())
+                     + f"   (placement {meta.get('placement')}; test inits kept apart: {len(meta.get('test_inits', []))})")
+    b = meta.get("build") or {}
+    if b:
+        lines.append(f"sources   {b.get('source_episodes', 0)} source episodes, "
+                     f"{b.get('failed_source_episodes', 0)} failed (dropped), {b.get('retries', 0)} retries "
+                     f"({b.get('retried_then_succeeded', 0)} retried then succeeded)")
+        for reason in b.get("failure_reasons", [])[:5]:
+            lines.append(f"  failure: {reason[:110]}")
+    fx = np.asarray(hf["mask.fixture_state"], np.float32) if "mask.fixture_state" in hf.column_names else None
+    fleaf = np.zeros_like(leaf_ok)
+    for e in eps:
+        for i, lf in enumerate(e["taskspec"]["goal_leaves"]):
+            if lf.get("fixture"):
+                fleaf[ep_idx == e["dataset_episode"], i] = True
+    if fx is not None and fleaf.any():
+        st = np.asarray(hf["label.fixture_state"])[fleaf & (fx > 0)]
+        rest = np.asarray(hf["label.fixture_rest"], np.float32)[fleaf] if "label.fixture_rest" in hf.column_names \
+            else np.zeros(1)
+        lines.append(f"fixture   state coverage on fixture leaves {fx[fleaf].mean():.3f}; open/on {int((st == 1).sum())}, "
+                     f"closed/off {int((st == 0).sum())} ({int((rest > 0).sum())} by the rest tolerance "
+                     f"{meta.get('fixture_rest_tol')})")
     neg_p = root / "negatives.parquet"
     if neg_p.exists():
         t = pq.read_table(neg_p)
         rows = t.to_pylist()
-        lines.append(f"negatives {len(rows)}")
+        dropped = (b.get("negatives") or {}).get("dropped_replay", {})
+        lines.append(f"negatives {len(rows)}   (H {meta.get('chunk')}, J {meta.get('segments')} control steps; "
+                     f"dropped for replay error > {meta.get('replay_tol')}: {sum(dropped.values())})")
         by = Counter(r["type"] for r in rows)
         for k in schema.NEGATIVE_TYPES:
-            same = sum(1 for r in rows if r["type"] == k and r.get("same_outcome"))
-            lines.append(f"  {k:<24} {by.get(k, 0):5d}   same outcome as positive: {same}")
+            ex = [r for r in rows if r["type"] == k and r.get("executed")]
+            diff = sum(1 for r in ex if r.get("same_outcome") is False)
+            frac = f"{diff / len(ex):.2f}" if ex else "-"
+            lines.append(f"  {k:<24} {by.get(k, 0):5d}   outcome differs {diff}/{len(ex)} = {frac}   "
+                         f"same outcome as positive: {len(ex) - diff}   dropped {dropped.get(k, 0)}")
     return "\n".join(lines)
 
 

@@ -34,10 +34,24 @@ class TaskSelection:
     init_states: str | None = None  # .npz with "states"; default: the official file of `bddl`
 
 
+PLACEMENTS = ("sampled", "official")
+# a failed sampled episode is retried under seed + RETRY_SEED_STRIDE * r (r = 1, 2, ...), so a
+# retry never lands on another listed seed: listed seeds must lie in [0, RETRY_SEED_STRIDE)
+RETRY_SEED_STRIDE = 10_000
+
+
 @dataclass(frozen=True)
 class Splits:
-    """Official init-state indices per split. Frozen in the manifest, never chosen from outcomes."""
+    """Which episodes are built, per split. Frozen in the manifest, never chosen from outcomes.
 
+    placement "sampled" (default): `train` / `val` are placement seeds -- LIBERO's own
+    sampler (`env.seed(s); env.reset()`) draws each episode's scene and object poses.
+    placement "official": `train` / `val` are official init-state indices (refused when
+    `test` lists the same index). `test`: the official init-state indices kept for
+    closed-loop testing (recorded in the dataset's metadata, never built into it).
+    Source "hdf5": `train` / `val` are demo indices per file (the demo's own placement)."""
+
+    placement: str = "sampled"
     train: tuple[int, ...] = (0,)
     val: tuple[int, ...] = ()
     test: tuple[int, ...] = ()
@@ -45,10 +59,14 @@ class Splits:
 
 @dataclass(frozen=True)
 class EpisodeConfig:
-    per_init: int = 1  # episodes per init state (seeds seed + k)
+    per_init: int = 1  # episodes per init state / seed (repeats k use noise seed + k)
     max_steps: int = 600  # control steps per episode at most
     action_noise: float = 0.0  # std of Gaussian noise on executed expert actions (seeded)
-    require_success: bool = False  # drop (and report) episodes whose source failed
+    # a failed source episode (or one that raised) never becomes a positive: it is dropped,
+    # recorded, and -- for sampled placements -- retried under the next seed. None: on for
+    # the expert and deviation sources, off for stored HDF5 demos
+    require_success: bool | None = None
+    max_retries: int = 3  # retries of a failed sampled episode (seed + RETRY_SEED_STRIDE * r)
     release_tail: int = 20  # expert / deviation: steps to open and lift after a success with the gripper closed
 
 
@@ -71,13 +89,17 @@ class HDF5Config:
 
 @dataclass(frozen=True)
 class DeviationConfig:
-    """`source = "deviation"`: one rollout per episode, its kind cycling through `kinds`."""
+    """Deviation rollouts (one per episode, the kind cycling through `kinds`): the episodes
+    of `source = "deviation"`, or -- with `seeds` -- a deviation / repair pool added to
+    another source's episodes, from sampled placements under these seeds, in `split`."""
 
     kinds: tuple[str, ...] = ("noise", "early_release", "detour", "pause")
     start: int = 40  # expert steps before the deviation (early_release: earliest step)
     duration: int = 20
     scale: float = 0.5  # noise std (action units)
     repair_prefix: int = 10  # valid steps kept before the violation in the repair window
+    seeds: tuple[int, ...] = ()  # extra deviation rollouts per task (sampled placements)
+    split: str = "train"
 
 
 @dataclass(frozen=True)
@@ -122,8 +144,19 @@ class Manifest:
     def hash(self) -> str:
         return hashlib.sha256(self.canonical_json().encode()).hexdigest()
 
+    @property
+    def require_success(self) -> bool:
+        r = self.episodes.require_success
+        return self.source in ("expert", "deviation") if r is None else bool(r)
+
+    @property
+    def placement(self) -> str:
+        """How the built episodes are placed: "sampled", "official", or "demo" (HDF5)."""
+        return "demo" if self.source == "hdf5" else self.splits.placement
+
     def init_splits(self) -> list[tuple[str, int]]:
-        return [(s, i) for s in ("train", "val", "test") for i in getattr(self.splits, s)]
+        """(split, seed | init index | demo index) of every built episode (train, then val)."""
+        return [(s, i) for s in ("train", "val") for i in getattr(self.splits, s)]
 
 
 def _build(cls, data: dict, where: str, file: str):
@@ -191,12 +224,42 @@ def _validate(m: Manifest, file: str) -> None:
             if p is not None and not Path(p).is_file():
                 bad(f"tasks[{i}]: file not found: {p}")
     if not m.init_splits():
-        bad("[splits] names no init-state index")
+        bad("[splits] names no train or val episode")
+    if m.splits.placement not in PLACEMENTS:
+        bad(f"splits.placement {m.splits.placement!r} is not one of {PLACEMENTS}")
+    for s in ("train", "val", "test"):
+        v = getattr(m.splits, s)
+        if len(set(v)) != len(v):
+            bad(f"splits.{s} lists an index twice")
+        if any(i < 0 for i in v):
+            bad(f"splits.{s}: negative index")
     seen = {}
     for s, i in m.init_splits():
         if i in seen:
-            bad(f"init index {i} is in both split {seen[i]!r} and {s!r}")
+            bad(f"{'seed' if m.placement == 'sampled' else 'index'} {i} is in both split {seen[i]!r} and {s!r}")
         seen[i] = s
+    suites = sorted({t.suite or "(bddl)" for t in m.tasks})
+    if m.placement == "official":
+        for s, i in m.init_splits():
+            if i in m.splits.test:
+                bad(f"official init index {i} of {', '.join(suites)} is in the {s} pool and in the test list "
+                    f"(splits.test): official test inits are for closed-loop testing only")
+    if m.placement == "sampled":
+        seeds = [("splits." + s, i) for s, i in m.init_splits()] + [("deviation.seeds", i) for i in m.deviation.seeds]
+        for where, i in seeds:
+            if i >= RETRY_SEED_STRIDE:
+                bad(f"{where}: seed {i} >= {RETRY_SEED_STRIDE} (retries use seed + {RETRY_SEED_STRIDE} * r)")
+    if m.deviation.seeds:
+        if m.source == "hdf5":
+            bad("deviation.seeds adds sampled deviation rollouts; not with source 'hdf5'")
+        if m.deviation.split not in ("train", "val"):
+            bad(f"deviation.split {m.deviation.split!r} must be 'train' or 'val'")
+        other = set(m.splits.val if m.deviation.split == "train" else m.splits.train)
+        clash = sorted(set(m.deviation.seeds) & other) if m.placement == "sampled" else []
+        if clash:
+            bad(f"deviation.seeds: seed {clash[0]} is also a placement of the other split")
+    if m.episodes.max_retries < 0:
+        bad("episodes.max_retries must be >= 0")
     for t in m.negatives.types:
         if t not in NEGATIVE_TYPES:
             bad(f"negatives.types: unknown type {t!r} (known: {NEGATIVE_TYPES})")
@@ -212,7 +275,7 @@ def _validate(m: Manifest, file: str) -> None:
             bad("source 'hdf5' replays each stored demo once: episodes.per_init must be 1")
     elif m.hdf5.paths:
         bad(f"[hdf5] paths given but source is {m.source!r}")
-    if m.source == "deviation":
+    if m.source == "deviation" or m.deviation.seeds:
         from srwm.labeling.sources.deviation import DEVIATION_KINDS
 
         if not m.deviation.kinds:
@@ -243,5 +306,5 @@ def load_manifest(path: str | Path) -> Manifest:
     return m
 
 
-__all__ = ["Manifest", "ManifestError", "TaskSelection", "Splits", "EpisodeConfig", "NegativeConfig",
+__all__ = ["PLACEMENTS", "RETRY_SEED_STRIDE", "Manifest", "ManifestError", "TaskSelection", "Splits", "EpisodeConfig", "NegativeConfig",
            "HDF5Config", "DeviationConfig", "load_manifest"]

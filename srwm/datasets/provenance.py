@@ -5,8 +5,11 @@ Contents (all JSON):
   attachment `manifest.toml`: the file as written;
 - metadata record `srwm.provenance`: flat string key fields (manifest name and hash,
   label schema version, git commit, package versions, input file hashes);
-- channel `/srwm/episodes`: one message per episode (task, init index, split, seed,
-  pool, length, success, label coverage), log_time = episode index.
+- metadata record `srwm.build`: what the build dropped and retried (failed source
+  episodes, retries, their reasons, negatives dropped for their replay error);
+- channel `/srwm/episodes`: one message per source episode window (task, split, placement
+  and its seed or init index, source, pool, length, success, retries and failure reasons,
+  label coverage; dropped episodes too, with why), log_time = record index.
 """
 
 from __future__ import annotations
@@ -25,7 +28,8 @@ EPISODE_TOPIC = "/srwm/episodes"
 EPISODE_SCHEMA = {
     "type": "object",
     "properties": {k: {} for k in ("dataset_episode", "task_index", "suite", "task_id", "language", "init_index",
-                                   "split", "seed", "pool", "frames", "steps", "success", "coverage")},
+                                   "split", "placement", "placement_seed", "seed", "source", "pool", "frames",
+                                   "steps", "success", "retries", "failures", "coverage")},
 }
 
 
@@ -63,15 +67,17 @@ def _flat(prefix: str, d, out: dict) -> dict:
 def episode_message(r: dict) -> dict:
     e = r["episode"]
     return dict(dataset_episode=r["dataset_episode"], task_index=r["task_index"], suite=r["suite"],
-                task_id=r["task_id"], language=r["language"], init_index=e["init_index"], split=e["split"],
-                seed=e["seed"], repeat=e["k"], pool=r["pool"], frames=r.get("frames", 0), steps=r["steps"],
+                task_id=r["task_id"], language=r["language"], bddl_language=r.get("bddl_language"),
+                init_index=e["init_index"], split=e["split"], placement=e.get("placement"),
+                placement_seed=e.get("placement_seed"), source=e.get("source"), retries=r.get("retries", 0),
+                failures=r.get("failures", []), seed=e["seed"], repeat=e["k"], pool=r["pool"], frames=r.get("frames", 0), steps=r["steps"],
                 success=r["success"], dropped=r.get("dropped"), coverage=r.get("coverage", {}),
                 source_episode=r.get("source_episode"), window=r.get("window"),
                 hdf5=({k: r["source_info"][k] for k in ("file", "demo")} if "demo" in r.get("source_info", {})
                       else None))
 
 
-def write_provenance(path: Path, manifest, records: list[dict], hashes: dict) -> None:
+def write_provenance(path: Path, manifest, records: list[dict], hashes: dict, build: dict | None = None) -> None:
     from mcap.writer import Writer
 
     now = time.time_ns()
@@ -92,6 +98,8 @@ def write_provenance(path: Path, manifest, records: list[dict], hashes: dict) ->
         _flat("package", versions, flat)
         _flat("hash", hashes, flat)
         w.add_metadata("srwm.provenance", flat)
+        if build is not None:
+            w.add_metadata("srwm.build", _flat("", build, {}))
         sid = w.register_schema("srwm.Episode", "jsonschema", json.dumps(EPISODE_SCHEMA).encode())
         ch = w.register_channel(EPISODE_TOPIC, "json", sid)
         for i, r in enumerate(records):

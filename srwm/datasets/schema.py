@@ -12,6 +12,7 @@ Conventions
   may be below LIBERO's 20 Hz control rate, so `action.substeps` holds all
   `stride = 20 / fps` control actions up to the next frame: replaying them from
   `observation.sim_state` reproduces the episode exactly.
+- `mask.action` (1 = the frame's actions may be part of a positive chunk) has no label twin.
 - Every `label.X` has a `mask.X` of the same shape (1 = defined). Per-leaf labels have
   `MAX_LEAVES` columns; columns past the task's leaf count are masked.
 - Image-space coordinates are continuous pixels of the stored image: (x = column,
@@ -25,7 +26,8 @@ from __future__ import annotations
 
 from srwm.vocab import CONTROL_HZ, MAX_LEAVES, PHASES
 
-SCHEMA_VERSION = "1.1"  # 1.1: binding targets keyed by simulator camera name
+SCHEMA_VERSION = "1.2"  # 1.1: binding targets keyed by simulator camera name; 1.2: scenes, fixture
+# rest flag, mask.action, sampled placements and splits
 STATE_DIM = 8
 ACTION_DIM = 7
 
@@ -82,6 +84,13 @@ def features(cameras: list[str], image_size: int, sim_state_dim: int, stride: in
         f[f"label.{name}"] = {"dtype": dtype, "shape": shape, "names": names}
         f[f"mask.{name}"] = {"dtype": "float32", "shape": shape, "names": names}
     f["label.phase"]["info"] = {"label_schema_version": SCHEMA_VERSION, "vocabulary": list(PHASES)}
+    # 1 = fixture_state reads closed / off only by the rest tolerance (LIBERO's strict test fails
+    # at the resting value); the predicate label keeps LIBERO's strict semantics
+    f["label.fixture_rest"] = {"dtype": "float32", "shape": (MAX_LEAVES,), "names": leaf_names}
+    f["mask.fixture_rest"] = {"dtype": "float32", "shape": (MAX_LEAVES,), "names": leaf_names}
+    # 1 = this frame's control actions are valid behaviour a positive chunk may hold; 0 = injected
+    # deviation steps, or a repair window's context before its corrective suffix
+    f["mask.action"] = {"dtype": "float32", "shape": (1,), "names": None}
     for name, (dtype, shape, mshape) in binding_names(list(cameras)).items():
         f[f"label.{name}"] = {"dtype": dtype, "shape": shape, "names": None}
         f[f"mask.{name}"] = {"dtype": "float32", "shape": mshape, "names": None}

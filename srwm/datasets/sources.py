@@ -51,6 +51,12 @@ class SourceEpisode:
     # Panda gripper ramps its command 0.01 per step, kept outside MuJoCo's state): what
     # executing from a stored state needs to reproduce it. None: not recorded (HDF5).
     gripper: np.ndarray | None = None
+    # the rest of what a replay needs (`srwm.labeling.sim.scene`): the model-side scene of
+    # the episode's reset (XML, body poses) and, beside each sim state, the controller
+    # state (T + 1, CTRL_DIM) and MuJoCo's warm start (T + 1, nv). None: not recorded.
+    scene: dict | None = None
+    ctrl: np.ndarray | None = None
+    warmstart: np.ndarray | None = None
 
     @property
     def length(self) -> int:
@@ -61,6 +67,27 @@ class Source(Protocol):
     name: str
 
     def episodes(self, env, spec: TaskSpec, init_state: np.ndarray, job) -> Iterator[SourceEpisode]: ...
+
+
+def as_stored(action: np.ndarray) -> np.ndarray:
+    """The action rounded to float32 (the dataset's `action.substeps` dtype), as float64.
+    Sources execute exactly what is stored: a float64 action differs from its stored copy by
+    ~1e-8, enough to move a contact-rich replay by 1e-4."""
+    return np.asarray(action, dtype=np.float32).astype(np.float64)
+
+
+def place(env, init_state, job) -> dict:
+    """Start the episode of `job`: a sampled placement under its seed, or an official init
+    state after a reset seeded with the episode seed (the reset places the fixtures).
+    Returns the scene (model XML, body poses) the episode runs in."""
+    from srwm.labeling.sim.env import reset_to, sample_placement
+    from srwm.labeling.sim.scene import capture_scene
+
+    if getattr(job, "placement", "official") == "sampled":
+        sample_placement(env, job.placement_seed)
+    else:
+        reset_to(env, init_state, reset=True, seed=job.seed)
+    return capture_scene(env)
 
 
 def gripper_ctrl(env) -> np.ndarray:
@@ -83,16 +110,27 @@ class _ExecutedActions:
         self._env, self._noise, self._rng = env, noise, rng
         self.executed: list[np.ndarray] = []
         self.gripper: list[np.ndarray] = []
+        self.ctrl: list[np.ndarray] = []
+        self.warm: list[np.ndarray] = []
 
     def __getattr__(self, name):
         return getattr(self._env, name)
+
+    def capture(self) -> None:
+        from srwm.labeling.sim.scene import capture_replay
+
+        c, w = capture_replay(self._env)
+        self.ctrl.append(c)
+        self.warm.append(w)
+        self.gripper.append(c[:2].copy())
 
     def step(self, action):
         a = np.asarray(action, dtype=np.float64).copy()
         if self._noise > 0:
             a[:6] = np.clip(a[:6] + self._rng.normal(0, self._noise, 6), -1, 1)
+        a = as_stored(a)
         self.executed.append(a)
-        self.gripper.append(gripper_ctrl(self._env))
+        self.capture()
         return self._env.step(a)
 
 
@@ -103,38 +141,42 @@ def release_tail(env, n: int) -> tuple[list[np.ndarray], list[np.ndarray], list[
     placed object counts as placed while still gripped, so a pick-and-place episode ends
     with the gripper closed: the release the labels' release / complete phases describe
     never happens. The tail is what the expert's own place skill does next.
-    Returns (actions, states after each action, gripper controller state after each).
+    Returns (actions, states after each action, (controller state, warm start) after each).
     """
     from srwm.labeling.sim.env import flat_state
 
-    acts, states, grips = [], [], []
+    from srwm.labeling.sim.scene import capture_replay
+
+    acts, states, reps = [], [], []
     for i in range(n):
         a = np.zeros(7)
         a[6] = OPEN
         if i >= n // 2:
             a[2] = 0.3  # upward, 1.5 cm per step at most (OSC_POSE output_max 0.05 m)
+        a = as_stored(a)
         env.step(a)
         acts.append(a)
         states.append(flat_state(env))
-        grips.append(gripper_ctrl(env))
-    return acts, states, grips
+        reps.append(capture_replay(env))
+    return acts, states, reps
 
 
-def _with_tail(env, actions, states, grips, n: int):
-    """(actions, states, gripper states, whether a tail was added). A tail that undoes the
+def _with_tail(env, actions, states, ctrl, warm, n: int):
+    """(actions, states, ctrl, warm start, whether a tail was added). A tail that undoes the
     success is left off: some LIBERO regions count an object as placed only while it is held
     (the desk caddy's compartment box starts 3 mm above its floor), as the official demos end.
     So a successful episode stays successful with or without its tail."""
-    from srwm.labeling.sim.env import set_state
+    from srwm.labeling.sim.scene import restore_state
 
     if n <= 0 or not len(actions) or actions[-1, 6] <= 0:
-        return actions, states, grips, False
+        return actions, states, ctrl, warm, False
     was = _success(env)
-    ta, ts, tg = release_tail(env, n)
+    ta, ts, tr = release_tail(env, n)
     if was and not _success(env):
-        set_state(env, states[-1])
-        return actions, states, grips, False
-    return np.r_[actions, np.array(ta)], np.r_[states, np.array(ts)], np.r_[grips, np.array(tg)], True
+        restore_state(env, states[-1], ctrl[-1], warm[-1])
+        return actions, states, ctrl, warm, False
+    return (np.r_[actions, np.array(ta)], np.r_[states, np.array(ts)], np.r_[ctrl, np.array([c for c, _ in tr])],
+            np.r_[warm, np.array([w for _, w in tr])], True)
 
 
 def _success(env) -> bool:
@@ -152,22 +194,21 @@ class ExpertSource:
     name: str = "expert"
 
     def episodes(self, env, spec, init_state, job):
-        from srwm.labeling.sim.env import reset_to
         from srwm.labeling.sources.expert import run_expert
 
-        env.reset()
-        reset_to(env, init_state)
+        scene = place(env, init_state, job)
         proxy = _ExecutedActions(env, self.action_noise, np.random.default_rng(job.seed))
         ep = run_expert(proxy, spec, max_steps=self.max_steps)
         actions = np.asarray(proxy.executed, dtype=np.float64).reshape(-1, 7)
         states = np.asarray(ep.states, dtype=np.float64)
-        grips = np.array(proxy.gripper + [gripper_ctrl(env)], dtype=np.float64)
+        proxy.capture()
+        ctrl, warm = np.array(proxy.ctrl), np.array(proxy.warm)
         tail = False
         if ep.success:
-            actions, states, grips, tail = _with_tail(env, actions, states, grips, self.release_tail)
+            actions, states, ctrl, warm, tail = _with_tail(env, actions, states, ctrl, warm, self.release_tail)
         yield SourceEpisode(actions=actions, states=states, success=bool(ep.success),
-                            pool="expert", gripper=grips, info={"log": list(ep.log), "release_tail": tail,
-                                                 "expert_success": bool(ep.success)})
+                            pool="expert", gripper=ctrl[:, :2].copy(), scene=scene, ctrl=ctrl, warmstart=warm,
+                            info={"log": list(ep.log), "release_tail": tail, "expert_success": bool(ep.success)})
 
 
 @dataclass
@@ -193,10 +234,15 @@ class HDF5Source:
                                   f"{ep.states.shape[1]} columns, the env of {spec.bddl_path} has {S}")
         if ep.length < 2:
             raise DemoFormatError(path, f"data/{demo}", f"{ep.length} frame(s): nothing to replay")
+        from srwm.labeling.sim.scene import capture_scene
+
+        env.seed(job.seed)
+        env.reset()  # the scene the demo's states are labeled in (recorded, not the demo's own XML)
+        scene = capture_scene(env)
         set_state(env, ep.states[-1])
         attrs = {k: v for k, v in ep.attrs.items() if isinstance(v, (str, int, float, bool))}
         yield SourceEpisode(actions=ep.actions[:-1].copy(), states=ep.states.copy(), success=_success(env),
-                            pool=str(ep.attrs.get("pool", "hdf5")),
+                            pool=str(ep.attrs.get("pool", "hdf5")), scene=scene,
                             info={"file": str(path), "demo": demo, "attrs": attrs,
                                   "source_episode": str(ep.attrs.get("source_episode", f"{path}:{demo}"))})
 
@@ -216,20 +262,19 @@ class DeviationSource:
     name: str = "deviation"
 
     def episodes(self, env, spec, init_state, job):
-        from srwm.labeling.sim.env import reset_to
         from srwm.labeling.sources.deviation import Deviation, run_deviation
 
-        env.reset()
-        reset_to(env, init_state)
-        kind = self.kinds[job.index % len(self.kinds)]
+        scene = place(env, init_state, job)
+        kind = self.kinds[getattr(job, "variant", job.index) % len(self.kinds)]
         dev = Deviation(kind, start=self.start, duration=self.duration, scale=self.scale)
-        src = f"episode{job.index}/init{job.init_index}/seed{job.seed}/{kind}"
+        where = f"seed{job.placement_seed}" if job.placement == "sampled" else f"init{job.init_index}"
+        src = f"episode{job.index}/{where}/rng{job.seed}/{kind}"
         ep = run_deviation(env, spec, dev, source_episode=src, rng=np.random.default_rng(job.seed),
                            max_steps=self.max_steps, repair_prefix=self.repair_prefix)
         actions, states, tail = np.asarray(ep.actions, np.float64), np.asarray(ep.states, np.float64), False
-        grips = np.asarray(ep.gripper_state, np.float64)
+        ctrl, warm = np.asarray(ep.ctrl, np.float64), np.asarray(ep.warmstart, np.float64)
         if ep.success:
-            actions, states, grips, tail = _with_tail(env, actions, states, grips, self.release_tail)
+            actions, states, ctrl, warm, tail = _with_tail(env, actions, states, ctrl, warm, self.release_tail)
         T = len(actions)
         windows = []
         for w in ep.windows:
@@ -237,7 +282,8 @@ class DeviationSource:
             windows.append(SourceWindow(w.pool, w.source_episode, w.start, end, info=dict(
                 violation_frame=w.violation_frame, suffix_start=w.suffix_start)))
         yield SourceEpisode(actions=actions, states=states, success=bool(ep.success),
-                            pool="deviation", windows=windows, gripper=grips,
+                            pool="deviation", windows=windows, gripper=ctrl[:, :2].copy(), scene=scene, ctrl=ctrl,
+                            warmstart=warm,
                             info={"deviation": dict(kind=kind, start=dev.start, duration=dev.duration,
                                                     scale=dev.scale),
                                   "violation": ep.violation, "violation_frame": int(ep.violation_frame),
@@ -245,13 +291,15 @@ class DeviationSource:
                                   "source_episode": src, "release_tail": tail, "log": list(ep.log)})
 
 
-def make_source(manifest) -> Source:
+def make_source(manifest, source: str | None = None) -> Source:
+    """The adapter of `source` (default the manifest's own source) with the manifest's settings."""
     e = manifest.episodes
-    if manifest.source == "expert":
+    source = source or manifest.source
+    if source == "expert":
         return ExpertSource(max_steps=e.max_steps, action_noise=e.action_noise, release_tail=e.release_tail)
-    if manifest.source == "hdf5":
+    if source == "hdf5":
         return HDF5Source()
-    if manifest.source == "deviation":
+    if source == "deviation":
         d = manifest.deviation
         return DeviationSource(kinds=d.kinds, start=d.start, duration=d.duration, scale=d.scale,
                                repair_prefix=d.repair_prefix, max_steps=e.max_steps, release_tail=e.release_tail)
@@ -260,4 +308,4 @@ def make_source(manifest) -> Source:
 
 
 __all__ = ["SourceEpisode", "SourceWindow", "Source", "ExpertSource", "HDF5Source", "DeviationSource",
-           "make_source", "release_tail", "gripper_ctrl", "set_gripper_ctrl"]
+           "make_source", "place", "as_stored", "release_tail", "gripper_ctrl", "set_gripper_ctrl"]

@@ -32,6 +32,9 @@ from srwm.datasets import schema
 from srwm.datasets.manifest import Manifest
 
 os.environ.setdefault("MUJOCO_GL", "egl")
+# LeRobot encodes videos with SVT-AV1, which prints its configuration at info level to stderr
+# for every episode; errors only (level 1), so a build's output stays readable
+os.environ.setdefault("SVT_LOG", "1")
 
 
 class BuildError(RuntimeError):
@@ -41,11 +44,16 @@ class BuildError(RuntimeError):
 @dataclass
 class EpisodeJob:
     index: int  # global, in manifest order
-    init_index: int
+    init_index: int | None  # official init-state index / demo index; None for a sampled placement
     split: str
-    seed: int
-    k: int  # repeat of this init state
+    seed: int  # the episode's RNG seed (action noise, deviations; env.seed before an official init)
+    k: int  # repeat of this init state / placement seed
     demo: tuple[str, str] | None = None  # source "hdf5": (file, demo group name)
+    placement: str = "official"  # "sampled" | "official" | "demo"
+    placement_seed: int | None = None  # sampled: LIBERO's sampler seed (after retries: the one used)
+    source: str = "expert"  # the source adapter of this episode (the manifest's, or "deviation")
+    attempt: int = 0  # retries before this one (sampled placements: seed + RETRY_SEED_STRIDE * attempt)
+    variant: int = 0  # running count of this source's episodes in the manifest (deviation kinds cycle by it)
 
 
 @dataclass
@@ -55,9 +63,10 @@ class TaskJob:
     task_id: int | None
     bddl_path: str
     init_states_path: str
-    language: str
+    language: str  # the benchmark's task language (`task.language`): the frames' `task`
     spec_json: str
     episodes: list[EpisodeJob] = field(default_factory=list)
+    bddl_language: str = ""  # the BDDL's own (:language ...)
 
     @property
     def spec(self):
@@ -92,7 +101,7 @@ def plan_build(m: Manifest) -> list[TaskJob]:
                     r = task_ref(sel.suite, i)
                 except (KeyError, IndexError) as e:
                     raise BuildError(f"{m.path}: no task {i} in suite {sel.suite!r} ({e})") from None
-                refs.append((sel.suite, i, r.bddl_path, r.init_states_path))
+                refs.append((sel.suite, i, r.bddl_path, r.init_states_path, r.language))
         else:
             from srwm.labeling.sim.env import init_states_for_bddl
 
@@ -102,33 +111,46 @@ def plan_build(m: Manifest) -> list[TaskJob]:
                 try:
                     init = init_states_for_bddl(bddl)
                 except FileNotFoundError as e:
-                    if m.source != "hdf5":  # replayed demos carry their own states
+                    if m.source != "hdf5" and m.placement != "sampled":  # demos / samplers need none
                         raise BuildError(f"{m.path}: {e}; give tasks.init_states") from None
                     init = ""
-            refs.append((None, None, bddl, init))
+            refs.append((None, None, bddl, init, None))
     demos = _demo_files(m, [r[2] for r in refs]) if m.source == "hdf5" else {}
     jobs, ep = [], 0
-    for ti, (suite, tid, bddl, init) in enumerate(refs):
+    per_source: dict[str, int] = {}
+    for ti, (suite, tid, bddl, init, language) in enumerate(refs):
         spec = resolve_fixture_joints(parse_bddl(bddl))  # raises UnsupportedPredicate / BDDLError
         if spec.n_leaves > schema.MAX_LEAVES:
             raise BuildError(f"{bddl}: {spec.n_leaves} goal leaves > schema MAX_LEAVES={schema.MAX_LEAVES}")
-        job = TaskJob(ti, suite, tid, bddl, init, spec.language, spec.to_json())
+        job = TaskJob(ti, suite, tid, bddl, init, language or spec.language, spec.to_json(),
+                      bddl_language=spec.language)
         if m.source == "hdf5":
             for path, names in demos.get(ti, []):
                 for split, i in m.init_splits():
                     if not 0 <= i < len(names):
                         raise BuildError(f"{m.path}: demo index {i} ({split}) out of range: {path} has "
                                          f"{len(names)} demos")
-                    job.episodes.append(EpisodeJob(ep, i, split, m.seed + 1000 * ep, 0, demo=(path, names[i])))
+                    job.episodes.append(EpisodeJob(ep, i, split, m.seed + 1000 * ep, 0, demo=(path, names[i]),
+                                                   placement="demo", source="hdf5"))
                     ep += 1
             jobs.append(job)
             continue
-        n_init = len(_load_init_states(init))
-        for split, i in m.init_splits():
-            if not 0 <= i < n_init:
-                raise BuildError(f"{m.path}: init index {i} ({split}) out of range: {init} has {n_init}")
+        n_init = len(_load_init_states(init)) if init else 0
+        if m.placement == "official" or m.splits.test:
+            for split, i in ([(s, i) for s, i in m.init_splits()] if m.placement == "official" else []) + \
+                    [("test", i) for i in m.splits.test]:
+                if not 0 <= i < n_init:
+                    raise BuildError(f"{m.path}: init index {i} ({split}) out of range: {init} has {n_init}")
+        pools = [(split, i, m.source) for split, i in m.init_splits()]
+        pools += [(m.deviation.split, s, "deviation") for s in m.deviation.seeds]
+        for split, i, source in pools:
+            sampled = m.placement == "sampled" or source == "deviation" and m.source != "deviation"
             for k in range(m.episodes.per_init):
-                job.episodes.append(EpisodeJob(ep, i, split, m.seed + 1000 * ep + k, k))
+                job.episodes.append(EpisodeJob(
+                    ep, None if sampled else i, split, m.seed + 1000 * ep + k, k,
+                    placement="sampled" if sampled else "official", placement_seed=i if sampled else None,
+                    source=source, variant=per_source.get(source, 0)))
+                per_source[source] = per_source.get(source, 0) + 1
                 ep += 1
         jobs.append(job)
     return jobs
@@ -166,22 +188,30 @@ def _per_leaf(a: np.ndarray, L: int, fill=0) -> np.ndarray:
     return out
 
 
+# transition labels: a frame's value covers every control step since the previous frame,
+# so an event at an odd control step is not lost -> (aggregate of values, of masks)
+_AGGREGATED = {"establish": (np.any, np.all), "phase_valid": (np.all, np.all)}
+
+
 def frame_labels(labels, idx: np.ndarray, L: int) -> dict[str, np.ndarray]:
     """EpisodeLabels at control rate -> `label.*` / `mask.*` rows of the frames `idx`.
 
-    States are sampled at the frames; `establish` is an event, so a frame's establish
-    covers the control steps since the previous frame (any event; defined where all are).
+    States are sampled at the frames; transition labels (`_AGGREGATED`) are aggregated over
+    the control steps (previous frame, this frame]: `establish` holds if the leaf was
+    established at any of them, `phase_valid` only if every phase change among them is legal.
+    A frame's aggregated value is defined where every step's is.
     """
     arr = labels.arrays()
     out = {}
+    prev = np.r_[idx[0] - 1, idx[:-1]] if len(idx) else idx
     for name, (dtype, per_leaf) in schema.EVENT_LABELS.items():
         full = arr[name]
         mk_full = arr.get(f"{name}_mask")
         mk_full = np.ones_like(full, dtype=bool) if mk_full is None else mk_full.astype(bool)
-        if name == "establish" and len(idx) > 1:
-            prev = np.r_[idx[0] - 1, idx[:-1]]
-            v = np.stack([full[max(a + 1, 0):b + 1].any(0) for a, b in zip(prev, idx)])
-            mk = np.stack([mk_full[max(a + 1, 0):b + 1].all(0) for a, b in zip(prev, idx)])
+        if name in _AGGREGATED and len(idx) > 1:
+            agg_v, agg_m = _AGGREGATED[name]
+            v = np.stack([agg_v(full[max(a + 1, 0):b + 1], axis=0) for a, b in zip(prev, idx)])
+            mk = np.stack([agg_m(mk_full[max(a + 1, 0):b + 1], axis=0) for a, b in zip(prev, idx)])
         else:
             v, mk = full[idx], mk_full[idx]
         if per_leaf:
@@ -197,8 +227,11 @@ def generate_episode(env, reader, renderer, spec, source_ep, m: Manifest) -> dic
     """One source episode -> frame arrays keyed by feature name (+ control-rate arrays)."""
     from srwm.labeling.events import label_episode
     from srwm.labeling.sim.env import set_state
+    from srwm.labeling.sim.scene import set_model_scene
 
     states, actions = source_ep.states, source_ep.actions
+    if source_ep.scene is not None:  # label and render in the episode's own scene
+        set_model_scene(env, source_ep.scene["body_pos"], source_ep.scene["body_quat"])
     frames_sig = []
     for s in states:
         set_state(env, s)
@@ -211,6 +244,10 @@ def generate_episode(env, reader, renderer, spec, source_ep, m: Manifest) -> dic
     F = len(actions) // stride
     idx = np.arange(F) * stride
     out = frame_labels(labels, idx, spec.n_leaves)
+    rest = np.stack([getattr(f, "fixture_rest", np.zeros(spec.n_leaves, bool)) for f in frames_sig])
+    out["label.fixture_rest"] = _per_leaf(rest[idx], spec.n_leaves).astype(np.float32) if F else \
+        np.zeros((0, schema.MAX_LEAVES), np.float32)
+    out["mask.fixture_rest"] = out["mask.fixture_state"].copy()
     cams = {c: [] for c in m.cameras}
     robot, binds = [], []
     for t in idx:
@@ -231,6 +268,13 @@ def generate_episode(env, reader, renderer, spec, source_ep, m: Manifest) -> dic
     out["ctrl.actions"] = actions
     if source_ep.gripper is not None:
         out["ctrl.gripper"] = source_ep.gripper
+    if source_ep.ctrl is not None:
+        out["ctrl.ctrl"], out["ctrl.warm"] = source_ep.ctrl, source_ep.warmstart
+    if source_ep.scene is not None:
+        import gzip
+
+        out["scene.xml_gz"] = np.frombuffer(gzip.compress(source_ep.scene["model_xml"].encode(), 6), np.uint8)
+        out["scene.body_pos"], out["scene.body_quat"] = source_ep.scene["body_pos"], source_ep.scene["body_quat"]
     for k, v in vars(sig).items():
         if v is not None:
             out[f"sig.{k}"] = v
@@ -260,13 +304,62 @@ def episode_windows(sep, stride: int) -> list[dict]:
     out = []
     for w in src:
         fs, fe = w.start // stride, min(w.end // stride, F)
+        fe = max(fe, fs)
+        # positive actions: none in an injected deviation; a repair window's start at its
+        # suffix (the frames before are context: prefix tail, deviation, violation)
+        if w.pool == "deviation":
+            ps = fe
+        elif w.info.get("suffix_start") is not None:
+            ps = min(max(fs, -(-int(w.info["suffix_start"]) // stride)), fe)
+        else:
+            ps = fs
         out.append(dict(pool=w.pool, source_episode=w.source_episode, step_start=int(w.start),
-                        step_end=int(w.end), frame_start=int(fs), frame_end=int(max(fe, fs)),
+                        step_end=int(w.end), frame_start=int(fs), frame_end=int(fe), positive_frame_start=int(ps),
                         **{k: (None if v is None else int(v)) for k, v in w.info.items()}))
     return out
 
 
 MIN_WINDOW_FRAMES = 2
+
+
+def _run_source(m: Manifest, sources: dict, env, spec, init_states, e: EpisodeJob):
+    """One source episode of `e`, retried under the next seeds while it fails (sampled
+    placements, `require_success`). Any exception of the source (an expert skill failure,
+    an unsupported leaf) ends that attempt as a failure with its reason.
+    -> (SourceEpisode or None, the job actually run, [failure records])."""
+    from dataclasses import replace
+
+    from srwm.datasets.manifest import RETRY_SEED_STRIDE
+
+    tries = 1 + (m.episodes.max_retries if e.placement == "sampled" and m.require_success else 0)
+    failures = []
+    for r in range(tries):
+        job = e if r == 0 else replace(e, placement_seed=e.placement_seed + RETRY_SEED_STRIDE * r, attempt=r)
+        init = None if init_states is None or job.init_index is None or job.placement == "demo" \
+            else init_states[job.init_index]
+        try:
+            sep = next(iter(sources[job.source].episodes(env, spec, init, job)))
+        except Exception as ex:  # noqa: BLE001 -- the reason is recorded, the build goes on
+            sep, reason = None, f"{type(ex).__name__}: {ex}"
+        else:
+            reason = None if sep.success else "source episode failed (task not solved)"
+        if reason is None or (not m.require_success and sep is not None):
+            return sep, job, failures
+        failures.append(dict(attempt=r, placement_seed=job.placement_seed, init_index=job.init_index,
+                             reason=reason))
+    return None, job, failures
+
+
+def _negative_windows(wins: list[dict], stride: int) -> list[tuple[int, int, int]]:
+    """Windows where negative anchors and positive chunks may lie (control steps): no
+    injected deviation; a repair window from its suffix start."""
+    out = []
+    for wi, w in enumerate(wins):
+        if w["pool"] == "deviation" or w["frame_end"] - w["frame_start"] < MIN_WINDOW_FRAMES:
+            continue
+        start = max(w["step_start"], w["positive_frame_start"] * stride)
+        out.append((wi, start, w["step_end"]))
+    return out
 
 
 def generate_task(m: Manifest, job: TaskJob, cache: Path, progress=None) -> None:
@@ -286,28 +379,29 @@ def generate_task(m: Manifest, job: TaskJob, cache: Path, progress=None) -> None
     init_states = _load_init_states(job.init_states_path) if job.init_states_path else None
     env = make_build_env(job.bddl_path, m.image_size, m.cameras, m.fast_render)
     try:
-        source = make_source(m)
+        sources = {k: make_source(m, k) for k in {e.source for e in job.episodes}}
         reader = SignalReader(env, spec)
         renderer = FrameRenderer(env, spec, m.cameras, m.image_size, schema.MAX_LEAVES)
         if progress:
             progress(len(job.episodes) - len(todo))
         for e, p in todo:
             t0 = time.time()
-            init = None if init_states is None else init_states[e.init_index]
-            for sep in source.episodes(env, spec, init, e):
-                meta = dict(episode=asdict(e), task_index=job.task_index, suite=job.suite,
-                            task_id=job.task_id, language=job.language, success=sep.success,
-                            pool=sep.pool, steps=sep.length, source_info=sep.info,
+            sep, run, failures = _run_source(m, sources, env, spec, init_states, e)
+            meta = dict(episode=asdict(run), task_index=job.task_index, suite=job.suite, task_id=job.task_id,
+                        language=job.language, task_language=job.language, bddl_language=job.bddl_language,
+                        bddl_path=job.bddl_path, retries=len(failures), failures=failures,
+                        success=bool(sep is not None and sep.success))
+            if sep is None:
+                meta.update(dropped=failures[-1]["reason"] if failures else "no source episode", pool=run.source,
+                            steps=0, source_info={}, windows=[])
+                arrays = {}
+            else:
+                meta.update(pool=sep.pool, steps=sep.length, source_info=sep.info,
                             windows=episode_windows(sep, m.stride))
-                if m.episodes.require_success and not sep.success:
-                    meta["dropped"] = "source episode failed (episodes.require_success)"
-                    arrays = {}
-                else:
-                    arrays = generate_episode(env, reader, renderer, spec, sep, m)
-                meta["seconds"] = round(time.time() - t0, 2)
-                arrays["meta"] = np.array(json.dumps(meta))
-                _atomic_savez(p, arrays)
-                break  # one source episode per (init, seed) job
+                arrays = generate_episode(env, reader, renderer, spec, sep, m)
+            meta["seconds"] = round(time.time() - t0, 2)
+            arrays["meta"] = np.array(json.dumps(meta, default=_json_default))
+            _atomic_savez(p, arrays)
             if progress:
                 progress(1)
         if not neg_path.exists():
@@ -321,17 +415,26 @@ def generate_task(m: Manifest, job: TaskJob, cache: Path, progress=None) -> None
                     wins = json.loads(str(z["meta"]))["windows"]
                     eps.append(dict(index=e.index, seed=e.seed, states=z["ctrl.states"], actions=z["ctrl.actions"],
                                     gripper=z["ctrl.gripper"] if "ctrl.gripper" in z else None,
+                                    ctrl=z["ctrl.ctrl"] if "ctrl.ctrl" in z else None,
+                                    warm=z["ctrl.warm"] if "ctrl.warm" in z else None,
+                                    scene=dict(body_pos=z["scene.body_pos"], body_quat=z["scene.body_quat"])
+                                    if "scene.body_pos" in z else None,
                                     signals={k[4:]: z[k] for k in z.files if k.startswith("sig.")},
-                                    # anchors only in windows of valid behaviour (not the injected deviation)
-                                    windows=[(wi, w["step_start"], w["step_end"]) for wi, w in enumerate(wins)
-                                             if w["pool"] != "deviation"
-                                             and w["frame_end"] - w["frame_start"] >= MIN_WINDOW_FRAMES]))
+                                    windows=_negative_windows(wins, m.stride)))
             rows = make_task_negatives(env, spec, eps, m.negatives, m.stride, m.seed + job.task_index,
                                        reader=reader) \
                 if m.negatives.types and m.negatives.anchors_per_episode > 0 else []
             write_table(rows, neg_path)
     finally:
         env.close()
+
+
+def _json_default(o):
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
 
 
 def _worker(args):
@@ -374,12 +477,41 @@ def _no_image_embedding(features: dict):
         dw.embed_images = orig
 
 
+SPLIT_ORDER = ("train", "val")
+
+
+def _save_episode_scene(root: Path, n: int, arrays: dict, meta: dict, fs: int, fe: int, stride: int) -> str:
+    """meta/srwm_scenes/episode_<n>.npz of a dataset episode of source frames [fs, fe)."""
+    import gzip
+
+    from srwm.labeling.sim.scene import save_scene, scene_path
+
+    steps = np.arange(fs, fe + 1) * stride  # every frame and the state after the last
+    model = dict(model_xml=gzip.decompress(arrays["scene.xml_gz"].tobytes()).decode(),
+                 body_pos=arrays["scene.body_pos"], body_quat=arrays["scene.body_quat"])
+    e = meta["episode"]
+    info = dict(dataset_episode=n, bddl=os.path.basename(meta["bddl_path"]), bddl_path=meta["bddl_path"],
+                suite=meta["suite"], task_id=meta["task_id"], placement=e["placement"],
+                placement_seed=e["placement_seed"], init_index=e["init_index"], seed=e["seed"],
+                source_frame_start=int(fs), stride=int(stride))
+    p = scene_path(root, n)
+    save_scene(p, model, arrays["ctrl.states"][steps], arrays["ctrl.ctrl"][steps] if "ctrl.ctrl" in arrays else None,
+               arrays["ctrl.warm"][steps] if "ctrl.warm" in arrays else None, info)
+    return str(p.relative_to(root))
+
+
 def write_dataset(m: Manifest, jobs: list[TaskJob], cache: Path, root: Path, repo_id: str) -> list[dict]:
-    """Cached episodes -> LeRobot v3 dataset at `root` (must not exist). Returns episode records."""
+    """Cached episodes -> LeRobot v3 dataset at `root` (must not exist). Returns episode records.
+
+    Episodes are written split by split (train, then val) so that `info.json` `splits`
+    are two contiguous ranges; within a split in manifest order."""
+    import av
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from tqdm import tqdm
 
+    av.logging.set_level(av.logging.ERROR)  # the mp4 muxer's info lines ("second pass") stay out of the output
     eps = [(job, e) for job in jobs for e in job.episodes]
+    eps.sort(key=lambda je: (SPLIT_ORDER.index(je[1].split), je[1].index))
     dims = []
     for job, e in eps:
         with np.load(cache / f"episode_{e.index:06d}.npz") as z:
@@ -416,6 +548,9 @@ def write_dataset(m: Manifest, jobs: list[TaskJob], cache: Path, root: Path, rep
                     records.append({**rec, "dataset_episode": None,
                                     "dropped": f"window of {fe - fs} frame(s) < {MIN_WINDOW_FRAMES}"})
                     continue
+                valid = np.zeros((F, 1), np.float32)
+                valid[w["positive_frame_start"]:fe] = 1.0
+                arrays["mask.action"] = valid
                 for t in range(fs, fe):
                     frame = {k: arrays[k][t] for k in feats}
                     frame["task"] = job.language
@@ -423,36 +558,116 @@ def write_dataset(m: Manifest, jobs: list[TaskJob], cache: Path, root: Path, rep
                 with _no_image_embedding(feats):
                     ds.save_episode(parallel_encoding=False)
                 cov = _coverage({k: v[fs:fe] for k, v in arrays.items() if k in feats}, n_leaves)
+                sc = _save_episode_scene(root, n_written, arrays, meta, fs, fe, m.stride) \
+                    if "scene.xml_gz" in arrays else None
                 records.append({**rec, "dataset_episode": n_written, "frames": fe - fs, "stride": m.stride,
-                                "sim_state_len": int(states.shape[1]), "coverage": cov})
+                                "sim_state_len": int(states.shape[1]), "coverage": cov, "scene": sc,
+                                "positive_frame_start": int(w["positive_frame_start"] - fs)})
                 n_written += 1
     finally:
         ds.finalize()
     return records
 
 
-def _write_meta(m: Manifest, jobs, records, root: Path, repo_id: str, hashes: dict) -> None:
+# features whose values are categories, ids, flags or padding: no mean / std / quantiles
+# (a median of a phase id or a q01 == q99 of a per-episode constant mislead a LeRobot user);
+# observation.sim_state mixes scene layouts and padding, so it gets none either
+_CONTINUOUS_LABELS = ("label.fixture_joint", "label.target_center.", "label.goal_center.", "label.target_box.",
+                      "label.goal_box.")
+
+
+def _stats_kept(key: str, feat: dict) -> bool:
+    if feat.get("dtype") in ("video", "image"):
+        return True
+    if key in ("observation.state", "action", "action.substeps"):
+        return True
+    return key.startswith(_CONTINUOUS_LABELS)
+
+
+def _json_write(path: Path, obj) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(obj, indent=4))
+    os.replace(tmp, path)
+
+
+def _fix_info_and_stats(root: Path, records: list[dict]) -> dict:
+    """`info.json` splits from the written episodes (LeRobot's "start:end" ranges) and
+    `stats.json` restricted to continuous features. -> the splits."""
     meta = root / "meta"
+    info = json.loads((meta / "info.json").read_text())
+    written = [r for r in records if r["dataset_episode"] is not None]
+    splits = {}
+    for sp in SPLIT_ORDER:
+        idx = [r["dataset_episode"] for r in written if r["episode"]["split"] == sp]
+        if idx:
+            if idx != list(range(idx[0], idx[-1] + 1)):
+                raise BuildError(f"{root}: {sp} episodes are not contiguous: {idx}")
+            splits[sp] = f"{idx[0]}:{idx[-1] + 1}"
+    info["splits"] = splits
+    _json_write(meta / "info.json", info)
+    st = meta / "stats.json"
+    if st.exists():
+        stats = json.loads(st.read_text())
+        feats = info["features"]
+        _json_write(st, {k: v for k, v in stats.items() if k in feats and _stats_kept(k, feats[k])})
+    return splits
+
+
+def _write_meta(m: Manifest, jobs, records, root: Path, repo_id: str, hashes: dict, build: dict) -> None:
+    meta = root / "meta"
+    splits = _fix_info_and_stats(root, records)
     (meta / "srwm.json").write_text(json.dumps(dict(
         repo_id=repo_id, manifest=m.name, manifest_hash=m.hash(), label_schema_version=schema.SCHEMA_VERSION,
         phases=list(schema.PHASES), max_leaves=schema.MAX_LEAVES, control_hz=schema.CONTROL_HZ,
         stride=m.stride, cameras={schema.CAMERA_KEYS[c]: c for c in m.cameras}, input_hashes=hashes,
-        negatives="negatives.parquet", provenance="provenance.mcap",
+        # H and J of the negatives (and of the training chunks), in 20 Hz control steps: a
+        # loader given a model config with another H / J must refuse this dataset
+        chunk=m.negatives.chunk, segments=m.negatives.segments, time_base="control steps at 20 Hz",
+        splits=splits, placement=m.placement, test_inits=list(m.splits.test),
+        fixture_rest_tol=_fixture_rest_tol(), replay_tol=_replay_tol(), scenes="meta/srwm_scenes",
+        negatives="negatives.parquet", provenance="provenance.mcap", build=build,
     ), indent=2))
     (meta / "srwm_tasks.jsonl").write_text("".join(json.dumps(dict(
         task_index=j.task_index, suite=j.suite, task_id=j.task_id, language=j.language,
-        bddl=os.path.basename(j.bddl_path), entities=json.loads(j.spec_json)["objects"] | json.loads(j.spec_json)["fixtures"],
+        bddl_language=j.bddl_language, bddl=os.path.basename(j.bddl_path),
+        entities=json.loads(j.spec_json)["objects"] | json.loads(j.spec_json)["fixtures"],
         taskspec=json.loads(j.spec_json))) + "\n" for j in jobs))
     by_task = {j.task_index: json.loads(j.spec_json) for j in jobs}
     with open(meta / "srwm_episodes.jsonl", "w") as f:
-        for r in records:
-            if r["dataset_episode"] is None:
-                continue
-            f.write(json.dumps({**r, "taskspec": by_task[r["task_index"]]}) + "\n")
+        for r in sorted((r for r in records if r["dataset_episode"] is not None), key=lambda r: r["dataset_episode"]):
+            e = r["episode"]
+            f.write(json.dumps({**r, "split": e["split"], "placement": e["placement"],
+                                "placement_seed": e["placement_seed"], "init_index": e["init_index"],
+                                "source": e["source"], "taskspec": by_task[r["task_index"]]}) + "\n")
     # the schema version is in info.json as a feature note: features["label.phase"]["info"]
     img = root / "images"  # LeRobot's frame staging folder, empty once videos are encoded
     if img.is_dir() and not any(p.is_file() for p in img.rglob("*")):
         shutil.rmtree(img)
+
+
+def _fixture_rest_tol() -> float:
+    from srwm.labeling.sim.signals import FIXTURE_REST_TOL
+
+    return FIXTURE_REST_TOL
+
+
+def _replay_tol() -> float:
+    from srwm.labeling.sim.scene import REPLAY_TOL
+
+    return REPLAY_TOL
+
+
+def build_summary(records: list[dict], negatives: dict) -> dict:
+    """What the build dropped and retried (for `inspect` and the provenance)."""
+    src = {}
+    for r in records:  # one entry per source episode (its windows share the record's episode)
+        src.setdefault(r["episode"]["index"], r)
+    return dict(source_episodes=len(src),
+                failed_source_episodes=sum(1 for r in src.values() if r.get("dropped") and not r.get("frames")),
+                retries=sum(r.get("retries", 0) for r in src.values()),
+                retried_then_succeeded=sum(1 for r in src.values() if r.get("retries") and r.get("success")),
+                failure_reasons=sorted({f["reason"] for r in src.values() for f in r.get("failures", [])}),
+                negatives=negatives)
 
 
 def _file_sha256(path: str) -> str:
@@ -517,16 +732,17 @@ def build_dataset(m: Manifest, out: str | Path, workers: int = 1, resume: bool =
         shutil.rmtree(root)
     records = write_dataset(m, jobs, cache, root, repo_id)
     hashes = input_hashes(m, jobs)
-    _write_meta(m, jobs, records, root, repo_id, hashes)
     from srwm.labeling.negatives import merge_tables
 
     ep_map = {(r["episode"]["index"], r.get("window_index", 0)): (r["dataset_episode"], r["window"]["frame_start"])
               for r in records if r["dataset_episode"] is not None}
-    merge_tables([cache / f"negatives_task_{j.task_index:04d}.parquet" for j in jobs], ep_map,
-                 root / "negatives.parquet")
+    neg = merge_tables([cache / f"negatives_task_{j.task_index:04d}.parquet" for j in jobs], ep_map,
+                       root / "negatives.parquet")
+    build = build_summary(records, neg)
+    _write_meta(m, jobs, records, root, repo_id, hashes, build)
     from srwm.datasets.provenance import write_provenance
 
-    write_provenance(root / "provenance.mcap", m, records, hashes)
+    write_provenance(root / "provenance.mcap", m, records, hashes, build)
     os.replace(root, out)
     shutil.rmtree(stage)
     return out

@@ -1,21 +1,44 @@
 """Hard negatives: counterfactual action chunks from a positive episode (paper §4.6, DESIGN §6).
 
-For sampled anchor frames of a positive episode, an H-step control chunk is perturbed:
+Each type is anchored on the event it is meant to break, with the H-step chunk placed
+so that it covers the event (H and J in 20 Hz control steps, the manifest's `[negatives]
+chunk / segments`; anchors are frame-aligned):
 
-    segment_shuffle          the chunk's J segments in a random non-identity order
+    segment_shuffle          the chunk's J segments in a random non-identity order, the chunk
+                             around an establishment (a fixture transition or the target
+                             entering its goal region), else around a grasp onset
     reversed_approach_grasp  the chunk around the gripper-close onset with its grasp part
                              moved before its approach part (close first, then reach)
-    cross_trajectory         the chunk of another trajectory of the same task at the same
-                             relative progress (the same trajectory, at least H steps
-                             away, when the task has only one)
-    release_timing           the gripper-open onset inside the chunk moved by delta steps
+    cross_trajectory         around an establishment (else anywhere): the chunk of another
+                             trajectory of the same task (the same one, >= H steps away, when
+                             the task has one) whose net translation differs most from the
+                             positive's among a few drawn candidates (it leaves the goal path)
+    release_timing           the gripper-open onset inside the chunk moved by delta steps,
+                             |delta| >= one segment so a boundary sees the change
 
-Negatives keep the positive's units (raw LIBERO OSC deltas, the dataset's `action`
-normalisation). Each negative -- and the positive chunk, as the reference -- is
-*executed* from the stored simulator state at the anchor; the labels over the stored
-prefix + executed steps give its semantic outcome (predicates, contact, grasp, phase,
-conjunction) at each of the J segment boundaries, so a "negative" that in fact reaches
-the positive's outcome is known (`same_outcome`).
+Negatives keep the positive's units (raw LIBERO OSC deltas). Each negative and its
+positive are *executed* from the stored state at the anchor in the episode's own scene
+and controller state (`srwm.labeling.sim.scene`); a positive whose re-execution misses
+the stored state at the chunk's end by more than `REPLAY_TOL` (max abs qpos) marks the
+row `dropped` (the build counts and drops it: its outcome could not be trusted).
+
+Columns of `negatives.parquet` (one row per negative; what the trainer reads):
+
+    episode_index, type, anchor_frame, anchor_step, source_anchor_step, stride, chunk (H),
+    segments (J), boundaries [J] (control steps after the anchor), params (JSON),
+    actions [H*7], positive_actions [H*7], executed, replay_error
+    neg_<k>, neg_<k>_mask, pos_<k>, pos_<k>_mask  executed outcome labels at the J boundaries,
+        k in contact, grasp, conjunction, phase, phase_valid ([J]) and predicate, establish,
+        preserve, fixture_state, fixture_joint ([J * MAX_LEAVES], row-major (J, L)).
+        Transition labels (establish, phase_valid) cover the control steps since the
+        previous boundary (the anchor for the first), as the dataset's frames do.
+    neg_goal_dist, pos_goal_dist  [J * MAX_LEAVES] target-to-goal distance (m) of relation
+        leaves at each boundary (0 where none)
+    same_outcome   the negative's executed outcome equals the positive's at every boundary:
+                   contact, grasp, predicate truth, fixture state (where both defined) and
+                   the target's distance to its goal within DIST_TOL (recorded truth)
+    outcome_diff   which of those differ ("" when same_outcome)
+    neg_success, pos_success   conjunction at the last boundary
 """
 
 from __future__ import annotations
@@ -26,11 +49,17 @@ from pathlib import Path
 import numpy as np
 
 from srwm.labeling.events import EpisodeSignals, label_episode
-from srwm.labeling.sim.env import set_state
+from srwm.labeling.sim.scene import REPLAY_TOL, restore_state, set_model_scene
 from srwm.labeling.sim.signals import SignalReader
 from srwm.labeling.taskspec import TaskSpec
 
 GRIP = 6
+DIST_TOL = 0.01  # m: a target displacement toward / away from its goal that counts as a change
+JOINT_TOL = 0.01  # m / rad: a fixture joint change that counts
+N_CROSS_CANDIDATES = 8
+OUTCOME_SCALAR = ("contact", "grasp", "conjunction", "phase", "phase_valid")
+OUTCOME_LEAF = ("predicate", "establish", "preserve", "fixture_state", "fixture_joint")
+_AGG = {"establish": np.any, "phase_valid": np.all}
 
 
 def _onsets(actions: np.ndarray, closing: bool) -> np.ndarray:
@@ -42,49 +71,81 @@ def _onsets(actions: np.ndarray, closing: bool) -> np.ndarray:
     return np.flatnonzero(hit) + 1
 
 
-def _anchor_near(onset: int, H: int, T: int, stride: int, rng) -> int | None:
-    """A frame-aligned anchor step a with a < onset < a + H - 1 and a + H <= T."""
-    lo, hi = max(0, onset - H + 2), min(onset - 1, T - H)
+def _establish_steps(ep: dict) -> np.ndarray:
+    """Control steps where a goal leaf becomes satisfied (a fixture transition, the target
+    entering its goal region)."""
+    sat = ep.get("signals", {}).get("satisfied")
+    if sat is None or len(sat) < 2:
+        return np.zeros(0, int)
+    rise = (~sat[:-1]) & sat[1:]
+    return np.unique(np.nonzero(rise)[0] + 1)
+
+
+def _anchor_near(event: int, H: int, T: int, stride: int, rng, offset: int | None = None) -> int | None:
+    """A frame-aligned anchor a with a < event < a + H - 1 and a + H <= T, the event as near
+    `offset` steps into the chunk as the grid allows (any admissible anchor when None)."""
+    lo, hi = max(0, event - H + 2), min(event - 1, T - H)
     cand = [a for a in range(lo, hi + 1) if a % stride == 0]
-    return int(rng.choice(cand)) if cand else None
-
-
-def _onset_anchor(acts, closing: bool, H: int, stride: int, rng) -> tuple[int, int] | None:
-    """A random gripper closing (or opening) onset and a chunk anchor around it, or None."""
-    ons = _onsets(acts, closing=closing)
-    if not len(ons):
+    if not cand:
         return None
-    onset = int(rng.choice(ons))
-    a = _anchor_near(onset, H, len(acts), stride, rng)
-    return None if a is None else (onset, a)
+    if offset is not None:
+        best = min(abs(event - a - offset) for a in cand)
+        cand = [a for a in cand if abs(event - a - offset) <= best + stride]
+    return int(rng.choice(cand))
+
+
+def _event_anchor(events, T: int, H: int, stride: int, rng, offset: int | None = None):
+    """A random event and a chunk anchor around it, or None."""
+    if not len(events):
+        return None
+    order = rng.permutation(len(events))
+    for i in order:
+        a = _anchor_near(int(events[i]), H, T, stride, rng, offset)
+        if a is not None:
+            return int(events[i]), a
+    return None
+
+
+def _onset_anchor(acts, closing: bool, H: int, stride: int, rng, offset: int | None = None):
+    """A random gripper closing (or opening) onset and a chunk anchor around it, or None."""
+    return _event_anchor(_onsets(acts, closing=closing), len(acts), H, stride, rng, offset)
 
 
 def _perturb(kind: str, ep: dict, others: list[dict], a: int, H: int, J: int, stride: int, rng):
-    """-> (anchor, negative actions (H, 7), params) or None when this episode admits none."""
+    """-> (anchor, negative actions (H, 7), params) or None when this episode admits none.
+    `a` is the fallback anchor of types that do not need their event."""
     acts = ep["actions"]
     T = len(acts)
+    seg = max(1, H // J)
     if kind == "segment_shuffle":
         if J < 2:
             return None
+        hit = _event_anchor(_establish_steps(ep), T, H, stride, rng, H // 2) or \
+            _onset_anchor(acts, True, H, stride, rng, H // 4)
+        event = None
+        if hit is not None:
+            event, a = hit
         segs = np.array_split(np.arange(H), J)
         perm = np.arange(J)
         while (perm == np.arange(J)).all():
             perm = rng.permutation(J)
         order = np.concatenate([segs[i] for i in perm])
-        return a, acts[a:a + H][order], {"permutation": perm.tolist()}
+        return a, acts[a:a + H][order], {"permutation": perm.tolist(), "event_step": event}
     if kind == "reversed_approach_grasp":
-        hit = _onset_anchor(acts, True, H, stride, rng)
+        hit = _onset_anchor(acts, True, H, stride, rng, H // 4)
         if hit is None:
             return None
         g, a = hit
         neg = np.concatenate([acts[g:a + H], acts[a:g]])
         return a, neg, {"grasp_onset": g}
     if kind == "release_timing":
-        hit = _onset_anchor(acts, False, H, stride, rng)
+        hit = _onset_anchor(acts, False, H, stride, rng, H // 2)
         if hit is None:
             return None
         r, a = hit
-        span = [d for d in range(-(H // 2), H // 2 + 1) if abs(d) >= 2 and a <= r + d < a + H]
+        span = [d for d in range(-(H // 2), H // 2 + 1) if abs(d) >= max(2, seg) and a <= r + d < a + H]
+        if not span:
+            span = [d for d in range(-(H // 2), H // 2 + 1) if abs(d) >= 2 and a <= r + d < a + H]
         if not span:
             return None
         d = int(rng.choice(span))
@@ -93,26 +154,45 @@ def _perturb(kind: str, ep: dict, others: list[dict], a: int, H: int, J: int, st
         neg[:, GRIP] = acts[src, GRIP]
         return a, neg, {"release_onset": r, "delta": d}
     if kind == "cross_trajectory":
-        pool = [o for o in others if len(o["actions"]) >= H]
-        if pool:
-            o = pool[int(rng.integers(len(pool)))]
-            To = len(o["actions"])
-            ao = int(np.clip(round(a / max(T, 1) * To), 0, To - H))
-        else:  # single trajectory: the same one, far enough away
-            o = ep
-            cand = [s for s in range(0, T - H + 1) if abs(s - a) >= H]
-            if not cand:
-                return None
-            ao = int(rng.choice(cand))
-        return a, o["actions"][ao:ao + H].copy(), {"source_episode": o["index"], "source_step": ao}
+        hit = _event_anchor(_establish_steps(ep), T, H, stride, rng, H // 2)
+        event = None
+        if hit is not None:
+            event, a = hit
+        if a + H > T:
+            return None
+        # another trajectory's chunk, inside its valid windows (never injected deviation steps)
+        pool = [(o, st) for o in others if len(st := _valid_starts(o, H))]
+        cands = []
+        for _ in range(N_CROSS_CANDIDATES):
+            if pool:
+                o, st = pool[int(rng.integers(len(pool)))]
+                ao = int(rng.choice(st))
+            else:  # single trajectory: the same one, far enough away
+                o = ep
+                far = [s for s in range(0, T - H + 1) if abs(s - a) >= H]
+                if not far:
+                    return None
+                ao = int(rng.choice(far))
+            cands.append((o, ao))
+        net = acts[a:a + H, :3].sum(0)
+        o, ao = max(cands, key=lambda c: float(np.linalg.norm(c[0]["actions"][c[1]:c[1] + H, :3].sum(0) - net)))
+        return a, o["actions"][ao:ao + H].copy(), {"source_episode": o["index"], "source_step": ao,
+                                                    "event_step": event}
     raise ValueError(f"unknown negative type {kind!r}")
 
 
-def _execute(env, reader: SignalReader, state: np.ndarray, actions: np.ndarray, gripper=None):
-    set_state(env, state)
-    if gripper is not None:  # robosuite's gripper controller state lives outside MuJoCo's
-        inner = env.env if hasattr(env, "env") else env
-        inner.robots[0].gripper.current_action = np.array(gripper, dtype=np.float64)
+def _valid_starts(ep: dict, H: int) -> np.ndarray:
+    """Steps s where [s, s + H) lies inside one of the episode's valid windows."""
+    T = len(ep["actions"])
+    wins = ep.get("windows")
+    wins = [(0, 0, T)] if wins is None else wins
+    return np.unique(np.concatenate([np.arange(st, en - H + 1) for _, st, en in wins if en - st >= H]
+                                    or [np.zeros(0, int)])).astype(int)
+
+
+def _execute(env, reader: SignalReader, state: np.ndarray, actions: np.ndarray, ctrl=None, warm=None):
+    """Run `actions` from a stored state (with its controller state and warm start)."""
+    restore_state(env, state, ctrl, warm)
     frames, states = [], []
     for act in actions:
         env.step(act)
@@ -121,20 +201,48 @@ def _execute(env, reader: SignalReader, state: np.ndarray, actions: np.ndarray, 
     return frames, np.array(states)
 
 
+def _goal_dist(sig: EpisodeSignals, idx: np.ndarray) -> np.ndarray:
+    d = np.linalg.norm(sig.target_pos[idx] - sig.goal_pos[idx], axis=-1)
+    return np.nan_to_num(d, nan=0.0)
+
+
 def _outcome(spec, prefix: dict, frames, a: int, bounds: list[int]) -> dict:
+    """Labels of the stored prefix [0, a] + executed steps, at the J boundaries."""
     new = EpisodeSignals.stack(frames)
     sig = EpisodeSignals(**{k: np.concatenate([prefix[k][: a + 1], getattr(new, k)])
                             for k in prefix if k != "predicate_mask"})
-    lab = label_episode(spec, sig)
+    lab = label_episode(spec, sig).arrays()
     idx = np.array([a + b for b in bounds])
-    return dict(
-        predicate=lab.predicate[idx].astype(np.float32), predicate_mask=lab.predicate_mask[idx].astype(np.float32),
-        contact=lab.contact[idx].astype(np.float32), contact_mask=lab.contact_mask[idx].astype(np.float32),
-        grasp=lab.grasp[idx].astype(np.float32), grasp_mask=lab.grasp_mask[idx].astype(np.float32),
-        phase=lab.phase[idx].astype(np.int64), phase_mask=lab.phase_mask[idx].astype(np.float32),
-        conjunction=lab.conjunction[idx].astype(np.float32),
-        conjunction_mask=lab.conjunction_mask[idx].astype(np.float32),
-    )
+    prev = np.r_[a, idx[:-1]]
+    out = {}
+    for k in OUTCOME_SCALAR + OUTCOME_LEAF:
+        v, m = lab[k], lab.get(f"{k}_mask", np.ones_like(lab[k], bool))
+        if k in _AGG:
+            out[k] = np.stack([_AGG[k](v[p + 1:i + 1], axis=0) for p, i in zip(prev, idx)])
+            out[f"{k}_mask"] = np.stack([m[p + 1:i + 1].all(0) for p, i in zip(prev, idx)])
+        else:
+            out[k], out[f"{k}_mask"] = v[idx], m[idx]
+        dt = np.int64 if k in ("phase", "fixture_state") else np.float32
+        out[k] = out[k].astype(dt)
+        out[f"{k}_mask"] = out[f"{k}_mask"].astype(np.float32)
+    out["goal_dist"] = _goal_dist(sig, idx).astype(np.float32)
+    return out
+
+
+def compare_outcomes(po: dict, no: dict) -> list[str]:
+    """What a chunk changed: the outcome components that differ at some boundary."""
+    diff = []
+    for k in ("contact", "grasp", "predicate", "fixture_state"):
+        m = (po[f"{k}_mask"] > 0) & (no[f"{k}_mask"] > 0)
+        if (po[k][m] != no[k][m]).any():
+            diff.append(k)
+    fj = (po["fixture_joint_mask"] > 0) & (no["fixture_joint_mask"] > 0)
+    if (np.abs(po["fixture_joint"][fj] - no["fixture_joint"][fj]) > JOINT_TOL).any():
+        diff.append("fixture_joint")
+    rel = (po["goal_dist"] > 0) & (no["goal_dist"] > 0)
+    if (np.abs(po["goal_dist"][rel] - no["goal_dist"][rel]) > DIST_TOL).any():
+        diff.append("goal_distance")
+    return diff
 
 
 def _window_of(windows, a: int, H: int):
@@ -147,10 +255,11 @@ def make_task_negatives(env, spec: TaskSpec, episodes: list[dict], cfg, stride: 
     """Negatives of every episode of one task.
 
     episodes: dicts with index, seed, states (T+1, S), actions (T, 7), signals (the
-    EpisodeSignals fields at control rate, T+1 rows), optionally gripper (T+1, 2)
-    controller states (restored with each stored state) and windows [(window
-    index, start step, end step)] where anchors may lie (default: the whole episode,
-    window 0); a chunk must lie inside one window. cfg: manifest NegativeConfig.
+    EpisodeSignals fields at control rate, T+1 rows), optionally scene (body_pos,
+    body_quat of the episode's model), ctrl (T+1, CTRL_DIM) and warm (T+1, nv) replay
+    state (`srwm.labeling.sim.scene`; older caches: gripper (T+1, 2)), and windows
+    [(window index, start step, end step)] where anchors may lie (default: the whole
+    episode, window 0); a chunk must lie inside one window. cfg: manifest NegativeConfig.
     """
     H, J = cfg.chunk, cfg.segments
     bounds = [int(round(H * (j + 1) / J)) for j in range(J)]
@@ -165,9 +274,12 @@ def make_task_negatives(env, spec: TaskSpec, episodes: list[dict], cfg, stride: 
                      if f * stride + H <= T and _window_of(windows, f * stride, H)]
         if not frames_ok:
             continue
+        if ep.get("scene") is not None:  # execute in this episode's own scene
+            set_model_scene(env, ep["scene"]["body_pos"], ep["scene"]["body_quat"])
         others = [o for o in episodes if o is not ep]
         for ti, kind in enumerate(cfg.types):
             rng = np.random.default_rng([seed, ep["index"], ti])
+            seen = set()
             for n in range(cfg.anchors_per_episode):
                 a0 = int(rng.choice(frames_ok))
                 got = _perturb(kind, ep, others, a0, H, J, stride, rng)
@@ -175,8 +287,9 @@ def make_task_negatives(env, spec: TaskSpec, episodes: list[dict], cfg, stride: 
                     break
                 a, neg, params = got
                 win = _window_of(windows, a, H)
-                if win is None or a % stride:
-                    continue  # the perturbation's own anchor left the valid windows
+                if win is None or a % stride or (a, json.dumps(params)) in seen:
+                    continue  # outside the valid windows, or a duplicate of a negative made already
+                seen.add((a, json.dumps(params)))
                 pos = ep["actions"][a:a + H]
                 row = dict(episode=int(ep["index"]), window=int(win[0]), type=kind, anchor_step=int(a),
                            anchor_frame=int(a // stride), stride=int(stride),
@@ -184,24 +297,38 @@ def make_task_negatives(env, spec: TaskSpec, episodes: list[dict], cfg, stride: 
                            actions=neg.astype(np.float32).reshape(-1).tolist(),
                            positive_actions=pos.astype(np.float32).reshape(-1).tolist(), executed=bool(cfg.execute))
                 if cfg.execute:
-                    g = None if ep.get("gripper") is None else ep["gripper"][a]
-                    pf, ps = _execute(env, reader, ep["states"][a], pos, g)
-                    nf, _ = _execute(env, reader, ep["states"][a], neg, g)
+                    c = ep["ctrl"][a] if ep.get("ctrl") is not None else None
+                    w = ep["warm"][a] if ep.get("warm") is not None else None
+                    if c is None and ep.get("gripper") is not None:  # older caches: the gripper ramp only
+                        _set_gripper(env, ep["gripper"][a])
+                    pf, ps = _execute(env, reader, ep["states"][a], pos, c, w)
+                    nq = reader.env.sim.model.nq
+                    # how exactly a stored state replays: qpos of the executed positive vs stored
+                    row["replay_error"] = float(np.abs(ps[-1][1:1 + nq] - ep["states"][a + H][1:1 + nq]).max())
+                    if row["replay_error"] > REPLAY_TOL:
+                        row["dropped"] = f"replay_error {row['replay_error']:.2e} > {REPLAY_TOL:g}"
+                        rows.append(row)
+                        continue
+                    if ep.get("gripper") is not None and c is None:
+                        _set_gripper(env, ep["gripper"][a])
+                    nf, _ = _execute(env, reader, ep["states"][a], neg, c, w)
                     po = _outcome(spec, ep["signals"], pf, a, bounds)
                     no = _outcome(spec, ep["signals"], nf, a, bounds)
-                    for k, v in po.items():
-                        row[f"pos_{k}"] = _pad(v, L, max_leaves).reshape(-1).tolist()
-                    for k, v in no.items():
-                        row[f"neg_{k}"] = _pad(v, L, max_leaves).reshape(-1).tolist()
-                    m = no["predicate_mask"][-1].astype(bool) & po["predicate_mask"][-1].astype(bool)
-                    row["same_outcome"] = bool((no["predicate"][-1][m] == po["predicate"][-1][m]).all())
+                    for tag, o in (("pos", po), ("neg", no)):
+                        for k, v in o.items():
+                            row[f"{tag}_{k}"] = _pad(v, L, max_leaves).reshape(-1).tolist()
+                    diff = compare_outcomes(po, no)
+                    row["same_outcome"] = not diff
+                    row["outcome_diff"] = ",".join(diff)
                     row["neg_success"] = bool(no["conjunction"][-1] > 0)
                     row["pos_success"] = bool(po["conjunction"][-1] > 0)
-                    # how exactly a stored state replays: qpos of the executed positive vs stored
-                    nq = reader.env.sim.model.nq
-                    row["replay_error"] = float(np.abs(ps[-1][1:1 + nq] - ep["states"][a + H][1:1 + nq]).max())
                 rows.append(row)
     return rows
+
+
+def _set_gripper(env, g) -> None:
+    inner = env.env if hasattr(env, "env") else env
+    inner.robots[0].gripper.current_action = np.array(g, dtype=np.float64)
 
 
 def _pad(v: np.ndarray, L: int, max_leaves: int) -> np.ndarray:
@@ -224,29 +351,41 @@ def write_table(rows: list[dict], path: Path) -> None:
     tmp.replace(path)
 
 
-def merge_tables(paths, episode_map: dict, out: Path) -> int:
+def merge_tables(paths, episode_map: dict, out: Path) -> dict:
     """Concatenate per-task tables, mapping (builder episode, window) to the dataset episode
-    and making anchors relative to it.
+    and making anchors relative to it; rows marked `dropped` (replay error) are left out.
 
     episode_map: (builder episode, window index) -> (dataset episode, its first frame in
-    the source episode). `source_anchor_step` keeps the step in the source rollout."""
+    the source episode). `source_anchor_step` keeps the step in the source rollout.
+    -> counts: {"kept": n, "dropped_replay": {type: n}, "executed": {type: n},
+    "outcome_differs": {type: n}}."""
     import pyarrow.parquet as pq
 
     rows = []
+    counts = {"kept": 0, "dropped_replay": {}, "executed": {}, "outcome_differs": {}}
     for p in paths:
         for r in pq.read_table(p).to_pylist():
             got = episode_map.get((r["episode"], r.get("window", 0)))
             if got is None:
                 continue
+            if r.get("dropped"):
+                counts["dropped_replay"][r["type"]] = counts["dropped_replay"].get(r["type"], 0) + 1
+                continue
             de, fs = got
-            rel = {k: v for k, v in r.items() if k != "episode"}
+            rel = {k: v for k, v in r.items() if k not in ("episode", "dropped")}
             rel["source_anchor_step"] = r["anchor_step"]
             rel["anchor_frame"] = r["anchor_frame"] - fs
             if fs:
                 rel["anchor_step"] = r["anchor_step"] - fs * r["stride"]
             rows.append({"episode_index": de, **rel})
+            if r.get("executed"):
+                counts["executed"][r["type"]] = counts["executed"].get(r["type"], 0) + 1
+                if r.get("same_outcome") is False:
+                    counts["outcome_differs"][r["type"]] = counts["outcome_differs"].get(r["type"], 0) + 1
     write_table(rows, out)
-    return len(rows)
+    counts["kept"] = len(rows)
+    return counts
 
 
-__all__ = ["make_task_negatives", "write_table", "merge_tables"]
+__all__ = ["make_task_negatives", "compare_outcomes", "write_table", "merge_tables", "OUTCOME_SCALAR", "OUTCOME_LEAF",
+           "DIST_TOL"]

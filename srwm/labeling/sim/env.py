@@ -94,6 +94,10 @@ def reset_to(env, state: np.ndarray | None = None, settle: int = SETTLE_STEPS, r
     last observation."""
     obs = None
     if reset:
+        # the Panda gripper's command ramp survives a soft reset (robosuite keeps it on the
+        # gripper model); a fresh env starts it at 0, so a seeded reset must too
+        inner = env.env if hasattr(env, "env") else env
+        inner.robots[0].gripper.current_action = np.zeros_like(inner.robots[0].gripper.current_action)
         env.seed(seed)
         obs = env.reset()
     if state is not None:
@@ -101,6 +105,14 @@ def reset_to(env, state: np.ndarray | None = None, settle: int = SETTLE_STEPS, r
     for _ in range(settle):
         obs, *_ = env.step(NOOP_ACTION)
     return obs
+
+
+def sample_placement(env, seed: int, settle: int = SETTLE_STEPS):
+    """A fresh placement from LIBERO's own sampler: `env.seed(seed); env.reset()` (fixture
+    poses, object poses, fixture joints: all drawn from numpy's global RNG), then `settle`
+    no-op steps. The seed alone determines the result, in soft- and hard-reset envs alike
+    (checked by resetting twice). Returns the last observation."""
+    return reset_to(env, None, settle, reset=True, seed=seed)
 
 
 def set_state(env, state: np.ndarray) -> None:

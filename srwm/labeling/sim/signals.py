@@ -29,6 +29,12 @@ from srwm.labeling.taskspec import TaskSpec
 _ARTICULATED = (2, 3)
 
 FIXTURE_UNKNOWN = -1  # between LIBERO's two thresholds: neither state holds
+# A resting drawer / door / knob sits exactly at its native rest value, where LIBERO's strict
+# "closed" / "off" tests (e.g. SlideCabinet: qpos < 0.0) fail. fixture_state reads closed / off
+# there too when the joint lies within this distance (m or rad) of the native close / off
+# range (`default_close_ranges` / `default_turnoff_ranges`, themselves 0.005 wide), and the
+# frame is flagged (`fixture_rest`); the predicate label keeps LIBERO's strict test.
+FIXTURE_REST_TOL = 0.005
 
 
 @dataclass
@@ -60,6 +66,7 @@ class FrameSignals:
     eef_pos: np.ndarray
     gripper_qpos: np.ndarray
     success: bool
+    fixture_rest: np.ndarray | None = None  # (L,) bool: closed / off only by FIXTURE_REST_TOL
 
 
 def _body_subtree_geoms(model, root_body: int) -> np.ndarray:
@@ -190,6 +197,7 @@ class SignalReader:
         goal_pos = np.full((L, 3), np.nan)
         fix_joint = np.full(L, np.nan)
         fix_state = np.full(L, -2, dtype=np.int8)
+        fix_rest = np.zeros(L, dtype=bool)
         qpos = d.qpos
         for i, leaf in enumerate(self._leaves):
             k = self._goal_kind[i]
@@ -200,6 +208,8 @@ class SignalReader:
             if self._fix_qadr[i] >= 0:
                 fix_joint[i] = qpos[self._fix_qadr[i]]
                 fix_state[i] = self._fixture_state(i, leaf.predicate, qpos)
+                if fix_state[i] == FIXTURE_UNKNOWN and self._at_rest(i, leaf.predicate, qpos):
+                    fix_state[i], fix_rest[i] = 0, True
         return FrameSignals(
             contact=contact, contact_valid=valid, pad_left=pad_l, pad_right=pad_r,
             predicate=pred, satisfied=pred == desired, predicate_mask=self._pred_mask.copy(), target_pos=target_pos, goal_pos=goal_pos,
@@ -207,7 +217,17 @@ class SignalReader:
             eef_pos=d.site_xpos[self.env.robots[0].eef_site_id].copy(),
             gripper_qpos=qpos[self.env.robots[0]._ref_gripper_joint_pos_indexes].copy(),
             success=bool(self._pred_mask.all()) and self.spec.goal.evaluate(list(pred == desired)),
+            fixture_rest=fix_rest,
         )
+
+    def _at_rest(self, i: int, predicate: str, qpos) -> bool:
+        """Every joint of the leaf within FIXTURE_REST_TOL of the native close / off range."""
+        art = self._fix_obj[i].object_properties.get("articulation", {})
+        rng = art.get("default_close_ranges" if predicate in ("open", "close") else "default_turnoff_ranges")
+        if not rng:
+            return False
+        lo, hi = min(rng), max(rng)
+        return all(max(lo - qpos[a], 0.0, qpos[a] - hi) <= FIXTURE_REST_TOL for a in self._fix_jadr[i])
 
     def _fixture_state(self, i: int, predicate: str, qpos) -> int:
         """LIBERO's own thresholds, aggregated over joints as its ObjectState does."""

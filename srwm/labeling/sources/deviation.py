@@ -57,6 +57,8 @@ class DeviationEpisode:
     actions: np.ndarray  # (T, 7)
     states: np.ndarray  # (T+1, S)
     gripper_state: np.ndarray  # (T+1, 2) robosuite gripper controller state (not in the sim state)
+    ctrl: np.ndarray  # (T+1, CTRL_DIM) controller state beside each state (srwm.labeling.sim.scene)
+    warmstart: np.ndarray  # (T+1, nv) MuJoCo's solver warm start beside each state
     dev_start: int
     dev_end: int
     violation_frame: int
@@ -84,9 +86,11 @@ def restore(env, state: np.ndarray, gripper_state: np.ndarray | None = None) -> 
 
 
 def _snapshot(env):
+    """(sim state, (controller state, warm start)) before the next action."""
+    from srwm.labeling.sim.scene import capture_replay
+
     inner = env.env if hasattr(env, "env") else env
-    g = getattr(_gripper(env), "current_action", None)
-    return inner.sim.get_state().flatten().copy(), (np.zeros(2) if g is None else np.array(g, dtype=np.float64))
+    return inner.sim.get_state().flatten().copy(), capture_replay(env)
 
 
 def _distractor(ex: Expert, spec: TaskSpec, name: str | None) -> str | None:
@@ -106,14 +110,16 @@ def run_deviation(env, spec: TaskSpec, dev: Deviation, *, source_episode: str = 
     """Expert prefix -> injected deviation -> violation detection -> re-planned suffix."""
     rng = rng or np.random.default_rng(0)
     ex = Expert(env, spec, config)
-    actions, states, grips, log = [], [], [], []
+    actions, states, reps, log = [], [], [], []
 
     def step(a):
-        s, g = _snapshot(env)
+        s, r = _snapshot(env)
         states.append(s)
-        grips.append(g)
+        reps.append(r)
+        # executed as stored (float32): a replay of the stored actions is then exact
+        a = np.asarray(a, dtype=np.float32).astype(np.float64)
         env.step(a)
-        actions.append(np.asarray(a, dtype=np.float64).copy())
+        actions.append(a)
 
     held = spec.goal_leaves[0].target if spec.goal_leaves else None
 
@@ -187,9 +193,9 @@ def run_deviation(env, spec: TaskSpec, dev: Deviation, *, source_episode: str = 
         if rex.done:
             break
         step(a)
-    s, g = _snapshot(env)
+    s, r = _snapshot(env)
     states.append(s)
-    grips.append(g)
+    reps.append(r)
     success = rex.success()
     log += ex.log + ["-- replan --"] + rex.log
     T = len(actions)
@@ -202,7 +208,8 @@ def run_deviation(env, spec: TaskSpec, dev: Deviation, *, source_episode: str = 
     ]
     return DeviationEpisode(
         source_episode=source_episode, deviation=dev, actions=np.array(actions).reshape(-1, 7),
-        states=np.array(states), gripper_state=np.array(grips), dev_start=dev_start, dev_end=dev_end,
+        states=np.array(states), gripper_state=np.array([c[:2] for c, _ in reps]),
+        ctrl=np.array([c for c, _ in reps]), warmstart=np.array([w for _, w in reps]), dev_start=dev_start, dev_end=dev_end,
         violation_frame=violation_frame, violation=violation, success=success, windows=windows, log=log,
     )
 
