@@ -239,9 +239,16 @@ def train(cfg: TrainConfig, run_dir: str | Path, resume: bool = False, log=print
                     bar.set_postfix(loss=f"{row['total']:.3f}", act=f"{row['act']:.3f}",
                                     sem=f"{row['group.sem']:.3f}", shuf=f"{row['shuf']:.3f}")
                     bar.update(1)
-                if stop.signal:
+                # every rank must stop at the same step (a signal may reach one rank, clocks differ)
+                flags = torch.tensor([stop.signal is not None,
+                                      cfg.max_minutes is not None and time.monotonic() - t0 >= 60 * cfg.max_minutes],
+                                     dtype=torch.float32, device=device)
+                if world > 1:
+                    flags = acc.reduce(flags, reduction="sum")
+                if flags[0] > 0:
                     status = "interrupted"
-                elif cfg.max_minutes is not None and time.monotonic() - t0 >= 60 * cfg.max_minutes:
+                    stop.signal = stop.signal or "a signal on another rank"
+                elif flags[1] > 0:
                     status = "time_limit"
                 if status != "finished" or step >= cfg.max_steps:
                     done = True
