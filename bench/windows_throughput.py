@@ -4,8 +4,8 @@
     python bench/windows_throughput.py --data DATASET [--batch-size 8] [--batches 50] [--steps 5]
 
 Loader: `TrainingWindows` (frames already in the memory-mapped cache; building the cache
-is timed apart) -> `WindowSampler` -> `DataLoader(num_workers=0)` -> `collate_windows`,
-in this one process. Training step: forward + `srwm_objective` + backward + AdamW step of
+is timed apart) -> `WindowSampler` -> `DataLoader` -> `collate_windows`, in this one
+process with one torch thread, as each DataLoader worker runs it. Training step: forward + `srwm_objective` + backward + AdamW step of
 the `cpu` SR-WM on a batch of the same size from that loader (median of `--steps` after
 two warm-up steps, torch's default threads). Target: the loader delivers at least 3
 batches in the time of one training step; exit 1 when missed.
@@ -70,11 +70,14 @@ def main(argv=None) -> int:
                 yield from loader
 
         it = epochs()
+        threads = torch.get_num_threads()
+        torch.set_num_threads(1)  # as in a DataLoader worker process (torch gives each one thread)
         batch = next(it)  # warm-up
         t0 = time.perf_counter()
         for _ in range(args.batches):
             batch = next(it)
         t_loader = (time.perf_counter() - t0) / args.batches
+        torch.set_num_threads(threads)
 
         torch.manual_seed(0)
         model = build_model(mc, "srwm")
@@ -99,11 +102,14 @@ def main(argv=None) -> int:
         t_step = statistics.median(times)
 
     ratio = t_step / t_loader
+    import os
+
+    print(f"machine            {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}")
     ok = ratio >= TARGET
     print(f"dataset            {root} ({len(windows)} windows, {n_frames} frames)")
     print(f"open + frame cache {t_open:.2f} s (decode once at {cfg.image_size} px; later runs only map it)")
     print(f"loader             {t_loader * 1e3:.1f} ms / batch of {b}  = {b / t_loader:.0f} windows/s  "
-          f"({1 / t_loader:.1f} batches/s, 1 process, num_workers=0)")
+          f"({1 / t_loader:.1f} batches/s, 1 process, 1 torch thread as a DataLoader worker has)")
     print(f"train step (cpu)   {t_step * 1e3:.1f} ms (median of {args.steps}; forward + loss + backward + AdamW, "
           f"{torch.get_num_threads()} torch threads)")
     print(f"ratio              {ratio:.1f} loader batches per training step (target >= {TARGET:.0f}): "
