@@ -96,6 +96,7 @@ def test_metric_accumulator_masks_undefined_labels():
         "target_center": torch.full((b, 2, 2), 0.3), "mask.target_center": torch.tensor([[1.0, 0.0], [0.0, 0.0]]),
         "establish": torch.tensor([[[1.0, 0.0], [1.0, 0.0]], [[0.0, 0.0], [0.0, 0.0]]]),
         "mask.establish": torch.tensor([[[1.0, 1.0], [1.0, 0.0]], [[1.0, 0.0], [0.0, 0.0]]]),
+        "preserve": torch.ones(b, j, L), "mask.preserve": torch.zeros(b, j, L),  # nothing defined
         "phase": torch.tensor([[1, 1], [2, 0]]), "mask.phase": torch.tensor([[1.0, 1.0], [0.0, 0.0]]),
     }
     acc = MetricAccumulator(role_names=("target",), num_phases=3)
@@ -105,6 +106,8 @@ def test_metric_accumulator_masks_undefined_labels():
     assert r["n_pairs"] == 3 and r["rank_acc"] == pytest.approx(2 / 3) and r["shuffle_gap"] == pytest.approx(1.3 / 3)
     assert r["binding_acc"] == pytest.approx(0.5)  # row 0 hits its footprint, row 1 misses
     assert r["role_error"] == pytest.approx(float(np.hypot(0.3, 0.3)))  # one defined view
-    assert r["relation_auroc"] == pytest.approx(1.0)  # valid labels only: 2 positives above 2 negatives
+    # establish, valid labels only: 2 positives above 2 negatives; preserve has no valid label
+    assert r["relation_auroc"] == pytest.approx(1.0) and r["relation_auroc_establish"] == pytest.approx(1.0)
+    assert r["relation_auroc_preserve"] is None
     assert r["phase_macro_f1"] == pytest.approx(1.0)  # the masked row 1 labels never count
     assert r["fm_action_error"] is None

@@ -47,6 +47,11 @@ class RunData:
     val_max_windows: int | None
     seed: int
     _epoch: int = 0
+    _val_has_negative: np.ndarray | None = None
+
+    def __post_init__(self):
+        if self.val is not None:
+            self._val_has_negative = np.asarray(self.val.anchor_table()["has_negative"], dtype=bool)
 
     @property
     def vocabulary(self):
@@ -79,8 +84,13 @@ class RunData:
         """A fixed, seeded subset of at most ``val_max_windows`` validation windows, spread over the split."""
         ds = self.val
         if self.val_max_windows is not None and len(ds) > self.val_max_windows:
+            # every window with a registered ranking pair first (they are few), then a seeded sample
             rng = np.random.default_rng(self.seed)
-            ds = Subset(ds, sorted(rng.choice(len(ds), self.val_max_windows, replace=False).tolist()))
+            neg = np.flatnonzero(self._val_has_negative)
+            rest = np.setdiff1d(np.arange(len(ds)), neg)
+            n_rest = max(self.val_max_windows - len(neg), 0)
+            pick = np.concatenate([neg[: self.val_max_windows], rng.choice(rest, min(n_rest, len(rest)), replace=False)])
+            ds = Subset(ds, sorted(pick.tolist()))
         return DataLoader(ds, batch_size=self.batch_size, shuffle=False, collate_fn=collate_windows,
                           num_workers=self.num_workers)
 

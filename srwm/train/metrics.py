@@ -6,8 +6,11 @@
   target / goal footprint (``target_patch`` / ``goal_patch`` > 0), over defined labels;
 * role error: mean Euclidean distance (normalised image coordinates) between the role's
   bound centre and the labelled target / goal centre, over defined views;
-* relation AUROC: predicted establish / preserve probabilities against their valid labels
-  (pooled), Mann-Whitney form of the AUROC (``scipy.stats.rankdata``, ties averaged);
+* relation AUROC: per relation head (establish, preserve) the AUROC of its predicted
+  probability against its valid labels (Mann-Whitney form, ``scipy.stats.rankdata``, ties
+  averaged), then the mean over the heads where both classes occur. Pooling the two heads
+  would reward a constant "preserved = likely, established = unlikely" guess, since the
+  heads' base rates differ;
 * phase macro-F1 over valid phase labels at the boundaries, macro over the phases present
   in the labels;
 * FM action error: mean squared error (normalised action units) of one FM sample with a
@@ -64,8 +67,8 @@ class MetricAccumulator:
     neg: list = field(default_factory=list)
     bind_hits: list = field(default_factory=list)
     role_err: list = field(default_factory=list)
-    rel_p: list = field(default_factory=list)
-    rel_y: list = field(default_factory=list)
+    rel_p: dict = field(default_factory=dict)
+    rel_y: dict = field(default_factory=dict)
     ph_pred: list = field(default_factory=list)
     ph_true: list = field(default_factory=list)
     fm_err: list = field(default_factory=list)
@@ -108,8 +111,8 @@ class MetricAccumulator:
         for key in ("establish", "preserve"):
             if key in labels:
                 m = labels.get(f"mask.{key}", torch.ones_like(labels[key])).bool()
-                self.rel_p.append(torch.sigmoid(h[key][:, 1:].float())[m].cpu())
-                self.rel_y.append(labels[key][m].float().cpu())
+                self.rel_p.setdefault(key, []).append(torch.sigmoid(h[key][:, 1:].float())[m].cpu())
+                self.rel_y.setdefault(key, []).append(labels[key][m].float().cpu())
         if "phase" in labels:
             m = labels.get("mask.phase", torch.ones_like(labels["phase"])).bool()
             self.ph_pred.append(h["phase"][:, 1:].argmax(-1)[m].cpu())
@@ -125,14 +128,16 @@ class MetricAccumulator:
         cat = lambda xs: torch.cat(xs).numpy() if xs else np.zeros(0)  # noqa: E731
         pos, neg = cat(self.pos), cat(self.neg)
         bind, rerr = cat(self.bind_hits), cat(self.role_err)
-        rel_p, rel_y = cat(self.rel_p), cat(self.rel_y)
+        per_head = {k: auroc(cat(self.rel_p[k]), cat(self.rel_y[k])) for k in self.rel_p}
+        defined = [v for v in per_head.values() if v is not None]
         fm = cat(self.fm_err)
         return {
             "rank_acc": float((pos > neg).mean()) if pos.size else None,
             "shuffle_gap": float((pos - neg).mean()) if pos.size else None,
             "binding_acc": float(bind.mean()) if bind.size else None,
             "role_error": float(rerr.mean()) if rerr.size else None,
-            "relation_auroc": auroc(rel_p, rel_y) if rel_p.size else None,
+            "relation_auroc": float(np.mean(defined)) if defined else None,
+            **{f"relation_auroc_{k}": v for k, v in per_head.items()},
             "phase_macro_f1": macro_f1(cat(self.ph_pred), cat(self.ph_true), self.num_phases),
             "fm_action_error": float(fm.mean()) if fm.size else None,
             "n_windows": self.n_windows,
