@@ -63,7 +63,7 @@ def _decode_episode(ds, ep: dict, key: str, rows: slice, timestamps: np.ndarray)
                                      return_uint8=True)
         return frames.permute(0, 2, 3, 1).numpy()
     if feat["dtype"] == "image":
-        imgs = ds.hf_dataset[rows][key]
+        imgs = ds.hf_dataset.with_format(None)[rows][key]  # PIL images, without LeRobot's float transform
         return np.stack([np.asarray(im.convert("RGB")) for im in imgs]).astype(np.uint8)
     raise FrameCacheError(f"{ds.root}: feature {key!r} is a {feat['dtype']!r}, not an image or video")
 

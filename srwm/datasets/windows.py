@@ -41,7 +41,7 @@ import torch
 
 from srwm.datasets.frame_cache import open_frame_cache
 from srwm.model.inputs import CAMERA_KEYS, ModelInputs
-from srwm.model.instruction import InstructionVocabulary
+from srwm.model.instruction import InstructionVocabulary, split_words
 from srwm.model.losses import boxes_to_patch_distribution
 
 log = logging.getLogger(__name__)
@@ -469,6 +469,10 @@ class _Part:
         tasks = ds.meta.tasks
         self.language = {int(r.task_index): str(t) for t, r in tasks.iterrows()}
         self.tokens = {ti: vocab.encode([s], cfg.max_tokens) for ti, s in self.language.items()}
+        for s in self.language.values():
+            if len(split_words(s)) + 1 > cfg.max_tokens:
+                log.warning("%s: instruction %r has %d words + CLS > max_tokens %d: truncated", root, s,
+                            len(split_words(s)), cfg.max_tokens)
         self.records = {r["dataset_episode"]: r for r in meta["episodes"]}
         ep_rows = {int(e["episode_index"]): (int(e["dataset_from_index"]), int(e["dataset_to_index"]))
                    for e in ds.meta.episodes}
