@@ -68,6 +68,7 @@ def test_training_reduces_the_loss_and_writes_logs_curves_records(smoke_dataset,
     assert [r["step"] for r in rows] == list(range(1, STEPS + 1))
     assert {"lewm", "role", "dyn", "contact", "predicate", "preserve", "phase", "fixture", "act", "shuf", "suffix"} <= set(rows[0])
     assert (run / "logs" / "train.csv").read_text().splitlines()[0].startswith("step,epoch,lr,total")
+    assert "rank_acc" in (run / "logs" / "val.csv").read_text().splitlines()[0]
     b = RunLog.rows(run / "logs" / "batches.jsonl")[0]
     assert len(b["pool"]) == 4 and set(b["pool"]) <= {"expert", "deviation", "repair"} and "source_episode" in b
     assert (run / "curves.png").stat().st_size > 1000

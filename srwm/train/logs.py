@@ -4,6 +4,7 @@
     RUN/logs/train.csv          the same rows, fixed columns (the first row's)
     RUN/logs/batches.jsonl      per optimiser step: pools, dataset, episode, frame, source episode of every row
     RUN/logs/val.jsonl          validation metrics (also RUN/validation.validation.parquet via srwm.eval.records)
+    RUN/logs/val.csv            their scalar fields, fixed columns
     RUN/curves.png              training terms and validation metrics against the step
 
 A resumed run first drops rows beyond its resume step, so the logs read as one run.
@@ -25,12 +26,13 @@ class RunLog:
         self.csv = self.dir / "train.csv"
         self.batches = self.dir / "batches.jsonl"
         self.val = self.dir / "val.jsonl"
+        self.val_csv = self.dir / "val.csv"
         if resume_step is not None:
             for p in (self.train, self.batches, self.val):
                 self._truncate(p, resume_step)
             self._rewrite_csv()
         elif any(p.exists() for p in (self.train, self.batches, self.val)):
-            for p in (self.train, self.batches, self.val, self.csv):
+            for p in (self.train, self.batches, self.val, self.csv, self.val_csv):
                 p.unlink(missing_ok=True)
 
     @staticmethod
@@ -45,20 +47,22 @@ class RunLog:
         os.replace(tmp, path)
 
     def _rewrite_csv(self) -> None:
-        rows = self.rows(self.train)
-        self.csv.unlink(missing_ok=True)
-        for r in rows:
-            self._csv_row(r)
+        for src, dst in ((self.train, self.csv), (self.val, self.val_csv)):
+            dst.unlink(missing_ok=True)
+            for r in self.rows(src):
+                self._csv_row(r, dst)
 
-    def _csv_row(self, row: dict) -> None:
-        new = not self.csv.exists()
+    @staticmethod
+    def _csv_row(row: dict, path: Path) -> None:
+        row = {k: v for k, v in row.items() if v is None or isinstance(v, (int, float, str, bool))}
+        new = not path.exists()
         if new:
-            self._columns = list(row)
-        elif not hasattr(self, "_columns"):
-            with open(self.csv) as f:
-                self._columns = next(csv.reader(f))
-        with open(self.csv, "a", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=self._columns, extrasaction="ignore")
+            columns = list(row)
+        else:
+            with open(path) as f:
+                columns = next(csv.reader(f))
+        with open(path, "a", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=columns, extrasaction="ignore")
             if new:
                 w.writeheader()
             w.writerow(row)
@@ -70,13 +74,14 @@ class RunLog:
 
     def log_train(self, row: dict) -> None:
         self._append(self.train, row)
-        self._csv_row(row)
+        self._csv_row(row, self.csv)
 
     def log_batch(self, row: dict) -> None:
         self._append(self.batches, row)
 
     def log_val(self, row: dict) -> None:
         self._append(self.val, row)
+        self._csv_row(row, self.val_csv)
 
     @staticmethod
     def rows(path: Path) -> list[dict]:
