@@ -375,3 +375,14 @@ def test_optional_signals_stack_to_none_when_a_frame_lacks_them():
     for f in frames:
         f.gripper_qpos = np.array([0.04, -0.04])
     assert ev.EpisodeSignals.stack(frames).gripper_qpos.shape == (3, 2)
+
+
+def test_complete_once_the_gripper_has_opened_even_if_a_finger_still_rests_on_the_object():
+    """The episode ends with the gripper wide open but one finger still against the placed
+    object: complete once the opening is over, and it stays complete."""
+    T = 45
+    sig = pick_place_signals(T=T, place_at=28, release_at=T)
+    sig.gripper_qpos = gripper(T, close_at=8, open_at=30)
+    sig.pad_right[32:, 0] = False
+    lab = label_episode(spec_of(ON_PLATE), sig)
+    assert (lab.phase[30:35] == ev.RELEASE).all() and (lab.phase[35:] == ev.COMPLETE).all()

@@ -1,7 +1,7 @@
 """Phases of real scripted-expert rollouts in multi-leaf tasks (issue 14 item 3).
 
 The expert acts in a physics-only LIBERO env from a placement LIBERO's own sampler draws
-under a fixed seed (official init states are for closed-loop testing only); its per-step
+under a recorded seed (official init states are for closed-loop testing only); its per-step
 states are recorded once per task and relabeled through the simulator (`label_states`).
 The checks are physical, read from the simulator's own signals and states: a held object's
 leaf stays active until it is let go of, release comes with the finger gap widening, no
@@ -20,7 +20,7 @@ from srwm.labeling.sim.recorder import label_states
 
 pytestmark = pytest.mark.sim
 
-SEED = 0  # LIBERO's placement sampler seed
+SEEDS = (0, 1, 2)  # LIBERO's placement sampler seeds, tried in order until the expert succeeds
 MIXED_LIBERO_10 = (2, 3, 8, 9)  # goals with an object leaf and a fixture leaf (checked by parsing below)
 
 
@@ -41,9 +41,14 @@ def rollout():
             spec = resolve_fixture_joints(parse_bddl(ref.bddl_path))
             env = make_env(ref.bddl_path, render=False)
             try:
-                reset_to(env, None, reset=True, seed=SEED)
-                ep = run_expert(env, spec, max_steps=900)
-                assert ep.success, f"{suite} task {task}: the expert failed from seed {SEED}: {ep.log}"
+                logs = []
+                for seed in SEEDS:  # the labels are under test here, not the expert (test_expert_sim)
+                    reset_to(env, None, reset=True, seed=seed)
+                    ep = run_expert(env, spec, max_steps=1500)
+                    logs.append(f"seed {seed}: {ep.log}")
+                    if ep.success:
+                        break
+                assert ep.success, f"{suite} task {task}: the expert failed from every seed: {logs}"
                 sig, lab = label_states(env, spec, ep.states)
                 qpos = {}
                 for r, lf in enumerate(spec.goal_leaves):  # the joint of each `In <drawer>` goal, from the states

@@ -356,7 +356,8 @@ def phase_fsm(sig: EpisodeSignals, spec: TaskSpec, sat, conj, grasp, grasp_m, cf
     (`container_signals`): interact / transition of that leaf. Fixture leaf: approach,
     interact (touching its part), transition (its joint moving), release once the desired
     state holds. Complete: the whole goal has held `complete_window` frames and the last
-    release is under way (an object let go of `release_window` frames ago; a fixture at once).
+    release is under way (an object off the gripper `release_window` frames, or released that
+    long and the gap no longer widening; a fixture at once).
     Without `gripper_qpos` the end of a grasp near the goal is the release, and frames where
     the leaf holds while grasped read align but are masked (release cannot be told apart).
     """
@@ -378,6 +379,7 @@ def phase_fsm(sig: EpisodeSignals, spec: TaskSpec, sat, conj, grasp, grasp_m, cf
     last_est, prev, pl = 0, APPROACH, -1
     grasp_pos, carried, off, lost = None, False, 0, 0
     z_held = sep_held = 0.0
+    rel_run = 0  # frames the current release has lasted
     for t in range(T):
         if t and (newly := np.flatnonzero(sat[t] & ~sat[t - 1])).size:
             last_est = int(newly[-1])
@@ -437,9 +439,13 @@ def phase_fsm(sig: EpisodeSignals, spec: TaskSpec, sat, conj, grasp, grasp_m, cf
             ph = TRANSITION
         else:
             ph = INTERACT if c_touch[t, l] else APPROACH
-        let_go_for_good = leaf.kind == "fixture" or off >= cfg.release_window  # a held object may still fall
+        # let go for good: off the object for a while, or the gripper has finished opening (a
+        # fixture at once); a placed object still held may yet be lifted off again
+        let_go_for_good = leaf.kind == "fixture" or prev == COMPLETE or off >= cfg.release_window or \
+            (seen and not widen[t] and rel_run >= cfg.release_window)
         if complete[t] and ph in (RELEASE, COMPLETE) and prev in (RELEASE, COMPLETE) and pl == l and let_go_for_good:
             ph = COMPLETE
+        rel_run = rel_run + 1 if ph == RELEASE and prev == RELEASE and pl == l else int(ph == RELEASE)
         phase[t], active[t] = ph, l
         prev, pl = ph, l
     return phase, defined, active
