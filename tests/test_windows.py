@@ -271,8 +271,10 @@ def test_anchors_keep_deviations_out_of_positives(with_mask_action, tmp_path):
 def test_several_datasets_are_one_window_set(cpu_windows, smoke_dataset):
     two = TrainingWindows([smoke_dataset, smoke_dataset], cpu_windows.cfg, vocabulary=cpu_windows.vocabulary)
     assert len(two) == 2 * len(cpu_windows)
-    tab = two.anchor_table()
-    assert len(np.unique(tab["segments"][:, 0])) == len(two)  # the second copy's segments are its own
+    tab, one = two.anchor_table(), cpu_windows.anchor_table()
+    n = len(cpu_windows)
+    np.testing.assert_array_equal(tab["segments"][n:], tab["segments"][:n])  # a repeated demo: the same segments
+    assert len(np.unique(one["segments"])) > n // 2  # distinct motion: distinct segments
     np.testing.assert_allclose(two.norm_stats["action"]["std"], cpu_windows.norm_stats["action"]["std"], rtol=1e-6)
     last = two[len(two) - 1]
     assert torch.equal(last["inputs"]["actions"], cpu_windows[len(cpu_windows) - 1]["inputs"]["actions"])

@@ -530,19 +530,27 @@ class TrainingWindows(torch.utils.data.Dataset):
     def anchor_table(self) -> dict:
         """Per window: pool, stratum id (task, predicate, phase, fixture event), segment keys (N, J), has_negative."""
         keys, strata, seg, pools, neg = {}, [], [], [], []
-        for k, p in enumerate(self.parts):
-            a = p.anchors
+        seg_ids: dict = {}
+        h0 = (self.cfg.history - 1)
+        for p in self.parts:
+            a, c = p.anchors, p.cols
             for s in a["stratum"]:
                 strata.append(keys.setdefault(s, len(keys)))
-            # a positive segment is (dataset, source rollout, first source frame): overlapping
-            # pool windows of one rollout share it
-            src = a["source_frame"][:, None] + np.arange(self.cfg.num_segments)[None] * p.sf
-            seg.append(np.stack(np.broadcast_arrays(k, a["rollout"][:, None], src), -1))
+            # a segment's identity is its content: the task, the state it starts from and its
+            # control actions (state to 1 mm / mrad, actions to 1e-3). Overlapping pool windows
+            # of one rollout, repeated demonstrations and static stretches share it.
+            for span in a["span"]:
+                row = []
+                for j in range(self.cfg.num_segments):
+                    rows = span[(h0 + j) * p.sf:(h0 + j + 1) * p.sf]
+                    key = (p.language[int(c["task_index"][rows[0]])],
+                           np.round(c["observation.state"][rows[0]], 3).tobytes(),
+                           np.round(c["action.substeps"][rows], 3).tobytes())
+                    row.append(seg_ids.setdefault(key, len(seg_ids)))
+                seg.append(row)
             pools += list(a["pool"])
             neg.append(a["has_negative"])
-        seg = np.concatenate(seg)
-        _, ids = np.unique(seg.reshape(-1, 3), axis=0, return_inverse=True)
-        return dict(pool=np.array(pools), stratum=np.array(strata), segments=ids.reshape(seg.shape[:2]),
+        return dict(pool=np.array(pools), stratum=np.array(strata), segments=np.array(seg, np.int64).reshape(-1, self.cfg.num_segments),
                     has_negative=np.concatenate(neg), strata=list(keys))
 
     def __getitem__(self, i: int) -> dict:
