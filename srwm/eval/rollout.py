@@ -68,11 +68,6 @@ class TaskEnv:
     def close(self) -> None:
         self.env.close()
 
-    def sampled_placement(self, seed: int) -> np.ndarray:
-        """A fresh placement from LIBERO's own sampler under `seed` (validation, never a test init)."""
-        reset_to(self.env, None, settle=0, reset=True, seed=seed)
-        return flat_state(self.env)
-
     def distance_to_official(self, state: np.ndarray) -> float:
         """Smallest L2 distance of a state to any official init state of this task."""
         n = min(len(state), self.init_states.shape[1])
@@ -108,6 +103,7 @@ class RolloutResult:
     states: np.ndarray  # (steps + 1, S) float64 simulator state at control steps 0..steps
     actions: np.ndarray  # (steps, 7) executed
     seeds_first: tuple[int, ...]  # the K candidate noise seeds of replan 0
+    start_state: np.ndarray  # (S,) the placement before the wait steps
     safety: SafetyLayer
     render_s: float
     model_s: float
@@ -163,9 +159,11 @@ class ReplanModel:
         return chunk[0, 0], sel, heads
 
 
-def run_rollout(te: TaskEnv, gen, rule: Rule, init_state: np.ndarray, init_index: int, env_seed: int,
-                st: RolloutSettings, input_hook=None) -> RolloutResult:
-    """Run one rollout of `rule` from `init_state`; `input_hook(ModelInputs)` sees every model input."""
+def run_rollout(te: TaskEnv, gen, rule: Rule, init_state: np.ndarray | None, init_index: int, env_seed: int,
+                st: RolloutSettings, input_hook=None, placement_seed: int | None = None) -> RolloutResult:
+    """Run one rollout of `rule` from an official `init_state` (after a reset seeded with `env_seed`),
+    or, with init_state None, from LIBERO's sampler under `placement_seed` (fixture poses included,
+    as the dataset builder samples them); `input_hook(ModelInputs)` sees every model input."""
     from srwm.eval.diagnostics import effective_count
 
     t_start = time.perf_counter()
@@ -184,7 +182,13 @@ def run_rollout(te: TaskEnv, gen, rule: Rule, init_state: np.ndarray, init_index
     norm = (gen.norm_stats or {}).get("action")
 
     t0 = time.perf_counter()
-    reset_to(env, init_state, settle=0, reset=True, seed=env_seed)
+    if init_state is None:
+        if placement_seed is None:
+            raise ValueError("run_rollout needs an init_state or a placement_seed")
+        reset_to(env, None, settle=0, reset=True, seed=placement_seed)  # = labeling.sim.env.sample_placement
+    else:
+        reset_to(env, init_state, settle=0, reset=True, seed=env_seed)
+    start_state = flat_state(env)
     physics += time.perf_counter() - t0
     need = set(hist.needed_steps(0))
     for w in range(st.wait_steps):  # the no-op wait; history frames before step 0 come from it
@@ -267,7 +271,7 @@ def run_rollout(te: TaskEnv, gen, rule: Rule, init_state: np.ndarray, init_index
         render_mark, physics_mark = obs.render_seconds, physics
         r += 1
     return RolloutResult(success, t, replans, np.asarray(states), np.asarray(actions).reshape(-1, 7),
-                         seeds_first, safety, obs.render_seconds, model_s, physics, time.perf_counter() - t_start)
+                         seeds_first, start_state, safety, obs.render_seconds, model_s, physics, time.perf_counter() - t_start)
 
 
 __all__ = ["RolloutSettings", "TaskEnv", "ReplanLog", "RolloutResult", "run_rollout"]

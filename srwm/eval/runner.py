@@ -149,13 +149,14 @@ def run_group(args) -> list[str]:
                                  wait_steps=p.wait_steps, flow_steps=d.flow_steps, noise_seed=d.noise_seed,
                                  eta=s["eta"] if job.rule.name in REPLAN_RULES else float("-inf"),
                                  max_calls=s["max_calls"], fallback=d.fallback, delta_dup=d.delta_dup)
-            init_state = job_init_state(te, job)
-            res = run_rollout(te, gen, job.rule, init_state, job.init, job.seed, st)
+            sampled = job.init_kind == "sampled"  # then job.init is the placement seed
+            res = run_rollout(te, gen, job.rule, None if sampled else te.init_states[job.init], job.init, job.seed,
+                              st, placement_seed=job.init if sampled else None)
             rec = rollout_record(cfg, job, gen, te, res, st, s, p.mask_condition)
             timings = dict(render_s=res.render_s, model_s=res.model_s, physics_s=res.physics_s, wall_s=res.wall_s,
                            renders=te.observer.renders)
-            if job.init_kind == "sampled":
-                timings["distance_to_official"] = te.distance_to_official(init_state)
+            if sampled:
+                timings["distance_to_official"] = te.distance_to_official(res.start_state)
             write_log(Path(out) / LOGS_SUBDIR / f"{job.key}.npz", job, res, te, timings, gen.config.segment_len)
             if video:
                 from srwm.eval.video import write_video
@@ -169,12 +170,6 @@ def run_group(args) -> list[str]:
         if envs is None:
             te.close()
     return done
-
-
-def job_init_state(te, job: Job) -> np.ndarray:
-    if job.init_kind == "official":
-        return te.init_states[job.init]
-    return te.sampled_placement(job.init)
 
 
 def _render_size_of(gen) -> int:
