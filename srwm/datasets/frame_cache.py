@@ -30,7 +30,7 @@ class FrameCacheError(RuntimeError):
 
 def default_cache_dir(root: Path) -> Path:
     """Beside the dataset (`<parent>/.<name>.frames/`), so the dataset folder itself stays as built."""
-    root = Path(root)
+    root = Path(root).resolve()
     return root.parent / f".{root.name}.frames"
 
 
