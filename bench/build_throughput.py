@@ -18,7 +18,10 @@ baseline  LIBERO's OffScreenRenderEnv with the build's render settings, placed a
 The build does strictly more than the baseline (it plans the expert, labels, executes
 negatives and writes), so the ratio build / baseline frames per second is at most 1: it
 says what the whole labelled dataset costs over the bare pictures. The bench exits 1
-when that ratio is below --target.
+when that ratio (CPU time with --workers 1, wall time otherwise) is below --target
+(default 0.4: the labelled dataset costs at most 2.5x the bare pictures). Measured on
+the smoke manifest, 2 shared cores at load ~13: cpu 0.55, wall 0.11 (wall is what the
+other jobs on the machine left).
 """
 
 from __future__ import annotations
@@ -55,8 +58,11 @@ def baseline(m, actions, episode: dict, init_states, bddl) -> dict:
 
     e = episode["episode"]
     with Clock() as c_env:
+        # the build env's settings: soft resets keep the model (and so the render settings)
         env = OffScreenRenderEnv(bddl_file_name=bddl, camera_heights=m.image_size, camera_widths=m.image_size,
-                                 camera_names=list(m.cameras), use_camera_obs=False, ignore_done=True)
+                                 camera_names=list(m.cameras), use_camera_obs=False, ignore_done=True,
+                                 hard_reset=False)
+        env.reset()
         if m.fast_render:
             disable_shadows_and_reflections(env)
         if e["placement"] == "sampled":
@@ -79,8 +85,9 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--manifest", default=str(ROOT / "data_manifests" / "smoke.toml"))
     ap.add_argument("--workers", type=int, default=1)
-    ap.add_argument("--target", type=float, default=0.25,
-                    help="least build / baseline frames-per-second ratio (exit 1 below it)")
+    ap.add_argument("--target", type=float, default=0.4,
+                    help="least build / baseline frames-per-second ratio, on CPU time with --workers 1 "
+                         "(the machine may be shared), else on wall time (exit 1 below it)")
     args = ap.parse_args(argv)
 
     import numpy as np
@@ -136,10 +143,11 @@ def main(argv=None) -> int:
     print(f"baseline  {base['frames']:5d} frames  wall {b_wall:6.1f} s = {base['frames'] / b_wall:6.2f} frames/s   "
           f"cpu {b_cpu:6.1f} s = {base['frames'] / b_cpu:6.2f} frames/s   "
           f"(env construction {base['env_wall']:.1f} s + {base['steps']} steps rendering both cameras)")
-    ratio = (frames / cb.wall) / (base['frames'] / b_wall)
-    ok = ratio >= args.target
-    print(f"ratio     wall {ratio:.3f}   cpu {(frames / cb.cpu) / (base['frames'] / b_cpu):.3f}   "
-          f"(build / baseline frames per second; target >= {args.target:g}: {'met' if ok else 'MISSED'})")
+    r_wall, r_cpu = (frames / cb.wall) / (base['frames'] / b_wall), (frames / cb.cpu) / (base['frames'] / b_cpu)
+    on = "cpu" if args.workers == 1 else "wall"  # child processes' CPU is not counted here
+    ok = (r_cpu if on == "cpu" else r_wall) >= args.target
+    print(f"ratio     wall {r_wall:.3f}   cpu {r_cpu:.3f}   (build / baseline frames per second; target "
+          f"{on} >= {args.target:g}: {'met' if ok else 'MISSED'})")
     print(f"steady    build source+labels+render {gen_s:6.1f} s = {frames / gen_s:6.2f} frames/s   "
           f"baseline loop {base['loop_wall']:6.1f} s = {base['frames'] / base['loop_wall']:6.2f} frames/s   "
           f"-> {(frames / gen_s) / (base['frames'] / base['loop_wall']):.3f} (wall; no env, negatives or writing)")

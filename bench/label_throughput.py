@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import sys
 import time
 
 import numpy as np
@@ -79,9 +80,12 @@ def main() -> None:
     print(f"task: {args.suite}[{args.task}] {ref.language!r}  leaves={spec.n_leaves}  frames={T}  repeats={args.repeats}")
     print(f"native set_state+forward+_check_success: {t_nat * 1e3:.4f} ms/frame  {1 / t_nat:,.0f} frames/s")
     print(f"srwm full label set:                     {t_srwm * 1e3:.4f} ms/frame  {1 / t_srwm:,.0f} frames/s")
-    print(f"ratio srwm/native per-frame cost: {t_srwm / t_nat:.2f}x  (target <= 3x, >= 1000 frames/s)")
+    ok = t_srwm / t_nat <= 3.0 and 1 / t_srwm >= 1000
+    print(f"ratio srwm/native per-frame cost: {t_srwm / t_nat:.2f}x  (target <= 3x, >= 1000 frames/s: "
+          f"{'met' if ok else 'MISSED'})")
     env.close()
+    return 0 if ok else 1
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -201,10 +201,19 @@ def test_sampled_placement_splits_and_episode_records(smoke):
         for _ in range(2):
             sample_placement(env, 0)
             np.testing.assert_array_equal(flat_state(env), first)
+        # a demo's saved model XML gives the same body poses (what HDF5 demos carry as model_file)
+        from srwm.labeling.sim.scene import body_poses_from_xml
+
+        sc = load_episode_scene(smoke, 0)
+        sample_placement(env, 5)  # another layout in the env first
+        assert np.abs(env.env.sim.model.body_pos - sc.body_pos).max() > 1e-4
+        got = body_poses_from_xml(env, sc.model_xml)
+        np.testing.assert_allclose(got["body_pos"], sc.body_pos, atol=1e-6)  # XML: ~7 significant digits
+        np.testing.assert_allclose(got["body_quat"], sc.body_quat, atol=1e-6)
+        nq = env.env.sim.model.nq
     finally:
         env.close()
     inits = load_init_states(ref)
-    nq = len(first) // 2
     # object poses (free joints after the robot's 9 qpos) differ from every official init by > 1 cm
     assert np.abs(inits[:, 10:1 + nq] - first[10:1 + nq]).max(axis=1).min() > 0.01
 

@@ -104,3 +104,15 @@ def test_sampled_placements_plan_seeds_and_keep_test_inits_apart(tmp_path):
     assert [(e.split, e.placement, e.placement_seed, e.init_index) for e in eps] == \
         [("train", "sampled", 0, None), ("val", "sampled", 7, None)]
     assert all(e.split != "test" for e in eps)  # test inits are recorded, never built
+
+
+def test_deviation_pool_beside_expert_episodes(tmp_path):
+    from srwm.datasets.writer import plan_build
+
+    text = SMOKE + '\n[deviation]\nseeds = [200, 201]\nkinds = ["early_release", "pause"]\n'
+    eps = plan_build(load_manifest(_write(tmp_path, text)))[0].episodes
+    dev = [e for e in eps if e.source == "deviation"]
+    assert [(e.placement, e.placement_seed, e.split) for e in dev] == [("sampled", 200, "train"), ("sampled", 201, "train")]
+    assert [e.variant for e in dev] == [0, 1]  # the deviation kinds cycle over the pool, not the global index
+    with pytest.raises(ManifestError, match="deviation.seeds: seed 7 is also a placement of the other split"):
+        load_manifest(_write(tmp_path, text.replace("val = []", "val = [7]").replace("[200, 201]", "[7]"), "c.toml"))

@@ -38,3 +38,25 @@ def test_mcap_round_trip(tmp_path):
     assert prov["episodes"][1]["success"] is True and prov["episodes"][1]["coverage"] == {"phase": 0.5}
     assert all(isinstance(v, str) for v in flat.values())
     assert EPISODE_TOPIC.startswith("/")
+
+
+def test_build_summary_and_retries_round_trip(tmp_path):
+    """Failed source episodes and retries are counted in the provenance (metadata `srwm.build`)."""
+    from srwm.datasets.writer import build_summary
+
+    m = load_manifest(ROOT / "data_manifests" / "smoke.toml")
+    recs = _records(3)
+    recs[1].update(retries=2, failures=[dict(attempt=0, placement_seed=1, reason="RuntimeError: no grasp"),
+                                        dict(attempt=1, placement_seed=10001, reason="source episode failed")])
+    recs[2].update(dataset_episode=None, dropped="RuntimeError: no grasp", frames=0, steps=0, retries=3,
+                   failures=[dict(attempt=r, reason="RuntimeError: no grasp") for r in range(3)])
+    recs[2]["episode"].update(placement="sampled", placement_seed=20002)
+    build = build_summary(recs, {"kept": 4, "dropped_replay": {"segment_shuffle": 1}})
+    assert build["failed_source_episodes"] == 1 and build["retries"] == 5 and build["retried_then_succeeded"] == 1
+    p = tmp_path / "provenance.mcap"
+    write_provenance(p, m, recs, {"manifest": m.hash()}, build)
+    prov = read_provenance(p)
+    assert prov["metadata"]["srwm.build"]["retries"] == "5"
+    assert prov["metadata"]["srwm.build"]["negatives.dropped_replay.segment_shuffle"] == "1"
+    e = prov["episodes"][2]
+    assert e["dropped"] == "RuntimeError: no grasp" and e["placement_seed"] == 20002 and e["retries"] == 3

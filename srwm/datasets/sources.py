@@ -234,11 +234,15 @@ class HDF5Source:
                                   f"{ep.states.shape[1]} columns, the env of {spec.bddl_path} has {S}")
         if ep.length < 2:
             raise DemoFormatError(path, f"data/{demo}", f"{ep.length} frame(s): nothing to replay")
-        from srwm.labeling.sim.scene import capture_scene
+        from srwm.labeling.sim.scene import body_poses_from_xml, capture_scene, set_model_scene
 
         env.seed(job.seed)
-        env.reset()  # the scene the demo's states are labeled in (recorded, not the demo's own XML)
-        scene = capture_scene(env)
+        env.reset()
+        # the demo's own scene when it stored its model XML (LIBERO / robomimic demos do),
+        # else the seeded reset's: the scene its states are labeled in, stored with them
+        xml = ep.attrs.get("model_file")
+        scene = body_poses_from_xml(env, str(xml)) if xml else capture_scene(env)
+        set_model_scene(env, scene["body_pos"], scene["body_quat"])
         set_state(env, ep.states[-1])
         attrs = {k: v for k, v in ep.attrs.items() if isinstance(v, (str, int, float, bool))}
         yield SourceEpisode(actions=ep.actions[:-1].copy(), states=ep.states.copy(), success=_success(env),

@@ -663,7 +663,7 @@ def build_summary(records: list[dict], negatives: dict) -> dict:
     for r in records:  # one entry per source episode (its windows share the record's episode)
         src.setdefault(r["episode"]["index"], r)
     return dict(source_episodes=len(src),
-                failed_source_episodes=sum(1 for r in src.values() if r.get("dropped") and not r.get("frames")),
+                failed_source_episodes=sum(1 for r in src.values() if r.get("dropped") and not r.get("steps")),
                 retries=sum(r.get("retries", 0) for r in src.values()),
                 retried_then_succeeded=sum(1 for r in src.values() if r.get("retries") and r.get("success")),
                 failure_reasons=sorted({f["reason"] for r in src.values() for f in r.get("failures", [])}),

@@ -28,6 +28,7 @@ rad) on >= 99% of transitions; MuJoCo's Newton solver stops at its own tolerance
 bit-exactness is not promised once contacts change.
 
     capture_scene(env) -> dict          model XML and body poses of the current reset
+    body_poses_from_xml(env, xml)       the same from a demo's saved `model_file`
     capture_replay(env) -> (ctrl, warm) controller state + warm start before the next action
     save_scene / load_episode_scene(dataset_root, episode_index) -> Scene
     apply_scene(env, scene)             write the scene's model into env (same BDDL)
@@ -114,6 +115,27 @@ def set_model_scene(env, body_pos: np.ndarray, body_quat: np.ndarray) -> None:
         raise ValueError(f"scene has {len(body_pos)} bodies, the env's model {m.nbody}: not the same task")
     m.body_pos[:] = body_pos
     m.body_quat[:] = body_quat
+
+
+def body_poses_from_xml(env, xml: str) -> dict:
+    """Body poses of a saved model XML (LIBERO / robomimic demos' `model_file`) written into a
+    copy of env's own: every named body of the XML that the model has gets the XML's `pos`
+    and `quat` (MuJoCo's defaults where absent). Reading the poses, not recompiling, keeps
+    a demo recorded on another machine (other asset paths) usable. MuJoCo writes ~7
+    significant digits, so poses agree to ~1e-6 m (the stored body_pos arrays are exact).
+    -> dict(model_xml, body_pos, body_quat) as `capture_scene` returns."""
+    import xml.etree.ElementTree as ET
+
+    m = _inner(env).sim.model
+    pos, quat = np.array(m.body_pos, np.float64), np.array(m.body_quat, np.float64)
+    names = {m.body(i).name: i for i in range(m.nbody)}
+    for b in ET.fromstring(xml).iter("body"):
+        i = names.get(b.get("name"))
+        if i is None or any(b.get(k) is not None for k in ("euler", "axisangle", "xyaxes", "zaxis")):
+            continue
+        pos[i] = np.array((b.get("pos") or "0 0 0").split(), np.float64)
+        quat[i] = np.array((b.get("quat") or "1 0 0 0").split(), np.float64)
+    return dict(model_xml=xml, body_pos=pos, body_quat=quat / np.linalg.norm(quat, axis=1, keepdims=True))
 
 
 def apply_scene(env, scene: Scene) -> None:
@@ -212,6 +234,6 @@ def make_scene_env(dataset_root: str | Path, scene: Scene, render: bool = False,
     return env
 
 
-__all__ = ["Scene", "REPLAY_TOL", "CTRL_LAYOUT", "CTRL_DIM", "capture_scene", "capture_replay", "set_replay",
+__all__ = ["Scene", "REPLAY_TOL", "CTRL_LAYOUT", "CTRL_DIM", "capture_scene", "body_poses_from_xml", "capture_replay", "set_replay",
            "set_model_scene", "apply_scene", "restore_state", "restore_frame", "scene_path", "save_scene",
            "read_scene", "load_episode_scene", "make_scene_env"]
