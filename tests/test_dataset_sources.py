@@ -77,19 +77,23 @@ def expert_demo(tmp_path_factory):
     from srwm.labeling.sources.expert import solve_task
     from srwm.labeling.sources.hdf5 import episode_from_expert, write_demo_file
 
+    from srwm.labeling.sim.scene import capture_scene
+
     env, spec, bddl, ep = solve_task("libero_spatial", 0, max_steps=300)
+    scene = capture_scene(env)  # the model the demo was recorded in, stored as LIBERO demos do
     env.close()
     assert ep.success
     d = tmp_path_factory.mktemp("demos")
-    demo = episode_from_expert(ep, pool="expert", source_episode="libero_spatial/0/init0")
-    return write_demo_file(d / "spatial0.hdf5", [demo], bddl_path=bddl), ep
+    demo = episode_from_expert(ep, pool="expert", source_episode="libero_spatial/0/init0",
+                               model_file=scene["model_xml"])
+    return write_demo_file(d / "spatial0.hdf5", [demo], bddl_path=bddl), ep, scene
 
 
 def test_hdf5_source_replays_stored_states(tmp_path, expert_demo):
     from srwm.datasets.provenance import read_provenance
     from srwm.datasets.writer import build_dataset
 
-    path, ep = expert_demo
+    path, ep, expert_scene = expert_demo
     m = _manifest(tmp_path, f'\n[hdf5]\npaths = ["{path}"]\n', name="h5", source="hdf5")
     out = build_dataset(m, tmp_path / "h5")
     ds, hf, eps = _dataset(out)
@@ -105,6 +109,10 @@ def test_hdf5_source_replays_stored_states(tmp_path, expert_demo):
     e = eps[0]
     assert e["pool"] == "expert" and e["source_episode"] == "libero_spatial/0/init0"
     assert e["source_info"]["demo"] == "demo_0" and e["success"]
+    from srwm.labeling.sim.scene import load_episode_scene
+
+    # labeled in the demo's own scene (its model_file), not in whatever the build env's reset drew
+    np.testing.assert_allclose(load_episode_scene(out, 0).body_pos, expert_scene["body_pos"], atol=1e-6)
     prov = read_provenance(out / "provenance.mcap")
     assert prov["metadata"]["srwm.provenance"]["hash.hdf5.spatial0.hdf5"]
     assert prov["episodes"][0]["hdf5"] == {"file": str(path), "demo": "demo_0"}
@@ -113,7 +121,7 @@ def test_hdf5_source_replays_stored_states(tmp_path, expert_demo):
 def test_hdf5_of_another_task_fails_before_writing(tmp_path, expert_demo):
     from srwm.datasets.writer import BuildError, build_dataset, staging_dir
 
-    path, _ = expert_demo
+    path, _, _ = expert_demo
     m = _manifest(tmp_path, f'\n[hdf5]\npaths = ["{path}"]\n', name="h5bad", source="hdf5", indices=(1,))
     with pytest.raises(BuildError, match=r"spatial0.hdf5 records BDDL .* which is no task"):
         build_dataset(m, tmp_path / "out")

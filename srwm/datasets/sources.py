@@ -241,10 +241,12 @@ class HDF5Source:
         # the demo's own scene when it stored its model XML (LIBERO / robomimic demos do),
         # else the seeded reset's: the scene its states are labeled in, stored with them
         xml = ep.attrs.get("model_file")
+        xml = xml.decode() if isinstance(xml, bytes) else xml
         scene = body_poses_from_xml(env, str(xml)) if xml else capture_scene(env)
         set_model_scene(env, scene["body_pos"], scene["body_quat"])
         set_state(env, ep.states[-1])
-        attrs = {k: v for k, v in ep.attrs.items() if isinstance(v, (str, int, float, bool))}
+        attrs = {k: v for k, v in ep.attrs.items()  # the model XML lives in the scene file, not the records
+                 if isinstance(v, (str, int, float, bool)) and k != "model_file"}
         yield SourceEpisode(actions=ep.actions[:-1].copy(), states=ep.states.copy(), success=_success(env),
                             pool=str(ep.attrs.get("pool", "hdf5")), scene=scene,
                             info={"file": str(path), "demo": demo, "attrs": attrs,
