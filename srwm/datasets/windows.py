@@ -30,7 +30,6 @@ ranking negative; their states, frames and labels still train the world model an
 
 from __future__ import annotations
 
-import json
 import logging
 from dataclasses import dataclass, fields
 from functools import lru_cache
@@ -40,6 +39,15 @@ import numpy as np
 import torch
 
 from srwm.datasets.frame_cache import open_frame_cache
+# boundary labels and negatives, metadata / splits / statistics: their own modules, re-exported
+# here (every importer reads them from `srwm.datasets.windows`)
+from srwm.datasets.window_labels import (  # noqa: F401
+    NEG_LEAF, NEG_SCALAR, _positive_frames, aggregate_segments, boundary_labels, negative_slots, read_negatives,
+)
+from srwm.datasets.window_meta import (  # noqa: F401
+    LEAF_LABELS, SCALAR_LABELS, WindowError, _ranges, aggregate_norm_stats, check_time_base, episode_stats,
+    read_columns, read_meta, recorded_time_base, split_episodes,
+)
 from srwm.model.inputs import CAMERA_KEYS, ModelInputs
 from srwm.model.instruction import InstructionVocabulary, split_words
 from srwm.model.losses import boxes_to_patch_distribution
@@ -48,10 +56,6 @@ log = logging.getLogger(__name__)
 
 LIBERO_SUITES = ("libero_spatial", "libero_object", "libero_goal", "libero_10", "libero_90")
 POOL_OF_SOURCE = {"expert": "expert", "hdf5": "expert", "deviation": "deviation", "repair": "repair"}
-
-
-class WindowError(ValueError):
-    pass
 
 
 @lru_cache(maxsize=1)
@@ -124,222 +128,7 @@ class WindowBatch:
         return WindowBatch(self.inputs.to(device), {k: v.to(device) for k, v in self.labels.items()}, self.meta)
 
 
-# ------------------------------------------------------------------------------------------------ reading
-SCALAR_LABELS = ("active_leaf", "contact", "grasp", "conjunction", "phase", "phase_valid")
-LEAF_LABELS = ("predicate", "establish", "preserve", "fixture_state", "fixture_joint")
-#: counterfactual outcome keys of every negative slot, (J,) or (J, L) each
-NEG_SCALAR = ("contact", "grasp", "conjunction", "phase", "phase_valid")
-NEG_LEAF = ("predicate", "establish", "preserve", "fixture_state", "fixture_joint")
-
-
-def read_meta(root: Path) -> dict:
-    """meta/info.json, meta/srwm.json, meta/srwm_episodes.jsonl of a built srwm dataset."""
-    m = root / "meta"
-    out = {}
-    for key, name in (("info", "info.json"), ("srwm", "srwm.json")):
-        try:
-            out[key] = json.loads((m / name).read_text())
-        except FileNotFoundError:
-            raise WindowError(f"{root}: no meta/{name} (not an srwm-label dataset?)") from None
-    try:
-        out["episodes"] = [json.loads(l) for l in (m / "srwm_episodes.jsonl").read_text().splitlines() if l.strip()]
-    except FileNotFoundError:
-        raise WindowError(f"{root}: no meta/srwm_episodes.jsonl (not an srwm-label dataset?)") from None
-    if "stride" not in out["srwm"] or "cameras" not in out["srwm"]:
-        raise WindowError(f"{root}: meta/srwm.json records no 'stride' / 'cameras'")
-    return out
-
-
-def recorded_time_base(root: Path, srwm: dict) -> tuple[int, int, str]:
-    """(H, J, where) as the dataset records them: meta/srwm.json, else its negatives table."""
-    for h, j in (("chunk", "segments"), ("chunk_len", "num_segments"), ("H", "J")):
-        for d in (srwm, srwm.get("negatives") if isinstance(srwm.get("negatives"), dict) else {}, srwm.get("time_base") or {}):
-            if h in d and j in d:
-                return int(d[h]), int(d[j]), "meta/srwm.json"
-    neg = root / "negatives.parquet"
-    if neg.exists():
-        import pyarrow.parquet as pq
-
-        t = pq.read_table(neg)
-        if {"chunk", "segments"} <= set(t.column_names) and t.num_rows:
-            pairs = {(int(a), int(b)) for a, b in zip(t.column("chunk").to_pylist(), t.column("segments").to_pylist())}
-            if len(pairs) > 1:
-                raise WindowError(f"{neg}: rows with different chunk/segments {sorted(pairs)}")
-            (h, j), = pairs
-            return h, j, "negatives.parquet"
-    raise WindowError(f"{root}: the dataset records no chunk length H / segment count J "
-                      "(meta/srwm.json 'chunk'/'segments', or negatives.parquet)")
-
-
-def check_time_base(root: Path, meta: dict, cfg: WindowConfig) -> None:
-    h, j, where = recorded_time_base(root, meta["srwm"])
-    if (h, j) != (cfg.chunk_len, cfg.num_segments):
-        raise WindowError(f"{root}: dataset H={h}, J={j} control steps ({where}) != model config "
-                          f"H={cfg.chunk_len}, J={cfg.num_segments}; rebuild the dataset or use a matching config")
-    stride = int(meta["srwm"]["stride"])
-    if cfg.segment_len % stride:
-        raise WindowError(f"{root}: segment of {cfg.segment_len} control steps is not a whole number of "
-                          f"stored frames (stride {stride})")
-    if int(meta["srwm"].get("max_leaves", cfg.max_leaves)) != cfg.max_leaves:
-        raise WindowError(f"{root}: max_leaves {meta['srwm']['max_leaves']} != model config {cfg.max_leaves}")
-
-
-def _ranges(spec) -> list[int]:
-    """LeRobot split value ("0:40", "0:10,20:30" or a list of them) -> episode indices."""
-    out = []
-    for part in ([spec] if isinstance(spec, str) else list(spec)):
-        for r in str(part).split(","):
-            a, _, b = r.strip().partition(":")
-            out += list(range(int(a), int(b))) if b else [int(a)]
-    return out
-
-
-def split_episodes(root: Path, info: dict, split: str) -> list[int]:
-    splits = info.get("splits") or {"train": f"0:{info['total_episodes']}"}
-    try:
-        sets = {k: set(_ranges(v)) for k, v in splits.items()}
-    except ValueError:
-        raise WindowError(f"{root}: meta/info.json splits are not episode ranges: {splits}") from None
-    mine = sets.get(split, set())
-    for k, v in sets.items():
-        if k != split and mine & v:
-            raise WindowError(f"{root}: episodes {sorted(mine & v)[:5]} are in both splits {split!r} and {k!r}")
-    return sorted(mine)
-
-
-def read_columns(root: Path, ds, cams: list[str]) -> dict[str, np.ndarray]:
-    """The frame table's columns a window reads, as numpy ((N, 1) squeezed to (N,))."""
-    names = ["index", "episode_index", "frame_index", "task_index", "observation.state", "action.substeps"]
-    for k in SCALAR_LABELS + LEAF_LABELS:
-        names += [f"label.{k}", f"mask.{k}"]
-    for cam in cams:
-        for role in ("target", "goal"):
-            for g in ("box", "center"):
-                names += [f"label.{role}_{g}.{cam}", f"mask.{role}_{g}.{cam}"]
-    hf = ds.hf_dataset.with_format("numpy")
-    if "mask.action" in hf.column_names:  # optional: older builds mark positives in the episode records
-        names.append("mask.action")
-    missing = [n for n in names if n not in hf.column_names]
-    if missing:
-        raise WindowError(f"{root}: the frame table has no feature {missing[0]!r} (missing: {missing})")
-    out = {}
-    for n in names:
-        v = np.asarray(hf[n])
-        if v.ndim == 2 and v.shape[1] == 1:
-            v = v[:, 0]
-        out[n] = v.astype(np.float32) if v.dtype == np.float64 else v
-    return out
-
-
-def aggregate_segments(v: np.ndarray, m: np.ndarray, rule: str) -> tuple[np.ndarray, np.ndarray]:
-    """Frame labels (J, sf, ...) of each segment's frames -> segment labels (J, ...) and masks (see module docstring).
-
-    any: establish -- an event on any frame; all: phase_valid -- no illegal transition on any
-    frame; hold: preserve -- every defined frame still holds. Undefined frames never decide a 0/1
-    the defined ones do not already decide.
-    """
-    v, m = v > 0.5, m > 0.5
-    if rule == "any":
-        seen = (v & m).any(1)
-        return seen.astype(np.float32), (seen | m.all(1)).astype(np.float32)
-    bad = (~v & m).any(1)
-    if rule == "all":
-        return (~bad).astype(np.float32), (bad | m.all(1)).astype(np.float32)
-    return (~bad & m.any(1)).astype(np.float32), m.any(1).astype(np.float32)
-
-
-def boundary_labels(c: dict, fut: np.ndarray, seg: np.ndarray) -> dict[str, torch.Tensor]:
-    """Labels at the J boundary rows `fut` (J,), events over each segment's rows `seg` (J, sf):
-    (J,) scalar keys, (J, L) per-leaf keys, each with its mask."""
-    out = {}
-    for k in ("contact", "grasp", "conjunction", "phase", "fixture_state", "fixture_joint"):
-        v = c[f"label.{k}"][fut]
-        out[k] = torch.from_numpy(v.astype(np.int64) if k == "phase" else v.astype(np.float32))
-        out[f"mask.{k}"] = torch.from_numpy(c[f"mask.{k}"][fut].astype(np.float32))
-    for k, rule in (("establish", "any"), ("phase_valid", "all"), ("preserve", "hold")):
-        lab, mask = aggregate_segments(c[f"label.{k}"][seg], c[f"mask.{k}"][seg], rule)
-        out[k], out[f"mask.{k}"] = torch.from_numpy(lab), torch.from_numpy(mask)
-    return out
-
-
-def read_negatives(root: Path, cfg: WindowConfig, episodes: list[int]) -> dict:
-    """(episode, anchor frame) -> [negative]: actions (H, 7), rank (outcome differs), executed, outcomes."""
-    path = root / "negatives.parquet"
-    if not path.exists():
-        raise WindowError(f"{root}: no negatives.parquet")
-    import pyarrow.parquet as pq
-
-    rows = pq.read_table(path).to_pylist()
-    want, out = set(episodes), {}
-    J, L, H = cfg.num_segments, cfg.max_leaves, cfg.chunk_len
-    bounds = [cfg.segment_len * (j + 1) for j in range(J)]
-    for r in rows:
-        if r["episode_index"] not in want or r.get("dropped"):
-            continue
-        if list(r["boundaries"]) != bounds:
-            raise WindowError(f"{path}: negative boundaries {r['boundaries']} != the model's {bounds}")
-        executed = bool(r.get("executed"))
-        neg = dict(type=r["type"], actions=np.asarray(r["actions"], np.float32).reshape(H, -1), executed=executed,
-                   rank=executed and r.get("same_outcome") is False, outcome={})
-        for k in NEG_SCALAR + NEG_LEAF:
-            if executed and r.get(f"neg_{k}") is not None and r.get(f"neg_{k}_mask") is not None:
-                shape = (J, L) if k in NEG_LEAF else (J,)
-                neg["outcome"][k] = (np.asarray(r[f"neg_{k}"]).reshape(shape), np.asarray(r[f"neg_{k}_mask"]).reshape(shape))
-        out.setdefault((r["episode_index"], r["anchor_frame"]), []).append(neg)
-    return out
-
-
-def negative_slots(negs: dict, episode: int, frame: int, positive: bool, c: dict, t: int, cfg: WindowConfig):
-    """Nn slots at the anchor -> negative_actions (Nn, H, 7) and the negative labels (see contract 2).
-
-    establish / preserve of a negative are read from its predicate truth at the boundaries
-    (with the anchor frame's as boundary 0): established = false -> true between two
-    boundaries; preserved = still true where true at the previous boundary.
-    """
-    n, J, L = cfg.num_negatives, cfg.num_segments, cfg.max_leaves
-    acts = np.zeros((n, cfg.chunk_len, cfg.action_dim), np.float32)
-    lab = {"mask.negative": np.zeros(n, np.float32), "negative_executed": np.zeros(n, np.float32)}
-    for k in NEG_SCALAR + NEG_LEAF:
-        shape = (n, J, L) if k in NEG_LEAF else (n, J)
-        lab[f"negative.{k}"] = np.zeros(shape, np.int64 if k == "phase" else np.float32)
-        lab[f"mask.negative.{k}"] = np.zeros(shape, np.float32)
-    rows = negs.get((episode, frame), []) if positive else []
-    for s, neg in enumerate(rows[:n]):
-        acts[s] = neg["actions"]
-        lab["mask.negative"][s] = float(neg["rank"])
-        lab["negative_executed"][s] = float(neg["executed"])
-        o = dict(neg["outcome"])
-        for k, (v, m) in o.items():
-            lab[f"negative.{k}"][s] = v
-            lab[f"mask.negative.{k}"][s] = m
-        if "predicate" in o and "establish" not in o:
-            p, m = o["predicate"][0] > 0.5, o["predicate"][1] > 0.5
-            p0 = np.concatenate([(c["label.predicate"][t] > 0.5)[None], p[:-1]])
-            m0 = np.concatenate([(c["mask.predicate"][t] > 0.5)[None], m[:-1]])
-            lab["negative.establish"][s], lab["mask.negative.establish"][s] = ~p0 & p, m0 & m
-            lab["negative.preserve"][s], lab["mask.negative.preserve"][s] = p, p0 & m0 & m
-    out = {k: torch.from_numpy(v) for k, v in lab.items()}
-    return torch.from_numpy(acts), out
-
-
-def _positive_frames(root: Path, c: dict, rec: dict, pool: str, a: int, b: int, stride: int) -> np.ndarray:
-    """(b - a,) 1 where a frame's actions may be a positive: the builder's per-frame `mask.action`,
-    else its positive_frame_start (a repair window's suffix_start); never in a deviation window."""
-    if pool == "deviation":
-        return np.zeros(b - a, np.float32)
-    if "mask.action" in c:
-        return c["mask.action"][a:b].astype(np.float32)
-    first = rec.get("positive_frame_start")
-    if first is None and pool == "repair":
-        w = rec.get("window") or {}
-        if w.get("suffix_start") is None:
-            raise WindowError(f"{root}: repair episode {rec.get('dataset_episode')} records no window.suffix_start")
-        first = -(-(int(w["suffix_start"]) - int(w["frame_start"]) * stride) // stride)
-    out = np.zeros(b - a, np.float32)
-    out[int(first or 0):] = 1
-    return out
-
-
+# ------------------------------------------------------------------------------------------------ anchors
 def anchors(root: Path, cfg: WindowConfig, part, ep_rows: dict) -> dict[str, np.ndarray]:
     """Every frame of the split's episodes that has a full window, with its rows, pool, stratum and masks.
 
@@ -407,39 +196,6 @@ def anchors(root: Path, cfg: WindowConfig, part, ep_rows: dict) -> dict[str, np.
     out["positive"] = out["positive"].astype(bool)
     out["has_negative"] = out["has_negative"].astype(bool)
     return out
-
-
-def episode_stats(root: Path, episodes: list[int]) -> list[dict]:
-    """LeRobot's per-episode statistics (meta/episodes/*.parquet) of the action substeps and state."""
-    import pyarrow.parquet as pq
-
-    want, out = set(episodes), []
-    feats = ("action.substeps", "observation.state")
-    for f in sorted((root / "meta" / "episodes").rglob("*.parquet")):
-        t = pq.read_table(f)
-        for r in t.to_pylist():
-            if r["episode_index"] not in want:
-                continue
-            st = {}
-            for feat in feats:
-                try:
-                    st[feat] = {s: np.asarray(r[f"stats/{feat}/{s}"], np.float64).reshape(-1)
-                                for s in ("min", "max", "mean", "std", "count")}
-                except KeyError:
-                    raise WindowError(f"{f}: no per-episode statistics of {feat!r}") from None
-            out.append(st)
-    if len(out) != len(want):
-        raise WindowError(f"{root}: per-episode statistics found for {len(out)} of {len(want)} episodes")
-    return out
-
-
-def aggregate_norm_stats(parts: list[list[dict]]) -> dict:
-    """Count-weighted statistics over all episodes -> {"action", "observation.state"} of {mean, std, min, max} lists."""
-    from lerobot.datasets.compute_stats import aggregate_stats
-
-    agg = aggregate_stats([s for p in parts for s in p])
-    return {name: {s: [float(x) for x in agg[feat][s]] for s in ("mean", "std", "min", "max")}
-            for name, feat in (("action", "action.substeps"), ("observation.state", "observation.state"))}
 
 
 # ------------------------------------------------------------------------------------------------ dataset
