@@ -9,9 +9,14 @@ Stages, all under a staging folder beside the output (`.<name>.partial/`):
    cameras are rendered only at the dataset fps from restored states, and hard
    negatives are executed from stored states. Each episode lands atomically in
    `cache/` as one .npz, each task's negatives as one .parquet: `--resume` reuses them.
+   Episodes start from LIBERO's sampler under their seed (or an official init state);
+   a failed or raising source episode is retried under the next seed and recorded,
+   never written as a positive. Negatives run in their own episode's scene.
 2. write: `LeRobotDataset.create / add_frame / save_episode / finalize` into
-   `staging/dataset`, plus `negatives.parquet`, `meta/srwm_*.json(l)` and
-   `provenance.mcap`.
+   `staging/dataset`, train episodes first, then val (`info.json` `splits`), plus
+   `negatives.parquet`, `meta/srwm_*.json(l)`, one scene file per episode
+   (`meta/srwm_scenes/`, see `srwm.labeling.sim.scene`) and `provenance.mcap`;
+   `stats.json` keeps continuous features only.
 3. rename `staging/dataset` -> the output path. Until then nothing exists there.
 """
 
