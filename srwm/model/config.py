@@ -194,7 +194,7 @@ def cpu_config() -> ModelConfig:
             dropout=0.0,
         ),
         entity=EntityConfig(num_entities=6, iterations=2, heads=2, mlp_ratio=2.0, motion_dim=16),
-        instruction=InstructionConfig(vocab_size=256, max_tokens=16, depth=1, heads=2),
+        instruction=InstructionConfig(vocab_size=256, max_tokens=24, depth=1, heads=2),
         dynamics=DynamicsConfig(action_encoder_depth=1, depth=1, heads=2, mlp_ratio=2.0),
         flow=FlowConfig(width=64, depth=2, heads=2, mlp_ratio=2.0, sample_steps=5),
         heads=HeadsConfig(readout_heads=2, hidden=64, selector_hidden=64, stage_dim=16),
