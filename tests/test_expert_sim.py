@@ -25,6 +25,10 @@ GOAL_FORMS = [
     ("libero_10", 5, 3, "in desk caddy", None, False),
     # the heating region is closed above: in sideways through the open door, then shut it
     ("libero_10", 9, 0, "in microwave (side entry) then close it", "side entry", True),
+    # a microwave that starts shut: pulled open by its handle, then pushed open from inside
+    ("libero_90", 35, 0, "open a closed hinged door", None, True),
+    # a stove that starts on: the knob's whole face stalls, its lever alone turns it off
+    ("libero_90", 39, 0, "turn off stove", "pushing its lever", True),
 ]
 
 
@@ -81,5 +85,59 @@ def test_side_entry_only_into_regions_closed_above(suite, task_id, closed):
         goals = [lf.goal for lf in ex.spec.goal_leaves if lf.predicate == "in"]
         assert goals
         assert all((ex.closed_above(g) is not None) == closed for g in goals)
+    finally:
+        env.close()
+
+
+@pytest.mark.sim
+def test_recheck_redoes_a_leaf_a_later_skill_undid(tmp_path):
+    """A real libero_goal scene with the goal (Close middle drawer) (In bowl middle drawer), run
+    in BDDL order: the close holds at once (or is done first), the in-leaf's implicit open undoes
+    it, and only the re-check after the place shuts the drawer again."""
+    from srwm.labeling.sources.env import make_env, reset_to, task_bddl, task_init_states
+    from srwm.labeling.sources.expert import ExpertConfig, load_spec, plan_order, run_expert
+
+    src, _ = task_bddl("libero_goal", 3)
+    text = open(src).read()
+    region = "wooden_cabinet_1_middle_region"
+    goal = f"(:goal\n    (And (Close {region}) (In akita_black_bowl_1 {region}))\n  )\n\n)\n"
+    path = tmp_path / "close_then_in_middle_drawer.bddl"
+    path.write_text(text[:text.index("(:goal")] + goal)
+    spec = load_spec(str(path))
+    cfg = ExpertConfig(order_leaves=False)
+    assert [s.kind for s in plan_order(spec, ordered=False)] == ["close", "open", "pick_place"]
+    env = make_env(str(path))
+    try:
+        reset_to(env, task_init_states("libero_goal", 3)[0])
+        ep = run_expert(env, spec, config=cfg, record_states=False)
+        assert ep.success, ep.log
+        assert any(m.startswith(f"redo close({region}") for m in ep.log), ep.log
+        assert all(env.env._eval_predicate([lf.predicate, *lf.args]) for lf in spec.goal_leaves)
+    finally:
+        env.close()
+
+
+@pytest.mark.sim
+def test_failures_raise_one_error_with_the_reason_and_the_partial_episode():
+    import dataclasses
+
+    from srwm.labeling.sources.env import make_env, reset_to, task_bddl, task_init_states
+    from srwm.labeling.sources.expert import ExpertConfig, LeafFailed, load_spec, run_expert
+
+    path, _ = task_bddl("libero_goal", 7)
+    spec = load_spec(path)
+    env = make_env(path)
+    try:
+        reset_to(env, task_init_states("libero_goal", 7)[0])
+        # a skill that gets no attempt: the step fails, the reason names it
+        with pytest.raises(LeafFailed, match=r"turnon\(flat_stove_1 -> on\) not achieved after 0 attempts") as err:
+            run_expert(env, spec, config=ExpertConfig(max_attempts=0), record_states=True)
+        ep = err.value.episode
+        assert not ep.success and ep.states.shape[0] == ep.length + 1 and ep.actions.shape == (ep.length, 7)
+        # a leaf kind the expert has no skill for
+        bad = dataclasses.replace(spec, goal_leaves=(dataclasses.replace(spec.goal_leaves[0], predicate="up",
+                                                                          kind="unary"),))
+        with pytest.raises(LeafFailed, match="unsupported leaf up"):
+            run_expert(env, bad)
     finally:
         env.close()

@@ -35,6 +35,8 @@ class ExpertConfig:
     max_steps: int = 1500
     settle_max_steps: int = 60  # wait for dropped objects to come to rest at most this long
     settle_speed: float = 0.02  # m/s: "at rest"
+    order_leaves: bool = True  # order the leaves by their dependencies (False: BDDL order)
+    max_redos: int = 2  # an earlier leaf a later step undid is redone at most this often
     # ---- grasp (skills/grasp.py)
     grasp_width_margin: float = 0.012  # grasped across when narrower than the opening less this
     grasp_depth: float = 0.03  # across the narrow side: fingers this far below the top
@@ -57,6 +59,10 @@ class ExpertConfig:
     range_inset: float = 0.35
     fixture_steps: int = 250  # control steps of one push / sweep at most
     open_tol: float = 0.03  # an implicit open is done within this of its goal joint value
+    knob_raised: float = 0.3  # a knob's lever: its parts above this fraction of the knob's height
+    sweep_stall_steps: int = 40  # a door / knob push that turns it less than 0.005 rad in this many steps gives up
+    door_standoff: float = 0.12  # a door's handle is approached from this far in front
+    door_pull_until: float = 0.6  # rad: a shut door is pulled by its handle this far open at least
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -71,10 +77,15 @@ class ExpertConfig:
             raise ValueError(f"unknown ExpertConfig key(s) {bad}; known: {sorted(names)}")
         out = {}
         for k, v in d.items():
-            typ = int if names[k].type in (int, "int") else float
-            if isinstance(v, bool) or not isinstance(v, (int, float)):
-                raise ValueError(f"ExpertConfig.{k} must be a number, got {v!r}")
-            out[k] = typ(v)
+            typ = str(names[k].type)
+            if typ == "bool":
+                if not isinstance(v, bool):
+                    raise ValueError(f"ExpertConfig.{k} must be true or false, got {v!r}")
+                out[k] = v
+                continue
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or (typ == "int" and v != int(v)):
+                raise ValueError(f"ExpertConfig.{k} must be {'an integer' if typ == 'int' else 'a number'}, got {v!r}")
+            out[k] = int(v) if typ == "int" else float(v)
         return cls(**out)
 
     def canonical_json(self) -> str:

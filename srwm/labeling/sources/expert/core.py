@@ -48,13 +48,14 @@ class Expert(Scene, Control, Fixtures):
         self.cfg = config or ExpertConfig()
         self.robot = self.inner.robots[0]
         self.log: list[str] = []
-        self.steps = self.resolve_implicit(plan_order(spec))
+        self.steps = self.resolve_implicit(plan_order(spec, ordered=self.cfg.order_leaves))
         self.prev = np.zeros(7)
         self.prev[6] = OPEN if self.gripper_opening() > 0.03 else CLOSE
         self.clouds: dict = {}
         self.init_frames()
         self.current: Step | None = None
         self.failed = False
+        self.failure: str | None = None
         self._after_success = 0
         self._gen = self._run()
         self.done = False
@@ -79,27 +80,96 @@ class Expert(Scene, Control, Fixtures):
                 return
             yield from self.hold(1, self.prev[6])
 
+    def _achieve(self, st: Step):
+        """Run the step's skill until its leaf holds, at most `max_attempts` times; LeafFailed
+        (with the last reason) when it still does not."""
+        reason = None
+        for attempt in range(self.cfg.max_attempts):
+            try:
+                if self.step_satisfied(st):
+                    return
+                self.log.append(f"start {st.describe()} (attempt {attempt + 1})")
+                fn = SKILLS.get(st.kind)
+                if fn is None:
+                    raise LeafFailed(f"no skill for {st.kind}")
+                yield from fn(self, st)
+            except LeafFailed as e:
+                reason = str(e)
+                self.log.append(reason)
+        if self.step_satisfied(st):
+            return
+        yield from self.wait_still()  # a released object may still be settling into place
+        if not self.step_satisfied(st):
+            raise LeafFailed(f"{st.describe()} not achieved after {self.cfg.max_attempts} attempts"
+                             + (f": {reason}" if reason else ""))
+
+    def _undone(self, done: list[Step]) -> list[Step]:
+        """Steps already achieved whose leaf no longer holds (a later skill undid it), each with
+        the implicit steps planned right before it that no longer hold either (the drawer a
+        bowl went into, shut again)."""
+        out = []
+        for st in done:
+            if st.leaf is None or self.step_satisfied(st):
+                continue
+            k = self.steps.index(st)
+            pre = []
+            while k > 0 and self.steps[k - 1].implicit:
+                k -= 1
+                if not self.step_satisfied(self.steps[k]):
+                    pre.insert(0, self.steps[k])
+            out += [p for p in pre if p not in out] + [st]
+        return out
+
     def _run(self):
+        """The plan, step by step; after each step the earlier leaves are re-checked and one a
+        later step undid is redone (at most `max_redos` times each)."""
         yield from self.wait_still()
-        for st in self.steps:
-            self.current = st
-            for attempt in range(self.cfg.max_attempts):
+        queue, done, redos = list(self.steps), [], {}
+
+        def redo(undone: list[Step], by: str) -> list[Step]:
+            for u in undone:
+                if u in done:
+                    done.remove(u)
+                if u.leaf is None:  # an implicit step goes with its leaf's redo
+                    continue
+                redos[id(u)] = redos.get(id(u), 0) + 1
+                if redos[id(u)] > self.cfg.max_redos:
+                    raise LeafFailed(f"{u.describe()} undone again after {self.cfg.max_redos} redos (last by {by})")
+                self.log.append(f"redo {u.describe()}: undone by {by}")
+            return undone
+
+        while True:
+            while queue:
+                st = queue.pop(0)
+                self.current = st
                 try:
-                    if self.step_satisfied(st):
-                        break
-                    self.log.append(f"start {st.describe()} (attempt {attempt + 1})")
-                    fn = SKILLS.get(st.kind)
-                    if fn is None:
-                        raise LeafFailed(f"no skill for {st.kind}")
-                    yield from fn(self, st)
-                except LeafFailed as e:
-                    self.log.append(str(e))
-        self.current = None
+                    yield from self._achieve(st)
+                except LeafFailed:
+                    raise
+                except Exception as e:  # a bug or an odd scene inside a skill: still one failure type
+                    raise LeafFailed(f"{st.describe()} crashed: {type(e).__name__}: {e}") from e
+                done.append(st)
+                if st.implicit:  # a precondition of the next step may undo an earlier leaf on purpose
+                    continue
+                undone = redo(self._undone([d for d in done if d is not st]), st.describe())
+                queue = undone + [q for q in queue if q not in undone]
+            self.current = None
+            if self.success():
+                return
+            yield from self.wait_still()
+            if self.success():
+                return
+            queue = redo(self._undone(done), "settling")
+            if not queue:
+                false = [lf for lf in self.spec.goal_leaves if not self.leaf_true(lf)]
+                raise LeafFailed("plan done but the goal is not reached"
+                                 + (f"; false: {', '.join(f'{lf.predicate}({lf.target})' for lf in false)}" if false else ""))
 
     def act(self) -> np.ndarray:
         """Next action. After success, `post_success_steps` hold actions, then done -- as LIBERO's
         own demonstrations end, possibly with the object still in the hand: some regions only
-        count it as placed while held (the caddy compartment's box starts 3 mm above its floor)."""
+        count it as placed while held (the caddy compartment's box starts 3 mm above its floor).
+        A failed plan raises LeafFailed (its message is the reason; `failure` keeps it)."""
         if self.success():
             self._after_success += 1
             if self._after_success > self.cfg.post_success_steps:
@@ -108,10 +178,15 @@ class Expert(Scene, Control, Fixtures):
         self._after_success = 0
         try:
             return next(self._gen)
-        except StopIteration:
+        except StopIteration:  # the plan returns only on success: the goal was reached meanwhile
             self.done = True
             self.failed = not self.success()
             return self.action(self.eef_pos(), None, self.prev[6], self.cfg.v_fine)
+        except LeafFailed as e:
+            self.done = self.failed = True
+            self.failure = str(e)
+            self.log.append(f"failed: {e}")
+            raise
 
     def resolve_implicit(self, steps: list[Step]) -> list[Step]:
         """Bind each implicit open to the articulated part in front of its container;
@@ -142,15 +217,32 @@ class Episode:
 
 def run_expert(env, spec: TaskSpec, *, config: ExpertConfig | None = None, max_steps=None,
                record_states=True, on_step=None) -> Episode:
-    """Roll the expert from the env's current state until done or max_steps."""
+    """Roll the expert from the env's current state until done or max_steps (then the episode
+    is returned unsuccessful, its log saying so). A skill failure or a leaf the expert has no
+    skill for raises LeafFailed, its message the reason and `.episode` the partial Episode."""
     ex = Expert(env, spec, config)
     max_steps = max_steps or ex.cfg.max_steps
     actions, states = [], []
     inner = ex.inner
+
+    def episode() -> Episode:
+        if record_states:
+            states.append(inner.sim.get_state().flatten())
+        return Episode(
+            actions=np.array(actions).reshape(-1, 7), states=np.array(states) if record_states else np.zeros((0,)),
+            success=ex.success(), length=len(actions), log=ex.log,
+        )
+
     for t in range(max_steps):
         if record_states:
             states.append(inner.sim.get_state().flatten())
-        a = ex.act()
+        try:
+            a = ex.act()
+        except LeafFailed as e:
+            if record_states:
+                states.pop()
+            e.episode = episode()
+            raise
         if ex.done:
             if record_states:
                 states.pop()
@@ -159,12 +251,10 @@ def run_expert(env, spec: TaskSpec, *, config: ExpertConfig | None = None, max_s
         actions.append(a)
         if on_step is not None:
             on_step(t, a)
-    if record_states:
-        states.append(inner.sim.get_state().flatten())
-    return Episode(
-        actions=np.array(actions).reshape(-1, 7), states=np.array(states) if record_states else np.zeros((0,)),
-        success=ex.success(), length=len(actions), log=ex.log,
-    )
+    else:
+        if not ex.success():
+            ex.log.append(f"step limit: {max_steps} steps without success (at {ex.current and ex.current.describe()})")
+    return episode()
 
 
 def load_spec(bddl_path: str) -> TaskSpec:

@@ -29,5 +29,10 @@ def actuate(ex, st):
             yield from drawer.push_shut(ex, st, jname, qg, sgn)
     elif state in ("on", "off"):
         yield from knob.turn(ex, st, jname, qg, sgn)
+    elif state == "open" and hinge.is_shut(ex, fobj, jname, q):
+        yield from hinge.pull_open(ex, st, jname, qg, sgn)  # nothing to push from inside yet
+        q = geo.joint_qpos(ex.sim, jname)
+        if sgn * (q - qg) <= 0 and not hinge.is_shut(ex, fobj, jname, q):
+            yield from hinge.sweep(ex, st, jname, qg, sgn)  # the rest of the way from inside
     else:
         yield from hinge.sweep(ex, st, jname, qg, sgn)

@@ -5,14 +5,22 @@ from __future__ import annotations
 import numpy as np
 
 from srwm.labeling.sources import geometry as geo
-from srwm.labeling.sources.expert.config import CLOSE
+from srwm.labeling.sources.expert.config import CLOSE, OPEN
 from srwm.labeling.sources.expert.control import rot
 
 
-def sweep(ex, st, jname, qg, sgn):
-    """Door / knob: push the part's trailing face along its arc about the hinge axis."""
+def is_shut(ex, fobj, jname, q) -> bool:
+    """The door is less than `door_pull_until` open from its closed range: too shut for a
+    hand to get behind it."""
+    art = fobj.object_properties["articulation"]
+    lo, hi = min(art["default_close_ranges"]), max(art["default_close_ranges"])
+    return min(abs(q - lo), abs(q - hi)) < ex.cfg.door_pull_until or lo <= q <= hi
+
+
+def push_band(ex, jname, sgn, pts):
+    """(band of `pts` the push meets: near 0.7 of the part's reach and near its top, their
+    unit push tangents, the push height zc, the radius r)."""
     anchor, axis = geo.joint_axis_world(ex.sim, jname)
-    pts = ex.part_cloud(jname)
     rel = pts - anchor
     along = rel @ axis
     radial = rel - along[:, None] * axis
@@ -26,6 +34,15 @@ def sweep(ex, st, jname, qg, sgn):
         band = pts[np.argsort(np.abs(rad - r) + np.abs(pts[:, 2] - zc))[:8]]
     tang = np.cross(axis * sgn, band - anchor)
     tang /= np.linalg.norm(tang, axis=1, keepdims=True) + 1e-9
+    return band, tang, zc, r
+
+
+def sweep(ex, st, jname, qg, sgn, pts=None):
+    """Door / knob: push the part's trailing face (of `pts`, default the whole part) along its
+    arc about the hinge axis."""
+    anchor, axis = geo.joint_axis_world(ex.sim, jname)
+    pts = ex.part_cloud(jname) if pts is None else pts
+    band, tang, zc, r = push_band(ex, jname, sgn, pts)
     t_mean = tang.mean(0)
     t_mean /= np.linalg.norm(t_mean)
     trail = band[np.argmin(band @ t_mean)]  # the face the push meets first
@@ -38,10 +55,14 @@ def sweep(ex, st, jname, qg, sgn):
     q0 = geo.joint_qpos(ex.sim, jname)
     contact0 = trail - anchor
     lead = min(0.25, 0.03 / max(r, 1e-3))
+    seen = []
     for _ in range(ex.cfg.fixture_steps):
         q = geo.joint_qpos(ex.sim, jname)
         if sgn * (q - qg) > 0:
             break
+        seen.append(q)
+        if len(seen) > ex.cfg.sweep_stall_steps and abs(q - seen.pop(0)) < 0.005:
+            break  # the hand slides past or pushes on nothing that turns
         ang = (q - q0) + sgn * lead
         tgt = anchor + rot(axis, ang) @ contact0
         tgt[2] = zc
@@ -53,3 +74,50 @@ def sweep(ex, st, jname, qg, sgn):
     yield from ex.move(ex.eef_pos() + [0, 0, 0.1], yaw, CLOSE, tol=0.015, max_steps=40)
 
 
+
+
+def pull_open(ex, st, jname, qg, sgn):
+    """Door that starts shut (nothing to push from inside): pinch its handle bar from the
+    front, fingers closing across the bar, and pull it round the hinge -- the hand following
+    the arc and turning with the door -- until open or stalled; let go and back out."""
+    cfg = ex.cfg
+    anchor, axis = geo.joint_axis_world(ex.sim, jname)
+    pts = ex.part_cloud(jname)
+    rel = pts - anchor
+    far = pts[np.argmax(np.linalg.norm(rel - (rel @ axis)[:, None] * axis, axis=1))]  # the free edge
+    u = np.cross(axis * sgn, far - anchor)  # where the free edge goes when the door opens
+    u[2] = 0
+    u /= np.linalg.norm(u)
+    hc, _ = ex.handle(jname, u)
+    closing = np.cross(axis, u)  # across a bar that runs along the hinge
+    R0 = ex.frame_for_near(-u, closing)
+    if ex.gripper_opening() < 0.06:
+        yield from ex.hold(8, OPEN)
+    front = hc + u * cfg.door_standoff
+    eef = ex.eef_pos()
+    z_cruise = max(ex.cruise_z(eef, front), front[2] + 0.05)
+    yield from ex.move([*eef[:2], max(eef[2], z_cruise)], None, OPEN, tol=0.02, max_steps=60)
+    yield from ex.move([*front[:2], max(eef[2], z_cruise)], R0, OPEN, tol=0.015, rot_tol=0.1, max_steps=150)
+    yield from ex.move(front, R0, OPEN, tol=0.008, rot_tol=0.06, max_steps=100)
+    hc, _ = ex.handle(jname, u)
+    yield from ex.move(hc - u * 0.004, R0, OPEN, tol=0.005, max_steps=80, v_max=cfg.v_fine)
+    yield from ex.hold(cfg.grip_steps, CLOSE, R0)
+    q0 = geo.joint_qpos(ex.sim, jname)
+    g0 = ex.eef_pos() - anchor
+    r = float(np.linalg.norm(g0 - (g0 @ axis) * axis))
+    lead = min(0.25, 0.03 / max(r, 1e-3))
+    seen = []
+    for _ in range(cfg.fixture_steps):
+        q = geo.joint_qpos(ex.sim, jname)
+        if sgn * (q - qg) > 0:
+            break
+        seen.append(q)
+        if len(seen) > 30 and abs(q - seen.pop(0)) < 0.01:
+            break  # stalled (slipped off, or the arm at its reach): let the next attempt go on
+        # the hand keeps its heading: the round bar turns in the pinch as the door swings
+        yield ex.action(anchor + rot(axis, (q - q0) + sgn * lead) @ g0, R0, CLOSE, cfg.v_fine)
+    R = R0
+    yield from ex.hold(cfg.release_steps, OPEN, R)
+    yield from ex.move(ex.eef_pos() - R[:, 2] * 0.08, R, OPEN, tol=0.015, max_steps=50)
+    yield from ex.move(ex.eef_pos() + [0, 0, 0.08], ex.current_yaw_safe(), OPEN, tol=0.02, rot_tol=0.15,
+                       max_steps=60)
