@@ -153,3 +153,24 @@ def test_run_configs_parse_and_bad_keys_name_the_file(tmp_path):
     bad.write_text((root / "smoke_random.toml").read_text().replace('calibration = "outputs/eval/smoke_random.calibration.json"\n', ""))
     with pytest.raises(RunConfigError, match="need a calibration file"):
         load_run_config(bad)
+
+
+def test_safety_layer_clips_counts_and_never_bypasses():
+    from srwm.eval.safety import SafetyLayer
+
+    s = SafetyLayer(-np.ones(7), np.ones(7))
+    a = np.zeros((3, 7))
+    a[0, 0], a[1, 6] = 1.5, -2.0
+    out = s.filter(a, 8)
+    assert out.max() <= 1 and out.min() >= -1 and s.clips == 2 and s.events[0].kind == "clip"
+    s.executed(np.r_[np.zeros(6), 1.0])
+    stop = s.on_rejected(16, 4, prior=None)
+    assert stop.shape == (4, 7) and not stop[:, :6].any() and (stop[:, 6] == 1.0).all()  # hold, keep the grasp
+    assert s.fallbacks == 1 and s.safe_stops == 1
+    bad = np.full((2, 7), np.nan)
+    assert np.isfinite(s.filter(bad, 20)).all() and s.events[-1].kind == "nonfinite"
+    prior = np.full((8, 7), 3.0)
+    p = SafetyLayer(-np.ones(7), np.ones(7), fallback="prior")
+    assert (p.on_rejected(0, 4, prior) == 1.0).all() and p.clips == 28  # the prior is clipped too
+    g = SafetyLayer(-np.ones(7), np.ones(7), gripper="sign")
+    assert list(g.filter(np.c_[np.zeros((3, 6)), [-0.3, 0.0, 0.7]], 0)[:, 6]) == [-1.0, 1.0, 1.0]

@@ -32,10 +32,14 @@ class RunDirError(ValueError):
 
 
 def _groups(jobs: list[Job]) -> list[tuple[str, int, list[Job]]]:
+    """Jobs per (checkpoint, task), ordered task-major so that the generators of one task finish
+    together (an interrupted run leaves paired cells, not one generator's tasks)."""
     out: dict[tuple[str, int], list[Job]] = {}
     for j in jobs:
         out.setdefault((j.checkpoint, j.task), []).append(j)
-    return [(ck, t, js) for (ck, t), js in out.items()]
+    order = {ck: i for i, ck in enumerate(dict.fromkeys(j.checkpoint for j in jobs))}
+    keys = sorted(out, key=lambda k: (k[1], order[k[0]]))
+    return [(ck, t, out[(ck, t)]) for ck, t in keys]
 
 
 def _execute(cfg, cal, jobs: list[Job], out: Path, workers: int, video: bool, desc: str, envs=None) -> None:

@@ -72,7 +72,7 @@ class ProtocolConfig:
     cameras: tuple[str, ...] = ("agentview", "robot0_eye_in_hand")
     mask_condition: str = "none"  # oracle / corrupt: simulator segmentation reaches the model (registered)
     mask_corruption: float = 0.3  # corrupt: fraction of mask pixels flipped (seeded)
-    stale_tolerance: float = 0.0  # an observation identical to the previous one is stale
+    gripper: str = "continuous"  # "sign": the executed gripper command is binarised to -1 / +1
 
 
 @dataclass(frozen=True)
@@ -189,6 +189,8 @@ def _validate(c: RunConfig, file: str) -> None:
         bad(f"decision.fallback {d.fallback!r} is not one of {FALLBACKS}")
     if d.prefix_steps < 1:
         bad("decision.prefix_steps must be >= 1")
+    if c.protocol.gripper not in ("continuous", "sign"):
+        bad(f"protocol.gripper {c.protocol.gripper!r} is not 'continuous' or 'sign'")
     if c.protocol.mask_condition not in ("none", "oracle", "corrupt"):
         bad(f"protocol.mask_condition {c.protocol.mask_condition!r} is not one of {MASK_CONDITIONS}")
     needs_cal = {"best_fixed", "full_resampling", "suffix_repair"} & set(d.rules)

@@ -36,6 +36,7 @@ class RolloutSettings:
     max_calls: int = 0  # per replan; 0 = K (no extra calls)
     fallback: str = "safe_stop"
     delta_dup: float = 0.05
+    gripper: str = "continuous"  # or "sign" (see SafetyLayer)
 
 
 @dataclass
@@ -173,7 +174,7 @@ def run_rollout(te: TaskEnv, gen, rule: Rule, init_state: np.ndarray | None, ini
         raise ValueError(f"prefix_steps {st.prefix_steps} > chunk length H={H}")
     max_calls = st.max_calls or st.K
     rm = ReplanModel(gen, st)
-    safety = SafetyLayer.for_env(env, st.fallback)
+    safety = SafetyLayer.for_env(env, st.fallback, st.gripper)
     rng = rule_rng(st.noise_seed, te.task, init_index, env_seed, rule.name if rule.stream is None else f"fixed{rule.stream}")
     hist = History(cfg.history, seg)
     obs = te.observer

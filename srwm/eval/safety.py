@@ -33,12 +33,13 @@ class SafetyLayer:
     safe_stops: int = 0
     stale: int = 0
     last_gripper: float = -1.0  # robosuite: -1 open
+    gripper: str = "continuous"  # registered: "sign" executes the gripper command as -1 / +1 (OpenVLA-style)
 
     @classmethod
-    def for_env(cls, env, fallback: str = "safe_stop") -> "SafetyLayer":
+    def for_env(cls, env, fallback: str = "safe_stop", gripper: str = "continuous") -> "SafetyLayer":
         inner = env.env if hasattr(env, "env") else env
         low, high = inner.action_spec
-        return cls(np.asarray(low, np.float64), np.asarray(high, np.float64), fallback)
+        return cls(np.asarray(low, np.float64), np.asarray(high, np.float64), fallback, gripper=gripper)
 
     def safe_stop(self, n: int) -> np.ndarray:
         """(n, 7): hold position and orientation, keep the last gripper command."""
@@ -59,6 +60,8 @@ class SafetyLayer:
             self.clips += n
             worst = float(np.abs(chunk - out).max())
             self.events.append(SafetyEvent(step, "clip", f"{n} dims clipped, worst excess {worst:.3f}"))
+        if self.gripper == "sign":
+            out[:, -1] = np.where(out[:, -1] >= 0.0, self.high[-1], self.low[-1])
         return out
 
     def on_rejected(self, step: int, n: int, prior: np.ndarray | None) -> np.ndarray:
