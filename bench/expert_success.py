@@ -69,7 +69,6 @@ def main(argv=None) -> int:
 
     from libero.libero import benchmark
 
-    from srwm.labeling.sim.env import sample_placement
     from srwm.labeling.sources.env import make_env, reset_to, task_bddl
     from srwm.labeling.sources.expert import ExpertConfig, LeafFailed, load_spec, run_expert
 
@@ -98,6 +97,8 @@ def main(argv=None) -> int:
                 if kind == "init":
                     reset_to(env, init_states[k])
                 else:
+                    from srwm.labeling.sim.env import sample_placement
+
                     sample_placement(env, k)
                 ep = run_expert(env, spec, config=cfg, max_steps=args.max_steps, record_states=False)
                 ok, length, log = bool(ep.success), ep.length, ep.log

@@ -42,6 +42,7 @@ class ExpertConfig:
     grasp_depth: float = 0.03  # across the narrow side: fingers this far below the top
     tall_height: float = 0.12  # ... taller objects are held this far below the top:
     tall_grasp_depth: float = 0.05
+    across_turn_deg: float = 45.0  # a narrow grasp may turn this far off the short side to clear a neighbour
     rim_inset: float = 0.012  # rim grasp: the pinch this far in from the outer edge
     rim_depth: float = 0.022  # ... and this far below the rim's top
     lift_after_grasp: float = 0.05

@@ -22,7 +22,11 @@ def grasp_plan(ex, name: str):
         p = np.array([*sh.center, max(sh.bottom + 0.015, sh.top - ex.cfg.grasp_depth)])
         if sh.height > ex.cfg.tall_height:
             p[2] = sh.top - ex.cfg.tall_grasp_depth
-        yaw = ex.yaw_for_closing(sh.short_axis)
+        axis = sh.short_axis
+        others = ex.obstacle_points(exclude=(name,))
+        if ex.gripper_hits(p, axis, others):
+            p, axis = clear_across(ex, name, p, others)
+        yaw = ex.yaw_for_closing(axis)
     elif not ex.hollow(name) and (sec := section_grasp(ex, name)) is not None:
         p, d = sec  # a solid object too wide overall: pinch a narrow part (a handle, a neck)
         yaw = ex.yaw_for_closing(d)
@@ -41,6 +45,34 @@ def grasp_plan(ex, name: str):
         _, p, d = best
         yaw = ex.yaw_for_closing(d)
     return p, yaw
+
+
+def clear_across(ex, name: str, p, others):
+    """(grasp point, closing axis) across the narrow side of a small object whose straight
+    grasp would bring the hand into a neighbour (a carton beside a flat box): the closing axis
+    turned up to `across_turn_deg` off the short side, the point slid along the long side,
+    for the fewest hits while the object still fits between the fingers; straight on ties."""
+    sh = ex.shape(name)
+    xy = ex.cloud(ex.body_id(name))[:, :2] - sh.center
+    room = GRIPPER_MAX_OPENING - ex.cfg.grasp_width_margin
+    best = (ex.gripper_hits(p, sh.short_axis, others), 0.0, p, sh.short_axis)
+    slide = max(0.0, 0.5 * sh.length - 0.02)
+    turn = np.radians(ex.cfg.across_turn_deg)
+    for th in np.linspace(-turn, turn, 9):
+        c = np.cos(th) * sh.short_axis + np.sin(th) * sh.long_axis
+        proj = xy @ c
+        if proj.max() - proj.min() > room:
+            continue
+        for sl in np.linspace(-slide, slide, 5):
+            q = np.array([*(sh.center + sl * sh.long_axis), p[2]])
+            hits = ex.gripper_hits(q, c, others)
+            cost = abs(th) + abs(sl) * 10
+            if (hits, cost) < best[:2]:
+                best = (hits, cost, q, c)
+    if best[3] is not sh.short_axis:
+        ex.log.append(f"grasp {name} turned {np.degrees(np.arctan2(best[3] @ sh.long_axis, best[3] @ sh.short_axis)):.0f} deg "
+                      f"clear of a neighbour ({best[0]} hits)")
+    return best[2], best[3]
 
 
 def rim_sides(ex, name: str, ang0: float = 0.0, shift=(0.0, 0.0), n: int = 24):
