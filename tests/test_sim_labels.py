@@ -214,6 +214,7 @@ def test_expert_episode_labels_match_native_and_read_in_order(suite, task, expec
         # pick-and-place: first grasp before any transport, align before release, release before complete
         assert runs[0] == ev.APPROACH and runs[-2:] == [ev.RELEASE, ev.COMPLETE]
         assert runs.index(ev.GRASP) < runs.index(ev.TRANSPORT) < runs.index(ev.ALIGN) < runs.index(ev.RELEASE)
-        assert lab.grasp[lab.phase == ev.TRANSPORT].all()
+        # transport frames whose phase is defined; a rim slipping in the closed hand is masked, not "dropped"
+        assert lab.grasp[(lab.phase == ev.TRANSPORT) & lab.phase_mask].all()
     assert lab.establish.sum() == 1
     env.close()
