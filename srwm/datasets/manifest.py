@@ -11,12 +11,10 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-import tomllib
-import types
-import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from srwm.confio import build_dataclass, read_toml
 from srwm.datasets.schema import CAMERA_KEYS, CONTROL_HZ, NEGATIVE_TYPES, SCHEMA_VERSION, SOURCES
 
 
@@ -159,47 +157,6 @@ class Manifest:
         return [(s, i) for s in ("train", "val") for i in getattr(self.splits, s)]
 
 
-def _build(cls, data: dict, where: str, file: str):
-    if not isinstance(data, dict):
-        raise ManifestError(f"{file}: [{where}] must be a table, got {type(data).__name__}")
-    hints = typing.get_type_hints(cls)
-    names = {f.name for f in dataclasses.fields(cls) if f.name not in ("path", "root")}
-    unknown = sorted(set(data) - names)
-    if unknown:
-        raise ManifestError(f"{file}: unknown key {unknown[0]!r} in [{where}] "
-                            f"(allowed: {', '.join(sorted(names))})")
-    kw = {}
-    for k, v in data.items():
-        kw[k] = _convert(hints[k], v, f"{where}.{k}" if where != "manifest" else k, file)
-    missing = [f.name for f in dataclasses.fields(cls)
-               if f.name not in kw and f.name not in ("path", "root")
-               and f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING]
-    if missing:
-        raise ManifestError(f"{file}: missing required key {missing[0]!r} in [{where}]")
-    return cls(**kw)
-
-
-def _convert(tp, v, where: str, file: str):
-    origin = typing.get_origin(tp)
-    if dataclasses.is_dataclass(tp):
-        return _build(tp, v, where, file)
-    if origin is tuple:
-        (inner, _) = typing.get_args(tp)
-        if not isinstance(v, list):
-            raise ManifestError(f"{file}: {where} must be a list")
-        return tuple(_convert(inner, x, f"{where}[{i}]", file) for i, x in enumerate(v))
-    if origin in (typing.Union, types.UnionType):
-        args = [a for a in typing.get_args(tp) if a is not type(None)]
-        return _convert(args[0], v, where, file)
-    if tp is bool and not isinstance(v, bool) or tp is int and (not isinstance(v, int) or isinstance(v, bool)):
-        raise ManifestError(f"{file}: {where} must be {tp.__name__}, got {v!r}")
-    if tp is float and not isinstance(v, (int, float)):
-        raise ManifestError(f"{file}: {where} must be a number, got {v!r}")
-    if tp is str and not isinstance(v, str):
-        raise ManifestError(f"{file}: {where} must be a string, got {v!r}")
-    return float(v) if tp is float else v
-
-
 def _validate(m: Manifest, file: str) -> None:
     def bad(msg):
         raise ManifestError(f"{file}: {msg}")
@@ -290,13 +247,8 @@ def _validate(m: Manifest, file: str) -> None:
 def load_manifest(path: str | Path) -> Manifest:
     path = Path(path)
     file = str(path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise ManifestError(f"{file}: manifest file not found") from None
-    except tomllib.TOMLDecodeError as e:
-        raise ManifestError(f"{file}: not valid TOML: {e}") from None
-    m = _build(Manifest, data, "manifest", file)
+    data = read_toml(path, "manifest file", ManifestError)
+    m = build_dataclass(Manifest, data, "manifest", file, ManifestError, internal=("path", "root"), top="manifest")
     # relative file paths: relative to the repository root for registered manifests
     # (data_manifests/*.toml), else to the manifest's own folder
     base = path.resolve().parent

@@ -33,6 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
+from srwm.confio import sha256_file
 from srwm.datasets import schema
 from srwm.datasets.manifest import Manifest
 
@@ -675,24 +676,14 @@ def build_summary(records: list[dict], negatives: dict) -> dict:
                 negatives=negatives)
 
 
-def _file_sha256(path: str) -> str:
-    import hashlib
-
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
 def input_hashes(m: Manifest, jobs) -> dict:
     return dict(
-        manifest_file=_file_sha256(m.path) if m.path else None,
+        manifest_file=sha256_file(m.path) if m.path else None,
         manifest=m.hash(),
-        bddl={os.path.basename(j.bddl_path): _file_sha256(j.bddl_path) for j in jobs},
-        init_states={os.path.basename(j.init_states_path): _file_sha256(j.init_states_path) for j in jobs
+        bddl={os.path.basename(j.bddl_path): sha256_file(j.bddl_path) for j in jobs},
+        init_states={os.path.basename(j.init_states_path): sha256_file(j.init_states_path) for j in jobs
                      if j.init_states_path},
-        hdf5={os.path.basename(p): _file_sha256(m.resolve(p)) for p in m.hdf5.paths},
+        hdf5={os.path.basename(p): sha256_file(m.resolve(p)) for p in m.hdf5.paths},
     )
 
 

@@ -19,12 +19,10 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-import tomllib
-import types
-import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from srwm.confio import build_dataclass, read_toml
 from srwm.eval.records import MASK_CONDITIONS, RULES  # the record schema names the rules
 
 #: control steps after the wait steps (OpenVLA / openpi LIBERO evaluation)
@@ -127,41 +125,6 @@ class RunConfig:
 
 # ------------------------------------------------------------------------------------ parsing
 
-def _build(cls, data, where: str, file: str):
-    if not isinstance(data, dict):
-        raise RunConfigError(f"{file}: [{where}] must be a table, got {type(data).__name__}")
-    hints = typing.get_type_hints(cls)
-    internal = ("path", "root") if cls is RunConfig else ()
-    names = {f.name for f in dataclasses.fields(cls) if f.name not in internal}
-    unknown = sorted(set(data) - names)
-    if unknown:
-        raise RunConfigError(f"{file}: unknown key {unknown[0]!r} in [{where}] (allowed: {', '.join(sorted(names))})")
-    kw = {k: _convert(hints[k], v, f"{where}.{k}", file) for k, v in data.items()}
-    missing = [f.name for f in dataclasses.fields(cls) if f.name not in kw and f.name not in internal
-               and f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING]
-    if missing:
-        raise RunConfigError(f"{file}: missing required key {missing[0]!r} in [{where}]")
-    return cls(**kw)
-
-
-def _convert(tp, v, where, file):
-    origin = typing.get_origin(tp)
-    if dataclasses.is_dataclass(tp):
-        return _build(tp, v, where, file)
-    if origin is tuple:
-        inner = typing.get_args(tp)[0]
-        if not isinstance(v, list):
-            raise RunConfigError(f"{file}: {where} must be a list")
-        return tuple(_convert(inner, x, f"{where}[{i}]", file) for i, x in enumerate(v))
-    if origin in (typing.Union, types.UnionType):
-        return _convert([a for a in typing.get_args(tp) if a is not type(None)][0], v, where, file)
-    ok = {bool: isinstance(v, bool), int: isinstance(v, int) and not isinstance(v, bool),
-          float: isinstance(v, (int, float)) and not isinstance(v, bool), str: isinstance(v, str)}
-    if tp in ok and not ok[tp]:
-        raise RunConfigError(f"{file}: {where} must be {tp.__name__}, got {v!r}")
-    return float(v) if tp is float else v
-
-
 def _validate(c: RunConfig, file: str) -> None:
     def bad(msg):
         raise RunConfigError(f"{file}: {msg}")
@@ -202,13 +165,8 @@ def _validate(c: RunConfig, file: str) -> None:
 def load_run_config(path: str | Path) -> RunConfig:
     path = Path(path)
     file = str(path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise RunConfigError(f"{file}: run config not found") from None
-    except tomllib.TOMLDecodeError as e:
-        raise RunConfigError(f"{file}: not valid TOML: {e}") from None
-    cfg = _build(RunConfig, data, "run", file)
+    data = read_toml(path, "run config", RunConfigError)
+    cfg = build_dataclass(RunConfig, data, "run", file, RunConfigError, internal=("path", "root"))
     base = path.resolve().parent
     # registered configs (data_manifests/runs/*.toml) resolve paths from the repository root
     root = base.parents[1] if base.name == "runs" and base.parent.name == "data_manifests" else base

@@ -16,7 +16,6 @@ name and renamed, so a half-written checkpoint never looks like one.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import random
@@ -28,6 +27,7 @@ import numpy as np
 import torch
 from safetensors.torch import load_file, save_file
 
+from srwm.confio import sha256_file
 from srwm.model.config import ModelConfig
 from srwm.model.factory import build_model
 from srwm.model.instruction import InstructionVocabulary
@@ -58,14 +58,6 @@ class LoadedPolicy:
 
 def step_dir(run_dir: Path, step: int) -> Path:
     return Path(run_dir) / CHECKPOINTS / f"{step:06d}"
-
-
-def _sha256_file(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def _write_json(path: Path, obj) -> None:
@@ -264,7 +256,7 @@ def load_policy(path: str | Path, device: str | torch.device = "cpu") -> LoadedP
     model.to(device).eval()
     info = {
         "path": str(pdir),
-        "checkpoint_sha256": _sha256_file(weights),
+        "checkpoint_sha256": sha256_file(weights),
         "data_manifest_hashes": meta.get("data_manifest_hashes", {}),
         "selection": selection,
         "step": meta.get("step"),
@@ -273,4 +265,3 @@ def load_policy(path: str | Path, device: str | torch.device = "cpu") -> LoadedP
     return LoadedPolicy(model, config, meta["variant"], vocab, meta["norm_stats"], info)
 
 
-sha256_file = _sha256_file

@@ -11,10 +11,10 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from srwm.confio import read_toml
 from srwm.model.factory import VARIANTS
 from srwm.model.losses import TABLE4_VARIANTS, LossWeights
 
@@ -131,12 +131,7 @@ def load_train_config(path: str | Path, **overrides) -> TrainConfig:
     """A TOML run file: top-level TrainConfig fields, ``[acceptance]``, ``[loss_weights]``,
     ``[pool_schedule]``. Relative ``data`` paths are taken from the current directory."""
     path = Path(path)
-    try:
-        d = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise FileNotFoundError(f"{path}: no such train config") from None
-    except tomllib.TOMLDecodeError as e:
-        raise ValueError(f"{path}: not valid TOML ({e})") from None
+    d = read_toml(path, "train config")
     d.update({k: v for k, v in overrides.items() if v is not None})
     try:
         return TrainConfig.from_dict(d)

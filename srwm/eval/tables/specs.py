@@ -13,11 +13,12 @@ Kinds:
 
 from __future__ import annotations
 
-import tomllib
+
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from srwm.confio import read_toml
 from srwm.eval.records import MASK_CONDITIONS, RULES
 
 ORACLE = "oracle"  # derived rule: max over fixed streams k < K per unit
@@ -258,13 +259,7 @@ def table_spec_from_dict(data: dict, path: Path | str = "<dict>") -> TableSpec:
 def load_table_spec(path: Path | str) -> TableSpec:
     """Read a registered table spec (TOML); errors name the file and the field."""
     path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise SpecError(f"{path}: no such table spec") from None
-    except tomllib.TOMLDecodeError as e:
-        raise SpecError(f"{path}: not valid TOML ({e})") from None
-    return table_spec_from_dict(data, path)
+    return table_spec_from_dict(read_toml(path, "table spec", SpecError), path)
 
 
 def default_spec_dir() -> Path:
