@@ -56,6 +56,10 @@ def _convert(tp, v, where: str, file: str, error):
         if not isinstance(v, list):
             raise error(f"{file}: {where} must be a list")
         return tuple(_convert(inner, x, f"{where}[{i}]", file, error) for i, x in enumerate(v))
+    if tp is dict:
+        if not isinstance(v, dict):
+            raise error(f"{file}: [{where}] must be a table, got {type(v).__name__}")
+        return v
     if origin in (typing.Union, types.UnionType):
         return _convert([a for a in typing.get_args(tp) if a is not type(None)][0], v, where, file, error)
     ok = {bool: isinstance(v, bool), int: isinstance(v, int) and not isinstance(v, bool),

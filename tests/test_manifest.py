@@ -116,3 +116,17 @@ def test_deviation_pool_beside_expert_episodes(tmp_path):
     assert [e.variant for e in dev] == [0, 1]  # the deviation kinds cycle over the pool, not the global index
     with pytest.raises(ManifestError, match="deviation.seeds: seed 7 is also a placement of the other split"):
         load_manifest(_write(tmp_path, text.replace("val = []", "val = [7]").replace("[200, 201]", "[7]"), "c.toml"))
+
+
+def test_expert_table_sets_the_expert_config_and_the_hash(tmp_path):
+    from srwm.datasets.sources import make_source
+    from srwm.labeling.sources.expert import ExpertConfig
+
+    m = load_manifest(_write(tmp_path, SMOKE + "\n[expert]\nmax_attempts = 5\n"))
+    src = make_source(m)
+    assert ExpertConfig.from_dict(src.expert).max_attempts == 5 != ExpertConfig().max_attempts
+    assert m.hash() != load_manifest(_write(tmp_path, SMOKE, "plain.toml")).hash()
+    with pytest.raises(ManifestError, match=r"\[expert\]: unknown ExpertConfig key\(s\) \['max_atempts'\]"):
+        load_manifest(_write(tmp_path, SMOKE + "\n[expert]\nmax_atempts = 5\n"))
+    with pytest.raises(ManifestError, match=r"\[expert\] must be a table"):
+        load_manifest(_write(tmp_path, SMOKE.replace('seed = 0', 'seed = 0\nexpert = 3')))

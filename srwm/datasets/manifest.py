@@ -118,6 +118,9 @@ class Manifest:
     negatives: NegativeConfig = field(default_factory=NegativeConfig)
     hdf5: HDF5Config = field(default_factory=HDF5Config)
     deviation: DeviationConfig = field(default_factory=DeviationConfig)
+    # [expert]: overrides of the scripted expert's tuned constants (ExpertConfig field names);
+    # part of the manifest, so of its hash in the dataset's provenance
+    expert: dict = field(default_factory=dict)
     path: str = ""  # where it was loaded from (not part of the hash)
     root: str = ""  # what relative file paths are relative to (not part of the hash)
 
@@ -242,6 +245,12 @@ def _validate(m: Manifest, file: str) -> None:
                 bad(f"deviation.kinds: unknown kind {k!r} (known: {DEVIATION_KINDS})")
     if m.episodes.release_tail < 0:
         bad("episodes.release_tail must be >= 0")
+    from srwm.labeling.sources.expert import ExpertConfig
+
+    try:
+        ExpertConfig.from_dict(m.expert)
+    except ValueError as e:
+        bad(f"[expert]: {e}")
 
 
 def load_manifest(path: str | Path) -> Manifest:

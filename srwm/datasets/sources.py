@@ -192,13 +192,14 @@ class ExpertSource:
     action_noise: float = 0.0
     release_tail: int = 20
     name: str = "expert"
+    expert: dict = field(default_factory=dict)  # ExpertConfig overrides (the manifest's [expert])
 
     def episodes(self, env, spec, init_state, job):
-        from srwm.labeling.sources.expert import run_expert
+        from srwm.labeling.sources.expert import ExpertConfig, run_expert
 
         scene = place(env, init_state, job)
         proxy = _ExecutedActions(env, self.action_noise, np.random.default_rng(job.seed))
-        ep = run_expert(proxy, spec, max_steps=self.max_steps)
+        ep = run_expert(proxy, spec, config=ExpertConfig.from_dict(self.expert), max_steps=self.max_steps)
         actions = np.asarray(proxy.executed, dtype=np.float64).reshape(-1, 7)
         states = np.asarray(ep.states, dtype=np.float64)
         proxy.capture()
@@ -266,9 +267,11 @@ class DeviationSource:
     max_steps: int = 1200
     release_tail: int = 20
     name: str = "deviation"
+    expert: dict = field(default_factory=dict)  # ExpertConfig overrides (the manifest's [expert])
 
     def episodes(self, env, spec, init_state, job):
         from srwm.labeling.sources.deviation import Deviation, run_deviation
+        from srwm.labeling.sources.expert import ExpertConfig
 
         scene = place(env, init_state, job)
         kind = self.kinds[getattr(job, "variant", job.index) % len(self.kinds)]
@@ -276,7 +279,8 @@ class DeviationSource:
         where = f"seed{job.placement_seed}" if job.placement == "sampled" else f"init{job.init_index}"
         src = f"episode{job.index}/{where}/rng{job.seed}/{kind}"
         ep = run_deviation(env, spec, dev, source_episode=src, rng=np.random.default_rng(job.seed),
-                           max_steps=self.max_steps, repair_prefix=self.repair_prefix)
+                           config=ExpertConfig.from_dict(self.expert), max_steps=self.max_steps,
+                           repair_prefix=self.repair_prefix)
         actions, states, tail = np.asarray(ep.actions, np.float64), np.asarray(ep.states, np.float64), False
         ctrl, warm = np.asarray(ep.ctrl, np.float64), np.asarray(ep.warmstart, np.float64)
         if ep.success:
@@ -302,13 +306,15 @@ def make_source(manifest, source: str | None = None) -> Source:
     e = manifest.episodes
     source = source or manifest.source
     if source == "expert":
-        return ExpertSource(max_steps=e.max_steps, action_noise=e.action_noise, release_tail=e.release_tail)
+        return ExpertSource(max_steps=e.max_steps, action_noise=e.action_noise, release_tail=e.release_tail,
+                            expert=dict(manifest.expert))
     if source == "hdf5":
         return HDF5Source()
     if source == "deviation":
         d = manifest.deviation
         return DeviationSource(kinds=d.kinds, start=d.start, duration=d.duration, scale=d.scale,
-                               repair_prefix=d.repair_prefix, max_steps=e.max_steps, release_tail=e.release_tail)
+                               repair_prefix=d.repair_prefix, max_steps=e.max_steps, release_tail=e.release_tail,
+                               expert=dict(manifest.expert))
     # load_manifest already rejects unknown sources; this is SOURCES and make_source out of sync
     raise ValueError(f"{manifest.path}: source {manifest.source!r} has no adapter")
 
