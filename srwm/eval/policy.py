@@ -13,8 +13,6 @@ from __future__ import annotations
 import hashlib
 from dataclasses import dataclass, field
 
-LIBERO_SUITES = ("libero_spatial", "libero_object", "libero_goal", "libero_10", "libero_90")
-
 
 @dataclass
 class Generator:
@@ -37,20 +35,6 @@ class Generator:
         return sel if isinstance(sel, str) else None
 
 
-def benchmark_vocabulary():
-    """The InstructionVocabulary of every LIBERO task language (contract 2: train and eval share it)."""
-    from libero.libero import benchmark
-
-    from srwm.model.instruction import InstructionVocabulary
-
-    d = benchmark.get_benchmark_dict()
-    langs = []
-    for s in LIBERO_SUITES:
-        b = d[s]()
-        langs += [b.get_task(i).language for i in range(b.n_tasks)]
-    return InstructionVocabulary.from_instructions(langs)
-
-
 def random_generator(variant: str = "srwm", config: str = "cpu", seed: int = 0) -> Generator:
     import torch
 
@@ -58,7 +42,9 @@ def random_generator(variant: str = "srwm", config: str = "cpu", seed: int = 0) 
 
     torch.manual_seed(seed)
     model = build_model(config, variant).eval()
-    vocab = benchmark_vocabulary()
+    from srwm.datasets.windows import libero_vocabulary
+
+    vocab = libero_vocabulary()  # the one train and eval share (contract 2)
     if len(vocab) > model.config.instruction.vocab_size:
         raise ValueError(f"benchmark vocabulary has {len(vocab)} words, config {config!r} only "
                          f"{model.config.instruction.vocab_size}")
@@ -96,4 +82,4 @@ def _file_sha256_of(path: str) -> str:
     return h.hexdigest()
 
 
-__all__ = ["Generator", "benchmark_vocabulary", "random_generator", "load_generator"]
+__all__ = ["Generator", "random_generator", "load_generator"]
