@@ -18,17 +18,7 @@ def pull_open(ex, st, jname, qg, sgn):
     u /= np.linalg.norm(u)
     hc, t = ex.handle(jname, u)
     R = ex.frame_for_near(-u, np.array([0, 0, 1.0]))
-    if ex.gripper_opening() < 0.06:
-        yield from ex.hold(8, OPEN)
-    front = hc + u * 0.12
-    eef = ex.eef_pos()
-    z_cruise = max(ex.cruise_z(eef, front), front[2] + 0.05)
-    yield from ex.move([*eef[:2], max(eef[2], z_cruise)], None, OPEN, tol=0.02, max_steps=60)
-    yield from ex.move([*front[:2], max(eef[2], z_cruise)], R, OPEN, tol=0.015, rot_tol=0.1, max_steps=150)
-    yield from ex.move(front, R, OPEN, tol=0.008, rot_tol=0.06, max_steps=100)
-    hc, t = ex.handle(jname, u)
-    yield from ex.move(hc - u * 0.004, R, OPEN, tol=0.005, max_steps=80, v_max=ex.cfg.v_fine)
-    yield from ex.hold(ex.cfg.grip_steps, CLOSE, R)
+    yield from grasp.pinch_handle(ex, jname, u, hc, R, 0.12)
     q0 = geo.joint_qpos(ex.sim, jname)
     goal = ex.eef_pos() + u * (abs(qg - q0) + 0.01)
     yield from ex.move(goal, R, CLOSE, tol=0.004, max_steps=150, v_max=ex.cfg.v_fine,

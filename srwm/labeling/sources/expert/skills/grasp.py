@@ -230,3 +230,18 @@ def pick(ex, name: str):
     return False
 
 
+def pinch_handle(ex, jname: str, u, hc, R, standoff: float):
+    """Pinch a fixture's handle bar (centre `hc`) in frame R: open the hand, come over at cruise
+    height to `standoff` in front of the bar along `u`, advance to the bar (re-read: the approach
+    can nudge the part) and close. Drawers and shut doors both start this way."""
+    if ex.gripper_opening() < 0.06:
+        yield from ex.hold(8, OPEN)
+    front = hc + u * standoff
+    eef = ex.eef_pos()
+    z_cruise = max(ex.cruise_z(eef, front), front[2] + 0.05)
+    yield from ex.move([*eef[:2], max(eef[2], z_cruise)], None, OPEN, tol=0.02, max_steps=60)
+    yield from ex.move([*front[:2], max(eef[2], z_cruise)], R, OPEN, tol=0.015, rot_tol=0.1, max_steps=150)
+    yield from ex.move(front, R, OPEN, tol=0.008, rot_tol=0.06, max_steps=100)
+    hc, _ = ex.handle(jname, u)
+    yield from ex.move(hc - u * 0.004, R, OPEN, tol=0.005, max_steps=80, v_max=ex.cfg.v_fine)
+    yield from ex.hold(ex.cfg.grip_steps, CLOSE, R)

@@ -7,6 +7,7 @@ import numpy as np
 from srwm.labeling.sources import geometry as geo
 from srwm.labeling.sources.expert.config import CLOSE, OPEN
 from srwm.labeling.sources.expert.control import rot
+from srwm.labeling.sources.expert.skills import grasp
 
 
 def is_shut(ex, fobj, jname, q) -> bool:
@@ -91,17 +92,7 @@ def pull_open(ex, st, jname, qg, sgn):
     hc, _ = ex.handle(jname, u)
     closing = np.cross(axis, u)  # across a bar that runs along the hinge
     R0 = ex.frame_for_near(-u, closing)
-    if ex.gripper_opening() < 0.06:
-        yield from ex.hold(8, OPEN)
-    front = hc + u * cfg.door_standoff
-    eef = ex.eef_pos()
-    z_cruise = max(ex.cruise_z(eef, front), front[2] + 0.05)
-    yield from ex.move([*eef[:2], max(eef[2], z_cruise)], None, OPEN, tol=0.02, max_steps=60)
-    yield from ex.move([*front[:2], max(eef[2], z_cruise)], R0, OPEN, tol=0.015, rot_tol=0.1, max_steps=150)
-    yield from ex.move(front, R0, OPEN, tol=0.008, rot_tol=0.06, max_steps=100)
-    hc, _ = ex.handle(jname, u)
-    yield from ex.move(hc - u * 0.004, R0, OPEN, tol=0.005, max_steps=80, v_max=cfg.v_fine)
-    yield from ex.hold(cfg.grip_steps, CLOSE, R0)
+    yield from grasp.pinch_handle(ex, jname, u, hc, R0, cfg.door_standoff)
     q0 = geo.joint_qpos(ex.sim, jname)
     g0 = ex.eef_pos() - anchor
     r = float(np.linalg.norm(g0 - (g0 @ axis) * axis))
