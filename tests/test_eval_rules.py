@@ -174,3 +174,57 @@ def test_safety_layer_clips_counts_and_never_bypasses():
     assert (p.on_rejected(0, 4, prior) == 1.0).all() and p.clips == 28  # the prior is clipped too
     g = SafetyLayer(-np.ones(7), np.ones(7), gripper="sign")
     assert list(g.filter(np.c_[np.zeros((3, 6)), [-0.3, 0.0, 0.7]], 0)[:, 6]) == [-1.0, 1.0, 1.0]
+
+
+def test_sampled_placement_runs_plan_train_rows_and_refuse_mixes(tmp_path):
+    from srwm.eval.runner import plan_jobs
+
+    root = Path(__file__).resolve().parents[1] / "data_manifests" / "runs"
+    cfg = load_run_config(root / "libero_object_cpu_c0_train.toml")
+    jobs, _ = plan_jobs(cfg, None)
+    assert {(j.init_kind, j.split) for j in jobs} == {("sampled", "train")}
+    assert sorted({j.init for j in jobs}) == [0, 1, 2, 3, 4] and len(jobs) == 10 * 5 * 3
+    assert "__train_t00_i000_s0__" in jobs[0].key
+    official = load_run_config(root / "libero_object_cpu_c0.toml")
+    assert "placement" not in official.to_dict()  # official configs hash as before the option existed
+    assert {(j.init_kind, j.split) for j in plan_jobs(official, None)[0]} == {("official", "test")}
+    text = (root / "libero_object_cpu_c0_train.toml").read_text()
+    for old, new, msg in (('placement_split = "train"', 'placement_split = "test"', "never 'test'"),
+                          ("seeds = [0]\n", "seeds = [0]\ntest_inits = [0]\n", "test_inits must be empty"),
+                          ('placement = "sampled"\n', "", "need placement = 'sampled'"),
+                          ("placement_seeds = [0, 1, 2, 3, 4]", "placement_seeds = []", "placement_seeds and seeds")):
+        bad = tmp_path / "bad.toml"
+        bad.write_text(text.replace(old, new, 1))
+        with pytest.raises(RunConfigError, match=msg):
+            load_run_config(bad)
+
+
+def test_graded_outcome_and_summary_from_true_labels():
+    from types import SimpleNamespace
+
+    from srwm.eval.labels_after import graded_outcome, graded_summary
+
+    T, L = 6, 4
+    z = np.zeros((T, L), bool)
+    contact, grasp = z.copy(), z.copy()
+    contact[2:, 0] = True
+    contact[:, 1] = True  # a leaf beyond n_leaves: ignored
+    grasp[4, 0] = True
+    mask = np.ones((T, L), bool)
+    phase = np.array([0, 0, 1, 2, 6, 7])  # approach, grasp, transport, interact, transition
+    labels = SimpleNamespace(contact_leaf=contact, contact_leaf_mask=mask, grasp_leaf=grasp,
+                             grasp_leaf_mask=mask & (np.arange(T) != 4)[:, None], establish=z, establish_mask=mask,
+                             phase=phase, phase_mask=np.array([1, 1, 1, 0, 1, 1], bool))
+    tp = np.zeros((T, L, 3))
+    tp[:, 0] = [0.1, 0.0, 0.8]
+    tp[5, 0, 2] = 0.85
+    sig = SimpleNamespace(target_pos=tp, eef_pos=np.tile([0.1, 0.0, 0.9], (T, 1)))
+    g = graded_outcome(labels, 1, sig)
+    # the grasp step is masked, transport's step is unlabeled: contact only, furthest labeled phase "grasp"
+    assert (g.contact, g.grasp, g.established, g.furthest_phase) == (True, False, False, "grasp")
+    assert g.min_eef_target_cm == pytest.approx(5.0) and g.max_lift_cm == pytest.approx(5.0)
+    runs = {"srwm__test_t00_i000_s0__selector": g.as_dict() | {"success": False},
+            "srwm__test_t00_i001_s0__selector": graded_outcome(labels, 0, None).as_dict() | {"success": True}}
+    s = graded_summary(runs)["srwm / selector"]
+    assert (s["n"], s["success"], s["contact"], s["grasp"]) == (2, 1, 1, 0)
+    assert s["furthest_phase"] == {"grasp": 2} and s["min_eef_target_cm"] == pytest.approx(5.0)

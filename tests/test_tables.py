@@ -312,3 +312,27 @@ def test_registered_paper_specs_load_and_refuse_without_runs(tmp_path, capsys):
             "missing: no records of this run") in err
     for t in ids:
         assert f"table {t} refused" in err
+
+
+def test_table1_from_runs_compares_generators_paired_and_newcombe(runs):
+    from srwm.eval.tables import table1_spec_from_manifests
+    from srwm.eval.tables.stats import newcombe_paired, wilson
+
+    store = load_store([runs])
+    table = build_table(table1_spec_from_manifests(store.manifests.values()), store)
+    cross = {(c.a, c.b, c.col): c.result for c in table.comparisons if "LeWM" in c.b}
+    key = "{} | Candidate 0 / {}"
+    obj = cross[(key.format("SR-WM role-conditioned FM", "libero_object"),
+                 key.format("LeWM latent + FM", "libero_object"), "libero_object")]
+    # SR-WM C0 [1, 0, 0, 0] vs LeWM C0 [0, 0, 0, 1] on the same units: one discordant pair each way
+    assert (obj.diff_pp, obj.n10, obj.n01, obj.p_mcnemar) == (0.0, 1, 1, 1.0)
+    assert obj.w_lo < 0.0 < obj.w_hi
+    spa = cross[(key.format("SR-WM role-conditioned FM", "libero_spatial"),
+                 key.format("LeWM latent + FM", "libero_spatial"), "libero_spatial")]
+    # all-zero on both sides: the bootstrap collapses to 0, Newcombe's interval is +- the Wilson upper bound
+    assert (spa.lo, spa.hi) == (0.0, 0.0)
+    assert spa.w_hi == pytest.approx(wilson(0, 4).hi) and spa.w_lo == pytest.approx(-wilson(0, 4).hi)
+    lo, hi = newcombe_paired(12, 9, 2, 21)  # Newcombe (1998) paired example: 44 pairs, difference +15.9 pp
+    assert lo < 100 * 7 / 44 < hi and lo > 0.0 and hi < 30.0
+    with pytest.raises(ValueError):
+        newcombe_paired(0, 0, 0, 0)

@@ -99,8 +99,16 @@ def _label(args) -> int:
         print("srwm-eval label: needs RUN_DIR", file=sys.stderr)
         return 2
     summary = label_run(Path(args.target), plots=args.plots)
+    graded = summary.pop("graded")
     for k, v in summary.items():
         print(f"{k:<28} {v}")
+    print(f"\n{'checkpoint / rule':<34} {'n':>4} {'success':>8} {'contact':>8} {'grasp':>6} {'leaf':>5} "
+          f"{'eef-target cm':>14} {'lift cm':>8}  furthest phase   (cm: medians over rollouts)")
+    for name, g in graded.items():
+        phases = ", ".join(f"{p} {c}" for p, c in sorted(g["furthest_phase"].items()))
+        cm = lambda x: "n/a" if x is None else f"{x:.1f}"  # noqa: E731
+        print(f"{name:<34} {g['n']:>4} {g['success']:>8} {g['contact']:>8} {g['grasp']:>6} {g['established']:>5} "
+              f"{cm(g['min_eef_target_cm']):>14} {cm(g['max_lift_cm']):>8}  {phases}")
     return 0
 
 

@@ -7,8 +7,11 @@ happened over the steps it actually executed. The true violation of a replan is
 computed by the selector's own rule (``selector.earliest_violation``) applied to
 the true labels at the executed segment boundaries, so predicted and true use one
 definition. Outputs: violation precision / recall over replans, establishment
-agreement, and per-episode timeline PNGs (true semantics vs predicted, chosen
-candidate, repairs, fallbacks).
+agreement, per-episode timeline PNGs (true semantics vs predicted, chosen
+candidate, repairs, fallbacks), and a graded outcome per rollout (contact with /
+stable grasp of a goal leaf's target, furthest pick-and-place phase, a leaf
+established) summed per (checkpoint, rule): a closed-loop figure that is not
+all-zero while success still is.
 """
 
 from __future__ import annotations
@@ -90,6 +93,65 @@ def precision_recall(truths: list[ReplanTruth]) -> dict:
                 establish_agreement=float(np.mean(est_agree)) if est_agree else None)
 
 
+#: the pick-and-place phases in the order a successful episode reaches them (interact / transition excluded)
+LADDER = PHASES[:6]
+
+
+@dataclass(frozen=True)
+class Graded:
+    """How far one rollout got, from its true labels (any time step, goal leaves only)."""
+
+    contact: bool  # the gripper touched a goal leaf's target
+    grasp: bool  # a stable grasp of it (both pads, held)
+    established: bool  # a goal leaf became true
+    furthest_phase: str  # furthest of LADDER reached on a labeled step
+    min_eef_target_cm: float  # closest the end effector came to a goal leaf's target
+    max_lift_cm: float  # highest a goal leaf's target rose above where it started
+
+    def as_dict(self) -> dict:
+        return dict(contact=self.contact, grasp=self.grasp, established=self.established,
+                    furthest_phase=self.furthest_phase, min_eef_target_cm=self.min_eef_target_cm,
+                    max_lift_cm=self.max_lift_cm)
+
+
+def graded_outcome(labels, n_leaves: int, sig=None) -> Graded:
+    """``sig``: the EpisodeSignals the labels came from (distances and lift; nan without it)."""
+    def hit(x, m):
+        return bool((np.asarray(x)[:, :n_leaves] & np.asarray(m)[:, :n_leaves]).any())
+
+    phases = np.asarray(labels.phase)[np.asarray(labels.phase_mask, bool)]
+    on_ladder = phases[phases < len(LADDER)]
+    furthest = LADDER[int(on_ladder.max())] if len(on_ladder) else LADDER[0]
+    dist = lift = float("nan")
+    if sig is not None:
+        tp = np.asarray(sig.target_pos, float)[:, :n_leaves]  # (T, L, 3)
+        dist = 100.0 * float(np.nanmin(np.linalg.norm(tp - np.asarray(sig.eef_pos, float)[:, None], axis=-1)))
+        lift = 100.0 * float(np.nanmax(tp[:, :, 2] - tp[:1, :, 2]))
+    return Graded(hit(labels.contact_leaf, labels.contact_leaf_mask), hit(labels.grasp_leaf, labels.grasp_leaf_mask),
+                  hit(labels.establish, labels.establish_mask), furthest, dist, lift)
+
+
+def graded_summary(per_rollout: dict[str, dict]) -> dict[str, dict]:
+    """Counts per "<checkpoint> / <rule>" (the job key's first and last parts) of graded rollouts."""
+    out: dict[str, dict] = {}
+    for key, r in sorted(per_rollout.items()):
+        parts = key.split("__")
+        g = out.setdefault(f"{parts[0]} / {parts[-1]}", {"n": 0, "success": 0, "contact": 0, "grasp": 0,
+                                                        "established": 0, "furthest_phase": {},
+                                                        "min_eef_target_cm": [], "max_lift_cm": []})
+        g["n"] += 1
+        g["min_eef_target_cm"].append(r["min_eef_target_cm"])
+        g["max_lift_cm"].append(r["max_lift_cm"])
+        for k in ("success", "contact", "grasp", "established"):
+            g[k] += int(bool(r[k]))
+        fp = g["furthest_phase"]
+        fp[r["furthest_phase"]] = fp.get(r["furthest_phase"], 0) + 1
+    for g in out.values():  # medians over the group's rollouts
+        for k in ("min_eef_target_cm", "max_lift_cm"):
+            g[k] = float(np.nanmedian(g[k])) if np.isfinite(g[k]).any() else None
+    return out
+
+
 def plot_timeline(path: Path, labels, replans: list[dict], truths: list[ReplanTruth], title: str, n_leaves: int,
                   seg: int = 4):
     import matplotlib
@@ -150,7 +212,10 @@ def label_run(run_dir: Path, plots: int = 4) -> dict:
         with np.load(f) as z:
             meta = json.loads(str(z["meta"]))
         by_task.setdefault((meta["suite"], meta["task"]), []).append((f, meta))
+    from tqdm import tqdm
+
     all_truths, per_rollout, drawn = [], {}, 0
+    bar = tqdm(total=len(logs), desc=f"label {run_dir.name}", unit="rollout")
     for (suite, task), items in sorted(by_task.items()):
         ref = task_ref(suite, task)
         spec = resolve_fixture_joints(parse_bddl(ref.bddl_path))
@@ -159,19 +224,27 @@ def label_run(run_dir: Path, plots: int = 4) -> dict:
             for f, meta in items:
                 with np.load(f) as z:
                     states, replans = z["states"], json.loads(str(z["replans"]))
-                _, labels = label_states(env, spec, states)
+                sig, labels = label_states(env, spec, states)
                 truths = replan_truths(labels, replans, meta["segment_len"], spec.n_leaves, len(states))
                 all_truths += truths
-                per_rollout[meta["job"]] = precision_recall(truths) | {"success": meta["success"]}
+                per_rollout[meta["job"]] = (precision_recall(truths) | {"success": meta["success"]}
+                                            | graded_outcome(labels, spec.n_leaves, sig).as_dict())
                 if drawn < plots:
                     plot_timeline(run_dir / "timelines" / f"{meta['job']}.png", labels, replans, truths,
                                   meta["job"], spec.n_leaves, meta["segment_len"])
                     drawn += 1
+                bar.update(1)
         finally:
             env.close()
+    bar.close()
     summary = precision_recall(all_truths) | {"rollouts": len(logs), "timelines": drawn}
-    (run_dir / "ground_truth.json").write_text(json.dumps({"summary": summary, "rollouts": per_rollout}, indent=1))
-    return summary
+    graded = graded_summary(per_rollout)
+    out = run_dir / "ground_truth.json"
+    tmp = out.with_name(out.name + ".tmp")
+    tmp.write_text(json.dumps({"summary": summary, "graded": graded, "rollouts": per_rollout}, indent=1))
+    tmp.replace(out)
+    return summary | {"graded": graded}
 
 
-__all__ = ["ReplanTruth", "true_heads", "replan_truths", "precision_recall", "plot_timeline", "label_run"]
+__all__ = ["ReplanTruth", "true_heads", "replan_truths", "precision_recall", "plot_timeline", "label_run", "LADDER",
+           "Graded", "graded_outcome", "graded_summary"]

@@ -109,7 +109,8 @@ def write_mcap_manifest(path: Path, cfg: RunConfig, manifest: R.RunManifest, row
             w.add_attachment(now, now, "run_config.toml", "application/toml", Path(cfg.path).read_bytes())
         flat = {"run_id": manifest.run_id, "run_config_sha256": manifest.run_config_sha256,
                 "git_commit": manifest.git_commit, "suite": cfg.suite, "tasks": ",".join(map(str, cfg.tasks)),
-                "test_inits": ",".join(map(str, cfg.test_inits)), "env_seeds": ",".join(map(str, cfg.seeds)),
+                "test_inits": ",".join(map(str, cfg.test_inits)), "placement": cfg.placement,
+                "placement_seeds": ",".join(map(str, cfg.placement_seeds)), "env_seeds": ",".join(map(str, cfg.seeds)),
                 "rules": ",".join(cfg.decision.rules), "K": str(cfg.decision.K),
                 "noise_seed_base": str(cfg.decision.noise_seed), "call_budget": str(manifest.call_budget),
                 "step_limit": str(cfg.step_limit), "protocol": cfg.protocol_note(),

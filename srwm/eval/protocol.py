@@ -89,8 +89,14 @@ class RunConfig:
     name: str
     suite: str
     tasks: tuple[int, ...]
-    test_inits: tuple[int, ...]
     checkpoints: tuple[CheckpointEntry, ...]
+    test_inits: tuple[int, ...] = ()  # official init indices (placement = "official")
+    # placement = "sampled": start from LIBERO's sampler under these seeds instead (the seeds of a training
+    # build's episodes: does the generator reproduce its own demonstrations?); rows say split = placement_split,
+    # never "test", so no test table takes them
+    placement: str = "official"
+    placement_seeds: tuple[int, ...] = ()
+    placement_split: str = "train"
     seeds: tuple[int, ...] = (0,)
     description: str = ""
     calibration: str = ""  # path of the calibration file (required by best_fixed / selector rules)
@@ -110,9 +116,22 @@ class RunConfig:
             return p
         return str(Path(self.root) / p)
 
+    @property
+    def sampled(self) -> bool:
+        return self.placement == "sampled"
+
+    def units(self) -> tuple[tuple[int, str, str], ...]:
+        """(init, init_kind, split) of every start: official test inits, or sampled placement seeds."""
+        if self.sampled:
+            return tuple((s, "sampled", self.placement_split) for s in self.placement_seeds)
+        return tuple((i, "official", "test") for i in self.test_inits)
+
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
         d.pop("path"), d.pop("root")
+        if not self.sampled:  # official runs hash as before the sampled option existed (resume stays valid)
+            for k in ("placement", "placement_seeds", "placement_split"):
+                d.pop(k)
         return d
 
     def hash(self) -> str:
@@ -131,9 +150,19 @@ def _validate(c: RunConfig, file: str) -> None:
 
     if c.suite not in STEP_LIMITS:
         bad(f"suite {c.suite!r} is not one of {sorted(STEP_LIMITS)}")
-    if not c.tasks or not c.test_inits or not c.seeds:
-        bad("tasks, test_inits and seeds must each name at least one value")
-    for name, xs in (("tasks", c.tasks), ("test_inits", c.test_inits), ("seeds", c.seeds)):
+    if c.placement not in ("official", "sampled"):
+        bad(f"placement {c.placement!r} is not 'official' or 'sampled'")
+    starts = "placement_seeds" if c.sampled else "test_inits"
+    if c.sampled and c.test_inits:
+        bad("placement = 'sampled' starts from placement_seeds; test_inits must be empty")
+    if not c.sampled and c.placement_seeds:
+        bad("placement_seeds need placement = 'sampled'")
+    if c.sampled and c.placement_split not in ("train", "val"):
+        bad(f"placement_split {c.placement_split!r}: sampled placements are 'train' or 'val', never 'test'")
+    if not c.tasks or not getattr(c, starts) or not c.seeds:
+        bad(f"tasks, {starts} and seeds must each name at least one value")
+    for name, xs in (("tasks", c.tasks), ("test_inits", c.test_inits), ("placement_seeds", c.placement_seeds),
+                     ("seeds", c.seeds)):
         if len(set(xs)) != len(xs):
             bad(f"{name} has duplicates: {list(xs)}")
     if any(i < 0 or i >= 50 for i in c.test_inits):

@@ -69,9 +69,9 @@ def plan_jobs(cfg: RunConfig, cal) -> tuple[list[Job], dict[str, dict[str, Rule]
         rules, der = expand_rules(cfg.decision.rules, cfg.decision.K, s["best_fixed_id"])
         derived[ck.name] = der
         for task in cfg.tasks:
-            for init in cfg.test_inits:
+            for init, kind, split in cfg.units():
                 for seed in cfg.seeds:
-                    jobs += [Job(ck.name, task, init, seed, r) for r in rules]
+                    jobs += [Job(ck.name, task, init, seed, r, init_kind=kind, split=split) for r in rules]
     return jobs, derived
 
 
@@ -197,16 +197,16 @@ def derived_records(out: Path, derived: dict[str, dict[str, Rule]], cal, cfg: Ru
             continue
         rule = der["best_fixed"]
         for task in cfg.tasks:
-            for init in cfg.test_inits:
+            for init, kind, split in cfg.units():
                 for seed in cfg.seeds:
-                    src = Job(ck, task, init, seed, rule)
+                    src = Job(ck, task, init, seed, rule, init_kind=kind, split=split)
                     f = out / RUNS_SUBDIR / f"{src.key}{R.ROLLOUTS_SUFFIX}"
                     if not f.exists():
                         continue
                     (row,) = R.read_rollouts(f)
                     row = dataclasses.replace(row, rule=R.BEST_FIXED, candidate_id=rule.stream,
                                               fixed_id_selection_split=cal.split if cal else None)
-                    dst = Job(ck, task, init, seed, Rule("best_fixed"))
+                    dst = Job(ck, task, init, seed, Rule("best_fixed"), init_kind=kind, split=split)
                     R.write_rollouts(out / RUNS_SUBDIR / f"{dst.key}{R.ROLLOUTS_SUFFIX}", [row])
                     n += 1
     return n
@@ -216,7 +216,8 @@ def run_manifest(cfg: RunConfig, cal, gens: dict[str, str], variants: dict[str, 
     from srwm.datasets.provenance import git_commit, package_versions
     from srwm.eval.rules import noise_seed
 
-    seeds = tuple(noise_seed(cfg.decision.noise_seed, cfg.tasks[0], cfg.test_inits[0], cfg.seeds[0], 0, k)
+    starts = [u[0] for u in cfg.units()]
+    seeds = tuple(noise_seed(cfg.decision.noise_seed, cfg.tasks[0], starts[0], cfg.seeds[0], 0, k)
                   for k in range(cfg.decision.K))
     budget = None
     if cal is not None:
@@ -224,7 +225,7 @@ def run_manifest(cfg: RunConfig, cal, gens: dict[str, str], variants: dict[str, 
     return R.RunManifest(
         run_id=cfg.name, kind="eval", run_config_path=cfg.path, run_config_sha256=cfg.hash(),
         run_config=cfg.to_dict(), checkpoints={variants[k]: v for k, v in gens.items()}, suite=cfg.suite,
-        tasks=tuple(cfg.tasks), init_indices={str(t): list(cfg.test_inits) for t in cfg.tasks},
+        tasks=tuple(cfg.tasks), init_indices={str(t): starts for t in cfg.tasks},
         env_seeds=tuple(cfg.seeds), candidate_noise_seeds=seeds, rules=tuple(cfg.decision.rules),
         K=(cfg.decision.K,), call_budget=budget, step_limit=cfg.step_limit,
         mask_conditions=(cfg.protocol.mask_condition,), package_versions=package_versions(),

@@ -75,6 +75,9 @@ def table1_spec_from_manifests(manifests: Iterable[tuple[R.RunManifest, Path]]) 
     comparisons = [{"a": rid[(v, a)], "b": rid[(v, b)]} for v in variants
                    for a, b in ((R.SELECTOR, R.RANDOM), (R.SELECTOR, R.CANDIDATE0),
                                 (R.SUFFIX_REPAIR, R.FULL_RESAMPLING)) if (v, a) in rid and (v, b) in rid]
+    # generation and coverage across generators on the same (task, init, seed): SR-WM vs each baseline
+    comparisons += [{"a": rid[("srwm", r)], "b": rid[(v, r)]} for v in variants if v != "srwm"
+                    for r in (R.CANDIDATE0, ORACLE) if ("srwm", r) in rid and (v, r) in rid]
     data = {"table": "1", "kind": "success", "title": "Rollout success (%) by generator and decision rule",
             "caption": "From the runs' registered configs " + ", ".join(str(p) for _, p in manifests) + ".",
             "label_headers": ["Generator / State", "Decision Rule"], "K": K,

@@ -67,7 +67,8 @@ def comparison_lines(table: Table) -> list[str]:
             continue
         r = c.result
         out.append(f"[{c.a}] - [{c.b}]: {r.diff_pp:+.1f} pp, 95% paired bootstrap [{r.lo:+.1f}, "
-                   f"{r.hi:+.1f}] over {r.n_groups} (task, init) groups / {r.n_units} rollouts; exact McNemar "
+                   f"{r.hi:+.1f}] over {r.n_groups} (task, init) groups / {r.n_units} rollouts; Newcombe paired "
+                   f"Wilson [{r.w_lo:+.1f}, {r.w_hi:+.1f}]; exact McNemar "
                    f"p = {r.p_mcnemar:.3g} (discordant {r.n10} vs {r.n01})")
     return out
 

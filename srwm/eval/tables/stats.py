@@ -38,7 +38,9 @@ class Paired:
     """A paired difference ``a - b`` in percentage points on the same units.
 
     ``lo, hi``: percentile 95% paired-bootstrap interval over (task, init) groups; ``n01``/``n10``: discordant
-    units (a fails, b succeeds / a succeeds, b fails); ``p_mcnemar``: exact two-sided McNemar p-value.
+    units (a fails, b succeeds / a succeeds, b fails); ``p_mcnemar``: exact two-sided McNemar p-value;
+    ``w_lo, w_hi``: Newcombe's Wilson-score interval for a paired difference (over rollouts), which, unlike the
+    bootstrap, does not collapse to a point when no unit is discordant (all-zero rules: +-Wilson upper bound).
     """
 
     diff_pp: float
@@ -49,6 +51,8 @@ class Paired:
     n10: int
     n01: int
     p_mcnemar: float
+    w_lo: float = float("nan")
+    w_hi: float = float("nan")
 
 
 def paired_comparison(a: dict[Unit, bool], b: dict[Unit, bool], *, n_resamples: int = 9999,
@@ -77,7 +81,28 @@ def paired_comparison(a: dict[Unit, bool], b: dict[Unit, bool], *, n_resamples: 
     n10 = int(((ya == 1) & (yb == 0)).sum())
     n01 = int(((ya == 0) & (yb == 1)).sum())
     p = float(stats.binomtest(n10, n10 + n01, 0.5).pvalue) if n10 + n01 else 1.0
-    return Paired(diff, lo, hi, len(groups), len(units), n10, n01, p)
+    n11 = int(((ya == 1) & (yb == 1)).sum())
+    w_lo, w_hi = newcombe_paired(n11, n10, n01, len(units) - n11 - n10 - n01, confidence)
+    return Paired(diff, lo, hi, len(groups), len(units), n10, n01, p, w_lo, w_hi)
+
+
+def newcombe_paired(n11: int, n10: int, n01: int, n00: int, confidence: float = 0.95) -> tuple[float, float]:
+    """Newcombe (1998, method 10) interval for p_a - p_b of paired binary outcomes, in percentage points.
+
+    n11 both succeed, n10 only a, n01 only b, n00 neither. Wilson intervals of both margins combined with the
+    phi correlation of the 2x2 table (phi = 0 when a margin is constant)."""
+    n = n11 + n10 + n01 + n00
+    if n <= 0:
+        raise ValueError("a paired interval needs at least one unit")
+    pa, pb = (n11 + n10) / n, (n11 + n01) / n
+    (la, ua), (lb, ub) = [(r.lo / 100.0, r.hi / 100.0) for r in (wilson(n11 + n10, n, confidence),
+                                                                wilson(n11 + n01, n, confidence))]
+    den = float(n11 + n10) * (n01 + n00) * (n11 + n01) * (n10 + n00)
+    phi = (n11 * n00 - n10 * n01) / np.sqrt(den) if den > 0 else 0.0
+    d = pa - pb
+    lo = d - np.sqrt(max((pa - la) ** 2 - 2 * phi * (pa - la) * (ub - pb) + (ub - pb) ** 2, 0.0))
+    hi = d + np.sqrt(max((ua - pa) ** 2 - 2 * phi * (ua - pa) * (pb - lb) + (pb - lb) ** 2, 0.0))
+    return 100.0 * float(max(lo, -1.0)), 100.0 * float(min(hi, 1.0))
 
 
 def mean_std(values: list[float]) -> tuple[float, float | None]:
