@@ -123,6 +123,12 @@ class ModelConfig:
     dynamics: DynamicsConfig = field(default_factory=DynamicsConfig)
     flow: FlowConfig = field(default_factory=FlowConfig)
     heads: HeadsConfig = field(default_factory=HeadsConfig)
+    #: LayerNorm on every role state and on the relation query's interaction features. Without
+    #: it nothing bounds the role states' scale and the relation features (products of role
+    #: states) square it: the cpu SR-WM's role states grew 1e4x and its FM error 1e8x after
+    #: ~2,400 steps at lr 1e-3. True in both presets; the False default rebuilds checkpoints
+    #: written before the field existed exactly as they were trained.
+    role_norm: bool = False
 
     def __post_init__(self) -> None:
         if self.chunk_len % self.num_segments:
@@ -168,7 +174,7 @@ class ModelConfig:
 
 def paper_config() -> ModelConfig:
     """Paper scale: ViT-Tiny (192-d, 12 layers, patch 14 at 224 px) + LeWM predictor."""
-    return ModelConfig(name="paper")
+    return ModelConfig(name="paper", role_norm=True)
 
 
 def cpu_config() -> ModelConfig:
@@ -176,6 +182,7 @@ def cpu_config() -> ModelConfig:
     return ModelConfig(
         name="cpu",
         d_model=64,
+        role_norm=True,
         chunk_len=16,  # 20 Hz control steps, as paper (0.8 s); J = 4 segments of 4 steps = 2 frames at 10 fps
         num_segments=4,
         history=2,

@@ -21,6 +21,11 @@ projection of the query. Relation and phase are "abstract rather than physical
 slots" whose content is the interaction features / the role history carried by
 their queries, and the gripper state must carry proprioception (pose, aperture);
 a pure entity readout would drop all three. b_{r,n} itself is exactly eq. (binding).
+
+With ``norm_states`` (``ModelConfig.role_norm``, on in both presets) each z_r is
+LayerNormed per role and so are the relation features: without it the states' scale
+is unbounded and the products zg * zt, zt * zo square it, a feedback loop that
+diverged the cpu SR-WM (role states 1e4x, FM error 1e8x) after ~2,400 steps.
 """
 
 from __future__ import annotations
@@ -57,6 +62,7 @@ class RoleBinder(nn.Module):
         heads: int,
         history: int,
         roles: tuple[str, ...] = ROLES,
+        norm_states: bool = False,
     ):
         super().__init__()
         unknown = set(roles) - set(ROLES)
@@ -71,6 +77,8 @@ class RoleBinder(nn.Module):
         self.base = nn.ParameterDict({r: nn.Parameter(torch.randn(dim) * 0.02) for r in self.roles})
         self.geom_bias = nn.ParameterDict({r: nn.Parameter(torch.zeros(geom_dim)) for r in self.roles})
         self.out = nn.ModuleDict({r: nn.Linear(dim, dim) for r in self.roles})
+        # ModelConfig.role_norm: bounded role states (the relation features multiply them)
+        self.state_norm = nn.ModuleDict({r: nn.LayerNorm(dim) for r in self.roles}) if norm_states else None
         if "gripper" in self.roles:
             self.proprio = MLP(state_dim, dim, dim)
         for r in ("target", "goal"):
@@ -89,6 +97,7 @@ class RoleBinder(nn.Module):
                 nn.init.zeros_(lin.bias)
         if "relation" in self.roles:
             self.relation_query = MLP(4 * dim + 2 * geom_dim, 2 * dim, dim)
+            self.relation_norm = nn.LayerNorm(4 * dim + 2 * geom_dim) if norm_states else None
         if "phase" in self.roles:
             hist_roles = [r for r in self.roles if r != "phase"]
             self.history_role_embed = nn.Parameter(torch.randn(len(hist_roles), dim) * 0.02)
@@ -101,6 +110,8 @@ class RoleBinder(nn.Module):
         logits = torch.einsum("nkd,nd->nk", k, q) * self.dim**-0.5 + geom @ self.geom_bias[role]
         b = logits.softmax(-1)
         z = torch.einsum("nk,nkd->nd", b, v) + self.out[role](q)
+        if self.state_norm is not None:
+            z = self.state_norm[role](z)
         return z, b, torch.einsum("nk,nkg->ng", b, geom), torch.einsum("nk,nki->ni", b, attention)
 
     def _phase_history(self, hist: torch.Tensor) -> torch.Tensor:
@@ -169,6 +180,8 @@ class RoleBinder(nn.Module):
             zt, gt = (out["target"][0], out["target"][2]) if "target" in out else (zero_d, zero_g)
             zo, go = (out["goal"][0], out["goal"][2]) if "goal" in out else (zero_d, zero_g)
             feats = torch.cat([zg * zt, zt * zo, zg - zt, zt - zo, gg - gt, gt - go], dim=-1)
+            if self.relation_norm is not None:
+                feats = self.relation_norm(feats)
             q = self.base["relation"] + self.relation_query(feats)
             out["relation"] = self._bind("relation", q, k, v, geom, att)
         if "phase" in self.roles:

@@ -31,6 +31,7 @@ class RoleStateModel(WorldModel):
             config.entity.heads,
             config.history,
             self.role_names,
+            norm_states=config.role_norm,
         )
         self.role_embed = nn.Parameter(torch.randn(len(self.role_names), d) * 0.02)
         self.action_encoder = ActionEncoder(config.dynamics, d, config.action_dim, config.segment_len, config.num_segments)
