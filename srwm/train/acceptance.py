@@ -4,8 +4,10 @@ Each validated checkpoint is judged against the thresholds registered in the tra
 config BEFORE training (``AcceptanceConfig``): eligible only when the shuffled-action
 margin passes and no semantic metric has collapsed. The best eligible checkpoint is
 chosen on validation data only: by the closed-loop validation hook when configured,
-else by ``select_metric``. Ineligible checkpoints are kept for diagnostics and are
-never selected. The decision log is ``RUN/acceptance.json``; the selection is
+else by ``select_metric``; a tie breaks on the lower FM action error. A checkpoint whose
+FM action error has grown past ``max_fm_growth`` x the lowest seen so far (a diverging
+action head) is not eligible, whatever its ranking metrics say. Ineligible checkpoints
+are kept for diagnostics and are never selected. The decision log is ``RUN/acceptance.json``; the selection is
 ``RUN/selection.json`` (what ``load_policy(run_dir)`` loads).
 """
 
@@ -13,12 +15,13 @@ from __future__ import annotations
 
 import importlib
 import json
+import math
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from .checkpoint import SELECTION_NAME
-from .config import AcceptanceConfig
+from .config import AcceptanceConfig, with_defaults
 
 SEMANTIC = ("binding_acc", "relation_auroc", "phase_macro_f1")
 
@@ -73,6 +76,7 @@ class Acceptance:
             best = max((p.metrics.get(name) for p in self.verdicts if p.metrics.get(name) is not None), default=None)
             if best is not None and v < (1 - c.max_relative_drop) * best:
                 reasons.append(f"{name} collapsed: {v:.4f} < (1 - {c.max_relative_drop}) x best {best:.4f}")
+        reasons += self._fm_reasons(metrics.get("fm_action_error"))
         verdict = Verdict(step, not reasons, reasons, dict(metrics))
         hook = load_hook(c.closed_loop_hook)
         if verdict.eligible and hook is not None and pretrained_dir is not None:
@@ -80,8 +84,21 @@ class Acceptance:
         self.verdicts.append(verdict)
         return verdict
 
+    def _fm_reasons(self, fm) -> list:
+        """FM-divergence check against the lowest finite FM error of the earlier verdicts."""
+        growth = self.cfg.max_fm_growth
+        if growth is None or fm is None:
+            return []
+        if not math.isfinite(fm):
+            return [f"fm_action_error {fm} is not finite"]
+        seen = [p.metrics.get("fm_action_error") for p in self.verdicts]
+        best = min((x for x in seen if x is not None and math.isfinite(x)), default=None)
+        if best is not None and fm > growth * best:
+            return [f"fm_action_error diverged: {fm:.4g} > {growth} x best {best:.4g}"]
+        return []
+
     def selected(self) -> Verdict | None:
-        """The best eligible checkpoint (ties: the earlier one)."""
+        """The best eligible checkpoint (ties: the lower FM action error, then the earlier one)."""
         eligible = [v for v in self.verdicts if v.eligible]
         if not eligible:
             return None
@@ -90,9 +107,13 @@ class Acceptance:
         else:
             key = lambda v: (v.metrics.get(self.cfg.select_metric) if v.metrics.get(self.cfg.select_metric) is not None  # noqa: E731
                              else float("-inf"))
+        def fm(v):
+            x = v.metrics.get("fm_action_error")
+            return x if x is not None and math.isfinite(x) else float("inf")
+
         best = eligible[0]
         for v in eligible[1:]:
-            if key(v) > key(best):
+            if key(v) > key(best) or (key(v) == key(best) and fm(v) < fm(best)):
                 best = v
         return best
 
@@ -103,6 +124,7 @@ class Acceptance:
             "step": None if sel is None else sel.step,
             "split": self.split,
             "selected_by": by,
+            "tie_break": "lower fm_action_error, then the earlier step",
             "value": None if sel is None else (sel.closed_loop if self.cfg.closed_loop_hook else sel.metrics.get(by)),
             "acceptance_sha256": self.cfg.sha256(),
             "acceptance": self.cfg.to_dict(),
@@ -123,7 +145,8 @@ class Acceptance:
         acc = cls(cfg)
         if path.is_file():
             d = json.loads(path.read_text())
-            if d["acceptance"] != cfg.to_dict():
+            # thresholds added after the run was written read as their defaults (e.g. max_fm_growth)
+            if with_defaults(d["acceptance"], AcceptanceConfig().to_dict()) != cfg.to_dict():
                 raise ValueError(f"{path}: the acceptance thresholds registered for this run differ from the train "
                                  f"config's ({d['acceptance']} vs {cfg.to_dict()}); they cannot change mid-run")
             acc.verdicts = [Verdict(**v) for v in d["verdicts"]]

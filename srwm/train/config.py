@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -26,17 +27,26 @@ class AcceptanceConfig:
     A checkpoint is eligible only if its validation ShuffleGap >= ``min_shuffle_gap`` and
     its RankAcc >= ``min_rank_acc``, and none of binding accuracy, relation AUROC and phase
     macro-F1 has collapsed: below ``floor`` or below ``(1 - max_relative_drop)`` x the best
-    value seen so far in the run. Eligible checkpoints are ranked by the closed-loop hook
-    when one is configured, else by ``select_metric`` (validation data only).
+    value seen so far in the run, and (``max_fm_growth``) its FM action error is finite and at
+    most that multiple of the lowest seen so far. Eligible checkpoints are ranked by the
+    closed-loop hook when one is configured, else by ``select_metric`` (validation data only);
+    a tie breaks on the lower FM action error, then on the earlier step.
     """
 
     min_shuffle_gap: float = 0.0
     min_rank_acc: float = 0.5
     floor: dict = field(default_factory=lambda: {"binding_acc": 0.0, "relation_auroc": 0.5, "phase_macro_f1": 0.0})
     max_relative_drop: float = 0.5
-    select_metric: str = "rank_acc"
+    #: ineligible when the val FM action error exceeds this multiple of the lowest one seen so far in
+    #: the run (a diverging action head); None = not checked
+    max_fm_growth: float | None = None
+    select_metric: str = "rank_acc"  # ties break on the lower FM action error, then the earlier step
     #: "module:function" called as fn(pretrained_model_dir: Path, step: int) -> validation success in [0, 1]
     closed_loop_hook: str | None = None
+
+    def __post_init__(self):
+        if self.max_fm_growth is not None and not self.max_fm_growth > 1.0:
+            raise ValueError(f"acceptance.max_fm_growth must be > 1 (a multiple of the lowest FM error), got {self.max_fm_growth}")
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -57,6 +67,10 @@ class TrainConfig:
     weight_decay: float = 0.05
     betas: tuple = (0.9, 0.95)
     warmup_steps: int = 50
+    #: after warmup the lr follows a cosine from ``lr`` down to ``lr_floor x lr`` at step
+    #: ``lr_decay_steps`` (None = max_steps) and stays there
+    lr_floor: float = 0.1
+    lr_decay_steps: int | None = None
     grad_clip: float = 1.0
     max_steps: int = 2000
     max_minutes: float | None = None
@@ -97,6 +111,10 @@ class TrainConfig:
             raise ValueError(f"precision must be auto, bf16 or fp32, got {self.precision!r}")
         if self.device not in ("auto", "cpu", "cuda"):
             raise ValueError(f"device must be auto, cpu or cuda, got {self.device!r}")
+        if not 0.0 <= self.lr_floor <= 1.0:
+            raise ValueError(f"lr_floor is a fraction of lr in [0, 1], got {self.lr_floor}")
+        if self.lr_decay_steps is not None and self.lr_decay_steps <= self.warmup_steps:
+            raise ValueError(f"lr_decay_steps {self.lr_decay_steps} must exceed warmup_steps {self.warmup_steps}")
         if self.batch_size < 2:
             raise ValueError("batch_size must be >= 2 (BatchNorm in the LeWM projector, SIGReg over the batch)")
         unknown = set(self.loss_weights) - {f.name for f in dataclasses.fields(LossWeights)}
@@ -115,6 +133,14 @@ class TrainConfig:
         d["betas"] = list(self.betas)
         return d
 
+    def lr_factor(self, step: int) -> float:
+        """Multiplier of ``lr`` for optimiser step ``step`` (0-based): linear warmup, then cosine to ``lr_floor``."""
+        if step < self.warmup_steps:
+            return (step + 1) / max(self.warmup_steps, 1)
+        end = self.lr_decay_steps if self.lr_decay_steps is not None else self.max_steps
+        p = min((step - self.warmup_steps) / max(end - self.warmup_steps, 1), 1.0)
+        return self.lr_floor + (1.0 - self.lr_floor) * 0.5 * (1.0 + math.cos(math.pi * p))
+
     @classmethod
     def from_dict(cls, d: dict) -> "TrainConfig":
         known = {f.name for f in dataclasses.fields(cls)}
@@ -125,6 +151,17 @@ class TrainConfig:
 
     def sha256(self) -> str:
         return hashlib.sha256(json.dumps(self.to_dict(), sort_keys=True).encode()).hexdigest()
+
+
+def with_defaults(saved: dict, defaults: dict) -> dict:
+    """``saved`` with the keys it lacks (fields added after it was written) taken from ``defaults``, nested."""
+    out = dict(saved)
+    for k, v in defaults.items():
+        if k not in out:
+            out[k] = v
+        elif isinstance(v, dict) and isinstance(out[k], dict) and k != "floor":
+            out[k] = with_defaults(out[k], v)
+    return out
 
 
 def load_train_config(path: str | Path, **overrides) -> TrainConfig:

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import contextlib
 import json
-import math
 import signal
 import time
 from dataclasses import dataclass
@@ -29,7 +28,7 @@ from srwm.model.losses import srwm_objective
 
 from . import checkpoint as ck
 from .acceptance import Acceptance
-from .config import TrainConfig
+from .config import TrainConfig, with_defaults
 from .data import RunData, data_manifest_hashes, load_data
 from .logs import RunLog
 from .records_io import write_validation_row
@@ -68,11 +67,9 @@ def make_accelerator(cfg: TrainConfig):
 
 
 def lr_lambda(cfg: TrainConfig):
+    """A plain function (LambdaLR saves no state for functions): ``TrainConfig.lr_factor``."""
     def f(step: int) -> float:
-        if step < cfg.warmup_steps:
-            return (step + 1) / max(cfg.warmup_steps, 1)
-        p = min((step - cfg.warmup_steps) / max(cfg.max_steps - cfg.warmup_steps, 1), 1.0)
-        return 0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * p))
+        return cfg.lr_factor(step)
     return f
 
 
@@ -109,7 +106,8 @@ class _Stop:
 def _check_config(run_dir: Path, cfg: TrainConfig, resume: bool) -> None:
     path = run_dir / "train_config.json"
     if resume and path.exists():
-        old = json.loads(path.read_text())["config"]
+        # fields added since the run was written read as their defaults (e.g. lr_floor)
+        old = with_defaults(json.loads(path.read_text())["config"], TrainConfig().to_dict())
         new = cfg.to_dict()
         diff = {k: (old.get(k), v) for k, v in new.items() if k not in RESUMABLE_CHANGES and old.get(k) != v}
         if diff:
