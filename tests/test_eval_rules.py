@@ -228,3 +228,29 @@ def test_graded_outcome_and_summary_from_true_labels():
     s = graded_summary(runs)["srwm / selector"]
     assert (s["n"], s["success"], s["contact"], s["grasp"]) == (2, 1, 1, 0)
     assert s["furthest_phase"] == {"grasp": 2} and s["min_eef_target_cm"] == pytest.approx(5.0)
+
+
+def test_label_resume_reuses_stored_truths_without_the_simulator(tmp_path):
+    from srwm.eval.labels_after import ReplanTruth, label_run, precision_recall
+
+    logs = tmp_path / "logs"
+    logs.mkdir()
+    keys = ["srwm__test_t00_i000_s0__selector", "srwm__test_t00_i001_s0__selector"]
+    truths = {keys[0]: [ReplanTruth(0, 2, True, True, True, False), ReplanTruth(8, 2, True, False, False, False)],
+              keys[1]: [ReplanTruth(0, 2, False, True, False, False)]}
+    entries = {}
+    for k in keys:
+        (logs / f"{k}.npz").write_bytes(b"never read: its labels are stored")
+        entries[k] = (precision_recall(truths[k]) | {"success": False, "contact": True, "grasp": False,
+                      "established": False, "furthest_phase": "grasp", "min_eef_target_cm": 3.0, "max_lift_cm": 0.0,
+                      "truths": [list(t.__dict__.values()) for t in truths[k]]})
+    (tmp_path / "ground_truth.json").write_text(json.dumps({"summary": {}, "rollouts": entries}))
+    s = label_run(tmp_path, plots=0, resume=True)
+    assert (s["replans"], s["true_violations"], s["predicted_violations"]) == (3, 2, 2)
+    assert s["violation_precision"] == 0.5 and s["violation_recall"] == 0.5 and s["rollouts"] == 2
+    assert s["graded"]["srwm / selector"]["contact"] == 2
+    saved = json.loads((tmp_path / "ground_truth.json").read_text())
+    assert set(saved["rollouts"]) == set(keys) and saved["summary"]["replans"] == 3
+    (tmp_path / "ground_truth.json").write_text("{broken")
+    with pytest.raises(ValueError, match="ground_truth.json: not a ground-truth file"):
+        label_run(tmp_path, plots=0, resume=True)

@@ -4,8 +4,9 @@
         every (checkpoint, task, test init, seed, rule) rollout of a run config -> records
     srwm-eval calibrate RUN.toml [--out DIR] [--workers N]
         fixed streams + selector on sampled validation placements -> the run's calibration file
-    srwm-eval label RUN_DIR [--plots N]
-        label every evaluated rollout from its stored states; violation precision / recall; timelines
+    srwm-eval label RUN_DIR [--plots N] [--resume]
+        label every evaluated rollout from its stored states; violation precision / recall; graded outcome
+        (contact, grasp, furthest phase, eef-target distance) per checkpoint / rule; timelines
 """
 
 from __future__ import annotations
@@ -24,7 +25,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("target", nargs="?", help="RUN.toml after 'calibrate', RUN_DIR after 'label'")
     p.add_argument("--out", help="run directory (default outputs/eval/<run name>)")
     p.add_argument("--workers", type=int, default=1, help="parallel rollout processes")
-    p.add_argument("--resume", action="store_true", help="continue a run directory, skipping finished rollouts")
+    p.add_argument("--resume", action="store_true",
+                   help="continue a run directory (label: its ground_truth.json), skipping finished rollouts")
     p.add_argument("--video", action="store_true", help="write an MP4 per rollout")
     p.add_argument("--plots", type=int, default=4, help="label: timeline PNGs to draw")
     return p
@@ -98,7 +100,7 @@ def _label(args) -> int:
     if not args.target:
         print("srwm-eval label: needs RUN_DIR", file=sys.stderr)
         return 2
-    summary = label_run(Path(args.target), plots=args.plots)
+    summary = label_run(Path(args.target), plots=args.plots, resume=args.resume)
     graded = summary.pop("graded")
     for k, v in summary.items():
         print(f"{k:<28} {v}")

@@ -16,6 +16,7 @@ all-zero while success still is.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -196,8 +197,35 @@ def plot_timeline(path: Path, labels, replans: list[dict], truths: list[ReplanTr
     plt.close(fig)
 
 
-def label_run(run_dir: Path, plots: int = 4) -> dict:
-    """Label every rollout log of a run directory; write `ground_truth.json` and timeline PNGs."""
+def _write_truth(run_dir: Path, per_rollout: dict, all_truths: list, n_logs: int, drawn: int) -> dict:
+    summary = precision_recall(all_truths) | {"rollouts": n_logs, "timelines": drawn}
+    graded = graded_summary(per_rollout)
+    out = run_dir / "ground_truth.json"
+    tmp = out.with_name(out.name + ".tmp")
+    tmp.write_text(json.dumps({"summary": summary, "graded": graded, "rollouts": per_rollout}, indent=1))
+    tmp.replace(out)
+    return summary | {"graded": graded}
+
+
+def _done_before(run_dir: Path) -> dict[str, dict]:
+    """Rollouts a previous (possibly interrupted) `label_run` already labeled: job key -> its entry."""
+    f = run_dir / "ground_truth.json"
+    if not f.exists():
+        return {}
+    try:
+        old = json.loads(f.read_text())["rollouts"]
+    except (json.JSONDecodeError, KeyError) as e:
+        raise ValueError(f"{f}: not a ground-truth file of srwm-eval label ({e}); move it away to relabel") from None
+    return {k: v for k, v in old.items() if "truths" in v}
+
+
+def label_run(run_dir: Path, plots: int = 4, resume: bool = False) -> dict:
+    """Label every rollout log of a run directory; write `ground_truth.json` and timeline PNGs.
+
+    The file is rewritten after every task, so ``resume=True`` reuses the rollouts it already holds
+    (their replan truths are stored with them) and labels only the rest."""
+    from tqdm import tqdm
+
     from srwm.labeling.bddl import parse_bddl
     from srwm.labeling.fixtures import resolve_fixture_joints
     from srwm.labeling.sim.env import make_env, task_ref
@@ -207,15 +235,18 @@ def label_run(run_dir: Path, plots: int = 4) -> dict:
     logs = sorted((run_dir / "logs").glob("*.npz"))
     if not logs:
         raise FileNotFoundError(f"{run_dir}: no rollout logs under logs/")
+    before = _done_before(run_dir) if resume else {}
+    all_truths, per_rollout, drawn = [], {}, 0
     by_task: dict[tuple, list] = {}
     for f in logs:
+        if f.stem in before:  # a log's name is its job key
+            per_rollout[f.stem] = before[f.stem]
+            all_truths += [ReplanTruth(*t) for t in before[f.stem]["truths"]]
+            continue
         with np.load(f) as z:
             meta = json.loads(str(z["meta"]))
         by_task.setdefault((meta["suite"], meta["task"]), []).append((f, meta))
-    from tqdm import tqdm
-
-    all_truths, per_rollout, drawn = [], {}, 0
-    bar = tqdm(total=len(logs), desc=f"label {run_dir.name}", unit="rollout")
+    bar = tqdm(total=len(logs), initial=len(per_rollout), desc=f"label {run_dir.name}", unit="rollout")
     for (suite, task), items in sorted(by_task.items()):
         ref = task_ref(suite, task)
         spec = resolve_fixture_joints(parse_bddl(ref.bddl_path))
@@ -228,7 +259,8 @@ def label_run(run_dir: Path, plots: int = 4) -> dict:
                 truths = replan_truths(labels, replans, meta["segment_len"], spec.n_leaves, len(states))
                 all_truths += truths
                 per_rollout[meta["job"]] = (precision_recall(truths) | {"success": meta["success"]}
-                                            | graded_outcome(labels, spec.n_leaves, sig).as_dict())
+                                            | graded_outcome(labels, spec.n_leaves, sig).as_dict()
+                                            | {"truths": [list(dataclasses.astuple(t)) for t in truths]})
                 if drawn < plots:
                     plot_timeline(run_dir / "timelines" / f"{meta['job']}.png", labels, replans, truths,
                                   meta["job"], spec.n_leaves, meta["segment_len"])
@@ -236,14 +268,9 @@ def label_run(run_dir: Path, plots: int = 4) -> dict:
                 bar.update(1)
         finally:
             env.close()
+        _write_truth(run_dir, per_rollout, all_truths, len(logs), drawn)  # a resumable point per task
     bar.close()
-    summary = precision_recall(all_truths) | {"rollouts": len(logs), "timelines": drawn}
-    graded = graded_summary(per_rollout)
-    out = run_dir / "ground_truth.json"
-    tmp = out.with_name(out.name + ".tmp")
-    tmp.write_text(json.dumps({"summary": summary, "graded": graded, "rollouts": per_rollout}, indent=1))
-    tmp.replace(out)
-    return summary | {"graded": graded}
+    return _write_truth(run_dir, per_rollout, all_truths, len(logs), drawn)
 
 
 __all__ = ["ReplanTruth", "true_heads", "replan_truths", "precision_recall", "plot_timeline", "label_run", "LADDER",
