@@ -232,7 +232,8 @@ def label_run(run_dir: Path, plots: int = 4, resume: bool = False) -> dict:
     from srwm.labeling.sim.recorder import label_states
 
     run_dir = Path(run_dir)
-    logs = sorted((run_dir / "logs").glob("*.npz"))
+    # a log being written is "<key>.npz.tmp.npz" until its atomic rename: never read one
+    logs = sorted(f for f in (run_dir / "logs").glob("*.npz") if not f.name.endswith(".tmp.npz"))
     if not logs:
         raise FileNotFoundError(f"{run_dir}: no rollout logs under logs/")
     before = _done_before(run_dir) if resume else {}
