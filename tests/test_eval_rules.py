@@ -241,10 +241,10 @@ def test_label_resume_reuses_stored_truths_without_the_simulator(tmp_path):
     entries = {}
     for k in keys:
         (logs / f"{k}.npz").write_bytes(b"never read: its labels are stored")
-    (logs / f"{keys[0]}.npz.tmp.npz").write_bytes(b"a log still being written: skipped")
         entries[k] = (precision_recall(truths[k]) | {"success": False, "contact": True, "grasp": False,
                       "established": False, "furthest_phase": "grasp", "min_eef_target_cm": 3.0, "max_lift_cm": 0.0,
                       "truths": [list(t.__dict__.values()) for t in truths[k]]})
+    (logs / f"{keys[0]}.npz.tmp.npz").write_bytes(b"a log still being written: skipped")
     (tmp_path / "ground_truth.json").write_text(json.dumps({"summary": {}, "rollouts": entries}))
     s = label_run(tmp_path, plots=0, resume=True)
     assert (s["replans"], s["true_violations"], s["predicted_violations"]) == (3, 2, 2)
