@@ -3,6 +3,14 @@
     python bench/train_step.py                       # cpu config, batch 32 (paper's efficiency batch), 1 thread
     python bench/train_step.py --batch 8 --steps 20
     python bench/train_step.py --config paper --device cuda   # where a GPU is present
+    python bench/train_step.py --batch 32 --repeats 5 --record outputs/costs/train.cost.parquet
+
+``--record PATH`` (a ``*.cost.parquet``) writes one ``srwm.eval.records.TrainCostRecord`` per variant
+and repeat, run id ``cost-<variant>`` as Table 7's spec (``data_manifests/tables/table7.toml``)
+names them: params, peak training memory (GB), step time (ms: this thread's CPU time on a 1-thread
+CPU run, else wall), batch, hardware, precision. An existing file at PATH is merged into, not
+replaced: a row with the same (run id, variant, repeat), e.g. written by an inference-latency
+bench, keeps its generation / scoring fields and gets the training ones.
 
 One step = training forward (history + J future frames, expert chunk + hard negatives),
 the eleven losses with all labels present (+ counterfactual terms), backward, AdamW step,
@@ -115,8 +123,56 @@ def child(args) -> dict:
     else:
         peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024 - rss0
     n = sum(p.numel() for p in model.parameters())
+    trainable = sum(p.numel() for p in model.parameters() if p.requires_grad)
     return {"variant": args.variant, "wall_ms": statistics.median(wall), "cpu_ms": statistics.median(cpu),
-            "peak_mb": peak, "params": n}
+            "peak_mb": peak, "params": n, "params_trainable": trainable}
+
+
+def hardware(device: str, threads: int) -> str:
+    """What ran it, as the cost records name it (Table 7 refuses mixed hardware)."""
+    import torch
+
+    if device.startswith("cuda"):
+        return f"cuda: {torch.cuda.get_device_name(torch.device(device))}"
+    model = "unknown cpu"
+    try:
+        with open("/proc/cpuinfo") as f:
+            model = next((ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name")), model)
+    except OSError:
+        pass
+    return f"cpu: {model}, {threads} thread(s)"
+
+
+def write_record(path: str, runs: dict, args, clock: str) -> None:
+    """runs: variant -> list of child results (one per repeat) -> TrainCostRecords merged into ``path``."""
+    import dataclasses
+    from pathlib import Path
+
+    from srwm.eval.records import TrainCostRecord, read_costs, write_costs
+
+    hw = hardware(args.device, args.threads)
+    precision = "bf16" if args.device.startswith("cuda") else "fp32"
+    new = {}
+    for variant, reps in runs.items():
+        for i, r in enumerate(reps):
+            rec = TrainCostRecord(run_id=f"cost-{variant}", variant=variant, repeat=i, params_total=r["params"],
+                                  params_trainable=r["params_trainable"], hardware=hw, precision=precision,
+                                  train_batch_size=args.batch, peak_train_memory_gb=r["peak_mb"] / 1024,
+                                  train_step_ms=r[clock])
+            new[rec.key()] = rec
+    old = read_costs(path) if Path(path).is_file() else []
+    train_fields = ("params_total", "params_trainable", "hardware", "precision", "train_batch_size",
+                    "peak_train_memory_gb", "train_step_ms")
+    merged = []
+    for rec in old:
+        if rec.key() in new:
+            rec = dataclasses.replace(rec, **{f: getattr(new.pop(rec.key()), f) for f in train_fields})
+        merged.append(rec)
+    merged += list(new.values())
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    write_costs(path, merged)
+    print(f"wrote {len(runs) * len(next(iter(runs.values())))} train cost record(s) into {path} "
+          f"({len(merged)} rows; run ids {', '.join(f'cost-{v}' for v in runs)})")
 
 
 def main(argv=None) -> int:
@@ -128,24 +184,32 @@ def main(argv=None) -> int:
     p.add_argument("--warmup", type=int, default=2)
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--device", default="cpu")
+    p.add_argument("--repeats", type=int, default=1, help="fresh subprocess measurements per variant (Table 7: 5)")
+    p.add_argument("--record", default=None, help="merge TrainCostRecords into this *.cost.parquet")
     p.add_argument("--variant", default=None, help=argparse.SUPPRESS)  # child mode
     args = p.parse_args(argv)
     if args.variant:
         print(json.dumps(child(args)))
         return 0
-    res = {}
-    for v in VARIANTS:
-        cmd = [sys.executable, __file__, "--variant", v] + [f"--{k}={getattr(args, k)}" for k in
-                                                             ("config", "batch", "negatives", "steps", "warmup", "threads", "device")]
-        r = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, "OMP_NUM_THREADS": str(args.threads)})
-        if r.returncode:
-            print(r.stderr, file=sys.stderr)
-            return 2
-        res[v] = json.loads(r.stdout.strip().splitlines()[-1])
+    if args.record and not args.record.endswith(".cost.parquet"):
+        p.error(f"--record {args.record}: a cost record file must be named *.cost.parquet")
+    runs = {v: [] for v in VARIANTS}
+    for _ in range(args.repeats):
+        for v in VARIANTS:  # interleaved, so a load change on a shared machine hits both alike
+            cmd = [sys.executable, __file__, "--variant", v] + [f"--{k}={getattr(args, k)}" for k in
+                                                                 ("config", "batch", "negatives", "steps", "warmup", "threads", "device")]
+            r = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, "OMP_NUM_THREADS": str(args.threads)})
+            if r.returncode:
+                print(r.stderr, file=sys.stderr)
+                return 2
+            runs[v].append(json.loads(r.stdout.strip().splitlines()[-1]))
+    # one figure per variant: the median over repeats of each measurement
+    res = {v: {k: (statistics.median(x[k] for x in reps) if isinstance(reps[0][k], float) else reps[0][k])
+               for k in reps[0]} for v, reps in runs.items()}
     s, b = res["srwm"], res["lewm_fm"]
     mem_unit = "MB peak GPU allocated" if args.device.startswith("cuda") else "MB peak RSS above pre-build"
     print(f"train step, config {args.config}, batch {args.batch}, {args.negatives} negatives, device {args.device}, "
-          f"{args.threads} thread(s), median of {args.steps} steps")
+          f"{args.threads} thread(s), median of {args.steps} steps" + (f", median of {args.repeats} repeats" if args.repeats > 1 else ""))
     print(f"{'':10s} {'params':>10s} {'wall ms':>9s} {'cpu ms':>9s} {'memory':>9s}")
     for name, r in (("SR-WM", s), ("LeWM+FM", b)):
         print(f"{name:10s} {r['params'] / 1e6:9.3f}M {r['wall_ms']:9.1f} {r['cpu_ms']:9.1f} {r['peak_mb']:9.1f}  ({mem_unit})")
@@ -158,6 +222,8 @@ def main(argv=None) -> int:
               f"target <= {TARGET}  {'ok' if ok else 'MISSED'}")
         missed += [] if ok else [k]
     print(f"wall-clock step time ratio: {s['wall_ms'] / b['wall_ms']:.3f} (paper Table 7 memory: 9.2 / 8.1 GB = 1.14)")
+    if args.record:
+        write_record(args.record, runs, args, clock)
     return 1 if missed else 0
 
 

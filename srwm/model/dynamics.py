@@ -69,8 +69,12 @@ class GatedStateDynamics(nn.Module):
         self.blocks = nn.ModuleList([Block(dim, cfg.heads, cfg.mlp_ratio, cross=True) for _ in range(cfg.depth)])
         self.norm = nn.LayerNorm(dim)
 
-    def step(self, z, action_token, instruction=None, instruction_mask=None):
-        """One boundary: z (B, S, D), action_token (B, 1, D) -> (z_next, gate)."""
+    def step(self, z, action_token, instruction=None, instruction_mask=None, instruction_kv=None):
+        """One boundary: z (B, S, D), action_token (B, 1, D) -> (z_next, gate).
+
+        ``instruction_kv``: per block, ``cross_attn.project_kv(instruction)`` (``forward`` computes it
+        once for all J steps: the context is [action token, instruction] and its keys/values are per
+        token, so only the action token's are new at each step)."""
         ctx, ctx_mask = action_token, None
         if instruction is not None:
             ctx = torch.cat([action_token, instruction], dim=1)
@@ -78,16 +82,22 @@ class GatedStateDynamics(nn.Module):
                 ones = torch.ones(z.shape[0], 1, dtype=torch.bool, device=z.device)
                 ctx_mask = torch.cat([ones, instruction_mask], dim=1)
         h = z + self.type_embed if self.typed else z
-        for blk in self.blocks:
-            h = blk(h, context=ctx, context_mask=ctx_mask)
+        for i, blk in enumerate(self.blocks):
+            kv = None
+            if instruction_kv is not None:
+                ka, va = blk.cross_attn.project_kv(action_token)
+                ki, vi = instruction_kv[i]
+                kv = (torch.cat([ka, ki], dim=2), torch.cat([va, vi], dim=2))
+            h = blk(h, context=ctx, context_mask=ctx_mask, context_kv=kv)
         h = self.norm(h)
         gate = torch.sigmoid(self.gate(h))
         return z + gate * self.delta(h), gate
 
     def forward(self, z0, action_tokens, instruction=None, instruction_mask=None) -> DynamicsOutput:
         z, states, gates = z0, [], []
+        kv = None if instruction is None else [blk.cross_attn.project_kv(instruction) for blk in self.blocks]
         for j in range(action_tokens.shape[1]):
-            z, g = self.step(z, action_tokens[:, j : j + 1], instruction, instruction_mask)
+            z, g = self.step(z, action_tokens[:, j : j + 1], instruction, instruction_mask, kv)
             states.append(z)
             gates.append(g)
         return DynamicsOutput(states=torch.stack(states, 1), gates=torch.stack(gates, 1))

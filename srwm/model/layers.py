@@ -107,10 +107,12 @@ class Block(nn.Module):
         context_mask: torch.Tensor | None = None,
         key_mask: torch.Tensor | None = None,
         causal: bool = False,
+        context_kv: tuple[torch.Tensor, torch.Tensor] | None = None,
     ) -> torch.Tensor:
+        """``context_kv`` = ``cross_attn.project_kv(context)`` when the caller reuses it across calls."""
         x = x + self.attn(self.norm1(x), key_mask=key_mask, causal=causal)
         if self.cross:
-            x = x + self.cross_attn(self.norm_c(x), context, key_mask=context_mask)
+            x = x + self.cross_attn(self.norm_c(x), context, key_mask=context_mask, kv=context_kv)
         return x + self.mlp(self.norm2(x))
 
 
