@@ -130,9 +130,9 @@ def child(args) -> dict:
 
 def hardware(device: str, threads: int) -> str:
     """What ran it, as the cost records name it (Table 7 refuses mixed hardware)."""
-    import torch
-
     if device.startswith("cuda"):
+        import torch
+
         return f"cuda: {torch.cuda.get_device_name(torch.device(device))}"
     model = "unknown cpu"
     try:
@@ -166,7 +166,8 @@ def write_record(path: str, runs: dict, args, clock: str) -> None:
     merged = []
     for rec in old:
         if rec.key() in new:
-            rec = dataclasses.replace(rec, **{f: getattr(new.pop(rec.key()), f) for f in train_fields})
+            fresh = new.pop(rec.key())
+            rec = dataclasses.replace(rec, **{f: getattr(fresh, f) for f in train_fields})
         merged.append(rec)
     merged += list(new.values())
     Path(path).parent.mkdir(parents=True, exist_ok=True)
