@@ -91,42 +91,61 @@ class RunLog:
 
     def plot(self, out: Path) -> Path | None:
         """Training terms and validation metrics -> PNG (atomic); None when nothing is logged yet."""
-        train, val = self.rows(self.train), self.rows(self.val)
-        if not train:
-            return None
-        import matplotlib
+        return plot_curves(self.rows(self.train), self.rows(self.val), Path(out))
 
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
 
-        fig, axes = plt.subplots(1, 3, figsize=(16, 4.5))
-        steps = [r["step"] for r in train]
-        for key in ("total", "group.rep", "group.sem", "group.policy", "group.cf"):
-            if key in train[0]:
-                axes[0].plot(steps, [r.get(key) for r in train], label=key)
-        axes[0].set_yscale("log")
-        axes[0].set_title("training loss (groups)")
-        terms = [k for k in train[0] if k not in ("step", "epoch", "lr", "seconds", "total") and not k.startswith(("group.", "cf."))]
-        for key in terms:
-            axes[1].plot(steps, [r.get(key) for r in train], label=key, lw=0.8)
-        axes[1].set_yscale("symlog", linthresh=1e-3)
-        axes[1].set_title("training loss terms")
-        if val:
-            vs = [r["step"] for r in val]
-            for key in ("rank_acc", "binding_acc", "relation_auroc", "phase_macro_f1", "shuffle_gap", "role_error"):
-                ys = [r.get(key) for r in val]
-                if any(y is not None for y in ys):
-                    axes[2].plot(vs, [float("nan") if y is None else y for y in ys], marker="o", label=key)
-        axes[2].set_title("validation")
-        for ax in axes:
-            ax.set_xlabel("step")
-            if ax.get_legend_handles_labels()[0]:
-                ax.legend(fontsize=7)
-            ax.grid(alpha=0.3)
-        fig.tight_layout()
-        out = Path(out)
-        tmp = out.with_name(f".{out.stem}.tmp.png")
-        fig.savefig(tmp, dpi=90)
-        plt.close(fig)
-        os.replace(tmp, out)
-        return out
+def plot_run(run_dir: Path | str) -> Path | None:
+    """Redraw ``RUN/curves.png`` from a run's logs (read only: unlike ``RunLog`` it never truncates them)."""
+    logs = Path(run_dir) / "logs"
+    return plot_curves(RunLog.rows(logs / "train.jsonl"), RunLog.rows(logs / "val.jsonl"), Path(run_dir) / "curves.png")
+
+
+def plot_curves(train: list, val: list, out: Path) -> Path | None:
+    """Panels: loss groups, loss terms, validation metrics, val FM action error (log) with the lr."""
+    if not train:
+        return None
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 4, figsize=(21, 4.5))
+    steps = [r["step"] for r in train]
+    for key in ("total", "group.rep", "group.sem", "group.policy", "group.cf"):
+        if key in train[0]:
+            axes[0].plot(steps, [r.get(key) for r in train], label=key)
+    axes[0].set_yscale("log")
+    axes[0].set_title("training loss (groups)")
+    terms = [k for k in train[0] if k not in ("step", "epoch", "lr", "seconds", "total") and not k.startswith(("group.", "cf."))]
+    for key in terms:
+        axes[1].plot(steps, [r.get(key) for r in train], label=key, lw=0.8)
+    axes[1].set_yscale("symlog", linthresh=1e-3)
+    axes[1].set_title("training loss terms")
+    if val:
+        vs = [r["step"] for r in val]
+        for key in ("rank_acc", "binding_acc", "relation_auroc", "phase_macro_f1", "shuffle_gap", "role_error"):
+            ys = [r.get(key) for r in val]
+            if any(y is not None for y in ys):
+                axes[2].plot(vs, [float("nan") if y is None else y for y in ys], marker="o", label=key)
+        fm = [r.get("fm_action_error") for r in val]
+        if any(y is not None for y in fm):
+            # log scale: a diverging action head (the acceptance's max_fm_growth) shows as a climb of decades
+            axes[3].plot(vs, [float("nan") if y is None else y for y in fm], marker="o", color="C3", label="val fm_action_error")
+            axes[3].set_yscale("log")
+    if "lr" in train[0]:
+        lr_ax = axes[3].twinx()
+        lr_ax.plot(steps, [r.get("lr") for r in train], color="C7", lw=0.8)
+        lr_ax.set_ylabel("lr", color="C7")
+    axes[2].set_title("validation")
+    axes[3].set_title("validation FM action error (log) and lr")
+    for ax in axes:
+        ax.set_xlabel("step")
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=7)
+        ax.grid(alpha=0.3)
+    fig.tight_layout()
+    tmp = out.with_name(f".{out.stem}.tmp.png")
+    fig.savefig(tmp, dpi=90)
+    plt.close(fig)
+    os.replace(tmp, out)
+    return out
