@@ -141,3 +141,30 @@ def test_failures_raise_one_error_with_the_reason_and_the_partial_episode():
             run_expert(env, bad)
     finally:
         env.close()
+
+
+@pytest.mark.sim
+def test_push_sets_aside_an_object_that_bars_every_route():
+    """libero_goal 5 on a placement LIBERO's own sampler draws under seed 500000 (a training-
+    distribution scene, not a test init): the cream cheese stands so near the stove's front
+    zone that the plate fits there only once the cheese is set down elsewhere."""
+    from srwm.labeling.sim.env import sample_placement
+    from srwm.labeling.sources.env import make_env, task_bddl
+    from srwm.labeling.sources.expert import Expert, load_spec, run_expert
+    from srwm.labeling.sources.expert.skills.push import push_route
+
+    path, _ = task_bddl("libero_goal", 5)
+    spec = load_spec(path)
+    env = make_env(path)
+    try:
+        sample_placement(env, 500000)
+        ex = Expert(env, spec)
+        goal = "main_table_stove_front_region"
+        assert push_route(ex, "plate_1", goal) is None
+        assert push_route(ex, "plate_1", goal, ignore=("cream_cheese_1",)) is not None
+        ep = run_expert(env, spec, record_states=False)
+        assert ep.success, ep.log
+        assert "move cream_cheese_1 out of the way of pushing plate_1" in ep.log, ep.log
+        assert env.env._check_success()
+    finally:
+        env.close()

@@ -1,5 +1,6 @@
 """Push a flat wide object (a plate) over the table into a table zone, along a grid route
-clear of the rest of the scene."""
+clear of the rest of the scene; where an object alone bars every route (a box beside the
+zone), it is first set down out of the way (`clear_way`)."""
 
 from __future__ import annotations
 
@@ -8,6 +9,7 @@ import numpy as np
 from srwm.labeling.sources import geometry as geo
 from srwm.labeling.sources.expert.config import CLOSE, GRIPPER_MAX_OPENING, OPEN
 from srwm.labeling.sources.expert.errors import LeafFailed
+from srwm.labeling.sources.expert.skills import drawer, grasp, place
 from srwm.labeling.taskspec import GoalLeaf
 
 
@@ -43,10 +45,11 @@ def push_start(ex, name: str, c, d, pts, hollow: bool):
     return None
 
 
-def push_route(ex, name: str, leaf_goal: str, step: float | None = None):
+def push_route(ex, name: str, leaf_goal: str, step: float | None = None, ignore=()):
     """Straight legs (a list of xy waypoints) along which the object can be slid over the
-    table into the region without running into anything on the way or at the end: a
-    shortest grid path for its footprint circle, with turns penalised."""
+    table into the region without running into anything (but the objects in `ignore`) on
+    the way or at the end: a shortest grid path for its footprint circle, with turns
+    penalised."""
     import heapq
 
     step = ex.cfg.push_grid if step is None else step
@@ -55,7 +58,7 @@ def push_route(ex, name: str, leaf_goal: str, step: float | None = None):
     own = ex.cloud(ex.body_id(name))
     off = sh.center - ex.obj_pos(name)[:2]  # footprint centre from the body origin
     r = float(np.linalg.norm(own[:, :2] - sh.center, axis=1).max()) + 0.003
-    pts = ex.obstacle_points(exclude=(name,))
+    pts = ex.obstacle_points(exclude=(name, *ignore))
     low = pts[pts[:, 2] < sh.top + 0.01][:, :2]
     bc, _, half, _, _ = ex.region_box(leaf_goal)
     c0 = ex.obj_pos(name)[:2]
@@ -123,7 +126,10 @@ def push(ex, name: str, leaf: GoalLeaf):
             return
         route = push_route(ex, name, leaf.goal)
         if route is None:
-            raise LeafFailed(f"no way to push {name} into {leaf.goal}")
+            if not (yield from clear_way(ex, name, leaf.goal)):
+                raise LeafFailed(f"no way to push {name} into {leaf.goal}")
+            pts = ex.obstacle_points(exclude=(name,))
+            continue
         c = ex.obj_pos(name)[:2]
         way = route[0]
         final = len(route) == 1
@@ -161,3 +167,32 @@ def push(ex, name: str, leaf: GoalLeaf):
         yield from ex.move(ex.eef_pos() + [0, 0, 0.08], yaw, grip, tol=0.015, max_steps=40)
 
 
+def clear_way(ex, name: str, leaf_goal: str):
+    """No push route: the object (not a fixture) nearest the region without which a route
+    exists is picked up and set down on a free table spot clear of that route by a hand's
+    width (`drawer.room_spot`). True when one was moved; False (nothing done) when no single
+    object bars the way."""
+    bc = ex.region_box(leaf_goal)[0][:2]
+    others = sorted((n for n in ex.inner.objects_dict if n != name),
+                    key=lambda n: float(np.linalg.norm(ex.shape(n).center - bc)))
+    own = ex.cloud(ex.body_id(name))
+    own = own[:: max(1, len(own) // 200), :2] - ex.obj_pos(name)[:2]  # footprint about the origin
+    for other in others:
+        route = push_route(ex, name, leaf_goal, ignore=(other,))
+        if route is None:
+            continue
+        way = [ex.obj_pos(name)[:2], *route]
+        centres = [a + f * (b - a) for a, b in zip(way[:-1], way[1:])
+                   for f in np.linspace(0, 1, int(np.ceil(np.linalg.norm(b - a) / 0.01)) + 1)]
+        swept = np.concatenate([own + c for c in centres])
+        swept = np.concatenate([swept, np.zeros((len(swept), 1))], 1)  # room_spot reads xy only
+        sh = ex.shape(other)
+        spot = drawer.room_spot(ex, other, swept, 0.5 * max(sh.length, sh.width))
+        if spot is None:
+            continue
+        ex.log.append(f"move {other} out of the way of pushing {name}")
+        if not (yield from grasp.pick(ex, other)):
+            raise LeafFailed(f"could not grasp {other} to clear the way for {name}")
+        yield from place.put_down(ex, other, spot + (ex.obj_pos(other)[:2] - ex.shape(other).center), sh.bottom)
+        return True
+    return False
