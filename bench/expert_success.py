@@ -9,7 +9,7 @@
 `seed + k` (recorded in the JSON). Prints one row per task (successes / episodes, mean and
 max episode length), every failure with its reason, and the suite total; exits 1 when the
 suite rate is under --min-suite or a task under --min-task (the missed target is printed).
-`--json PATH` writes the per-episode records; `--set key=value` changes an ExpertConfig field.
+`--json PATH` writes the per-episode records; `--set key=value` changes an ExpertConfig field (a list field: `key=45,60`).
 """
 
 from __future__ import annotations
@@ -48,7 +48,8 @@ def parse_set(items: list[str]) -> dict:
         if "=" not in it:
             raise SystemExit(f"--set: bad item {it!r} (want key=value)")
         k, v = it.split("=", 1)
-        out[k] = v == "true" if v in ("true", "false") else float(v) if "." in v or "e" in v else int(v)
+        num = (lambda x: float(x) if "." in x or "e" in x else int(x))
+        out[k] = v == "true" if v in ("true", "false") else [num(x) for x in v.split(",")] if "," in v else num(v)
     return out
 
 

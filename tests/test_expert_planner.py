@@ -78,3 +78,10 @@ def test_config_hash_is_stable_and_manifest_keys_are_checked():
         ExpertConfig.from_dict({"max_redos": 1.5})
     with pytest.raises(ValueError, match="order_leaves must be true or false"):
         ExpertConfig.from_dict({"order_leaves": 1})
+    # a list field (the side entry's hand pitches): a TOML array in, a tuple held, the same hash back
+    t = ExpertConfig.from_dict({"side_tilts_deg": [45, 60]})
+    assert t.side_tilts_deg == (45.0, 60.0) and t.hash() != a.hash()
+    assert ExpertConfig.from_dict(t.to_dict()).hash() == t.hash()
+    for bad in (45, [], [45, "60"], [True]):
+        with pytest.raises(ValueError, match="side_tilts_deg must be a non-empty list of numbers"):
+            ExpertConfig.from_dict({"side_tilts_deg": bad})

@@ -64,6 +64,23 @@ class ExpertConfig:
     sweep_stall_steps: int = 40  # a door / knob push that turns it less than 0.005 rad in this many steps gives up
     door_standoff: float = 0.12  # a door's handle is approached from this far in front
     door_pull_until: float = 0.6  # rad: a shut door is pulled by its handle this far open at least
+    # ---- side entry into a region closed from above (skills/side_entry.py, side_geometry.py)
+    side_tilts_deg: tuple[float, ...] = (45.0, 60.0, 30.0)  # trailing grasp: hand pitch off vertical, preferred first
+    side_push_tilts_deg: tuple[float, ...] = (60.0, 75.0)  # pushing home: fingertips ahead, the hand well behind
+    side_voxel: float = 0.005  # occupancy voxel and goal grid step (the container's own: half of it)
+    side_min_room: float = 0.01  # the opening must be this much taller than the object
+    side_entry_frac: float = 0.35  # entering, the object's bottom over the floor: this share of the room ...
+    side_entry_min: float = 0.006  # ... at least
+    side_entry_max: float = 0.02  # ... at most
+    side_floor_gap: float = 0.004  # let go (and push) with the bottom this far over the floor
+    side_inside_margin: float = 0.012  # goal origins this far inside the region box
+    side_grasp_standoff: float = 0.07  # the pitched hand comes to the pinch along its axis from this far
+    side_release_lead: float = 0.06  # let go at most this far short of the goal (the rest is pushed)
+    side_stage_gap: float = 0.03  # the stage point: the object's leading side this far short of the front
+    side_container_grow: float = 0.005  # clearance to the container's (and its shut door's) dense points
+    side_scene_grow: float = 0.01  # ... to the rest of the scene
+    side_grasp_grow: float = 0.008  # ... of the hand on its way down to the pinch
+    side_way_grow: float = 0.012  # ... of object and hand on the carry to the stage point
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -79,6 +96,12 @@ class ExpertConfig:
         out = {}
         for k, v in d.items():
             typ = str(names[k].type)
+            if typ.startswith("tuple"):
+                if (not isinstance(v, (list, tuple)) or not v
+                        or any(isinstance(x, bool) or not isinstance(x, (int, float)) for x in v)):
+                    raise ValueError(f"ExpertConfig.{k} must be a non-empty list of numbers, got {v!r}")
+                out[k] = tuple(float(x) for x in v)
+                continue
             if typ == "bool":
                 if not isinstance(v, bool):
                     raise ValueError(f"ExpertConfig.{k} must be true or false, got {v!r}")

@@ -31,9 +31,6 @@ import numpy as np
 from srwm.labeling.sources.expert.config import CLOSE, OPEN
 from srwm.labeling.sources.expert.skills.side_geometry import (
     Occ,
-    PUSH_TILTS,
-    TILTS,
-    VOX,
     closed_part_points,
     dense,
     fingertip,
@@ -58,6 +55,8 @@ def plan(ex, name: str, goal: str, info, off=None, R=None):
     the hand cannot go as deep as the goal (the hand is as wide as the opening), the object is
     let go short of it and pushed home by the closed fingertips on its trailing face, low down
     (so that it slides rather than tips). With `off` and `R` (already holding), only these."""
+    cfg = ex.cfg
+    vox = cfg.side_voxel
     u = np.asarray(info["u"], float)
     u3 = np.array([*u, 0.0])
     floor, ceil = info["floor"], info["ceil"]
@@ -66,13 +65,15 @@ def plan(ex, name: str, goal: str, info, off=None, R=None):
     rel = ex.cloud(ex.body_id(name)) - org
     b_rel, t_rel = float(rel[:, 2].min()), float(rel[:, 2].max())
     room = ceil - floor - (t_rel - b_rel)
-    if room < 0.01:
+    if room < cfg.side_min_room:
         return None
-    e = float(np.clip(0.35 * room, 0.006, 0.02))  # entry: bottom this far over the floor
+    # entering, the object's bottom this far over the floor
+    e = float(np.clip(cfg.side_entry_frac * room, cfg.side_entry_min, cfg.side_entry_max))
+    gap = cfg.side_floor_gap
     cands = []
     if off is None:
         for q in trailing_grasps(ex, name, u):
-            for tilt in TILTS:
+            for tilt in np.radians(cfg.side_tilts_deg):
                 Rh = hand_frame(ex, u, tilt)
                 if grasp_clear(ex, name, q, Rh, org[2] + b_rel):
                     cands.append((q, Rh, q - org))
@@ -82,7 +83,7 @@ def plan(ex, name: str, goal: str, info, off=None, R=None):
     lo = np.array([*(cen[:2] - half - 0.25), floor - 0.05])
     hi = np.array([*(cen[:2] + half + 0.25), ceil + 0.2])
     occ = scene_occ(ex, name, info["own"], lo, hi)
-    occ_door = Occ(closed_part_points(ex, goal), lo, hi, grow=0.005, vox=VOX / 2)
+    occ_door = Occ(closed_part_points(ex, goal), lo, hi, grow=cfg.side_container_grow, vox=vox / 2)
     body = thin(rel[rel[:, 2] > b_rel + 0.012], 300)  # what must clear walls and ceiling
     foot = thin(rel, 300)
     hand = hand_local(ex)
@@ -95,15 +96,15 @@ def plan(ex, name: str, goal: str, info, off=None, R=None):
         [*(u * float((face[:, :2] @ u).min()) + c * float(np.median(face[:, :2] @ c))), zp])
     # the grid: lanes across the opening, depths from short of the region to its back
     corners = cen[:2] + half * np.array([[1, 1], [1, -1], [-1, 1], [-1, -1]])
-    ss = np.arange((corners @ u).min() - 0.08, (corners @ u).max() + 1e-9, VOX)
-    ls = np.arange((corners @ c).min(), (corners @ c).max() + 1e-9, VOX)
+    ss = np.arange((corners @ u).min() - 0.08, (corners @ u).max() + 1e-9, vox)
+    ls = np.arange((corners @ c).min(), (corners @ c).max() + 1e-9, vox)
     S, L = np.meshgrid(ss, ls, indexing="ij")  # (ns, nl)
     oz = floor + e - b_rel  # origin z while entering
     cells = np.stack([*(S[..., None] * u + L[..., None] * c).transpose(2, 0, 1), np.full(S.shape, oz)], -1)
     flat = cells.reshape(-1, 3)
-    inside = np.all(np.abs(flat[:, :2] - cen[:2]) < half - 0.012, axis=1).reshape(S.shape)
+    inside = np.all(np.abs(flat[:, :2] - cen[:2]) < half - cfg.side_inside_margin, axis=1).reshape(S.shape)
     body_ok = ~occ.where(flat[:, None] + body[None]).any(1).reshape(S.shape)
-    door_ok = ~occ_door.where(flat[:, None] + (foot + [0, 0, -e + 0.004])[None]).any(1).reshape(S.shape)
+    door_ok = ~occ_door.where(flat[:, None] + (foot + [0, 0, -e + gap])[None]).any(1).reshape(S.shape)
     final = inside & body_ok & door_ok
     if not final.any():
         return None
@@ -112,7 +113,8 @@ def plan(ex, name: str, goal: str, info, off=None, R=None):
     depth = np.full(S.shape, -1.0)
     depth[final] = np.linalg.norm(good[:, None] - bad[None], axis=2).min(1) if len(bad) else 1.0
     score = np.where(final, np.minimum(depth, 0.02) - 0.1 * np.linalg.norm(cells[..., :2] - cen[:2], axis=-1), -np.inf)
-    push_frames = [hand_frame(ex, u, t) for t in PUSH_TILTS]
+    push_frames = [hand_frame(ex, u, t) for t in np.radians(cfg.side_push_tilts_deg)]
+    lead = int(round(cfg.side_release_lead / vox))  # grid cells
     best = None
     for q, Rh, of in cands:
         H_w = hand @ Rh.T + of  # hand points relative to the body origin
@@ -122,14 +124,14 @@ def plan(ex, name: str, goal: str, info, off=None, R=None):
             i, j = np.unravel_index(k, S.shape)
             if not final[i, j]:
                 break
-            # release: the deepest clear point of the lane within 6 cm short of the goal
+            # release: the deepest clear point of the lane within side_release_lead short of the goal
             r = i
-            while r >= 0 and i - r <= 12 and not rel_ok[r, j] and body_ok[r, j]:
+            while r >= 0 and i - r <= lead and not rel_ok[r, j] and body_ok[r, j]:
                 r -= 1
             if r < 0 or not rel_ok[r, j] or not body_ok[r:i + 1, j].all():
                 continue
             o, orl = cells[i, j], cells[r, j]
-            sc = float(score[i, j]) - 0.05 * (i - r) * VOX
+            sc = float(score[i, j]) - 0.05 * (i - r) * vox
             push = Rp = None
             if r < i:
                 if contact is None:
@@ -138,7 +140,7 @@ def plan(ex, name: str, goal: str, info, off=None, R=None):
                 # and where the push starts; the steeper pitch keeps the wrist up (off an open
                 # door beside the way), the flatter one the hand farther back
                 for n_p, Rp in enumerate(push_frames):
-                    push = o + contact - [0, 0, e - 0.004] - fingertip(ex, Rp, u3)
+                    push = o + contact - [0, 0, e - gap] - fingertip(ex, Rp, u3)
                     if not (occ.hits(hand @ Rp.T + push) or occ.hits(hand @ Rp.T + push - u3 * ((o - orl) @ u3))):
                         sc -= 0.004 * n_p
                         break
@@ -146,7 +148,7 @@ def plan(ex, name: str, goal: str, info, off=None, R=None):
                     continue
             if best is not None and sc <= best[0] + 1e-3:  # ties: the earlier (higher, less pitched)
                 continue
-            st = _stage(orl, u, foot, own_pts, c)
+            st = _stage(orl, u, foot, own_pts, c, cfg.side_stage_gap)
             # the straight way in: object and hand clear at every few cm
             n = int(np.ceil(np.linalg.norm(orl[:2] - st[:2]) / 0.02)) + 1
             if all(occ.hits(body + p) == 0 and occ.hits(H_w + p) == 0 for p in np.linspace(st, orl, n)):
@@ -155,15 +157,15 @@ def plan(ex, name: str, goal: str, info, off=None, R=None):
     return None if best is None else best[1]
 
 
-def _stage(o, u, foot, own_pts, c):
+def _stage(o, u, foot, own_pts, c, gap: float):
     """Origin in front of the opening from where the object goes straight in to o: its leading
-    side 3 cm short of the container's front (the container's nearest point in its lane)."""
+    side `gap` short of the container's front (the container's nearest point in its lane)."""
     s_obj = foot[:, :2] @ u
     l_obj = foot[:, :2] @ c
     lane = own_pts[(own_pts[:, :2] @ c > o[:2] @ c + l_obj.min() - 0.01)
                    & (own_pts[:, :2] @ c < o[:2] @ c + l_obj.max() + 0.01)]
     s_front = float((lane[:, :2] @ u).min()) if len(lane) else o[:2] @ u
-    back = max(0.0, o[:2] @ u + s_obj.max() - (s_front - 0.03))
+    back = max(0.0, o[:2] @ u + s_obj.max() - (s_front - gap))
     return o - np.array([*u, 0.0]) * back
 
 
@@ -198,7 +200,7 @@ def _way_height(ex, name, p_from, p_to, R, off, z_min):
     lo[2], hi[2] = z_min - 0.2, z_min + 0.6
     obst = ex.obstacle_points(exclude=(name,))
     obst = obst[np.all((obst >= lo) & (obst <= hi), axis=1)]
-    occ = Occ(obst, lo, hi, grow=0.012)
+    occ = Occ(obst, lo, hi, grow=ex.cfg.side_way_grow, vox=ex.cfg.side_voxel)
     n = int(np.ceil(np.linalg.norm(np.asarray(p_to[:2]) - p_from[:2]) / 0.02)) + 1
     for z in np.arange(z_min, z_min + 0.4, 0.02):
         pts = [np.array([*xy, z]) for xy in np.linspace(p_from[:2], p_to[:2], n)]
@@ -211,7 +213,7 @@ def grasp_trailing(ex, name, q, R):
     """Come down behind the object with the pitched hand and pinch its trailing part."""
     cfg = ex.cfg
     a = R[:, 2]
-    pre = q - a * 0.07
+    pre = q - a * cfg.side_grasp_standoff
     eef = ex.eef_pos()
     z_cruise = max(ex.cruise_z(eef, pre), pre[2] + 0.04)
     if ex.prev[6] > 0 or ex.gripper_opening() < 0.06:
@@ -268,7 +270,7 @@ def pick_place_side(ex, step, info):
     # down onto the floor, let go, fingers back out along their length
     org = ex.obj_pos(name)
     bottom = float(ex.cloud(ex.body_id(name))[:, 2].min())
-    yield from _servo_object(ex, name, org - [0, 0, bottom - p["floor"] - 0.004], R, CLOSE, tol=0.003,
+    yield from _servo_object(ex, name, org - [0, 0, bottom - p["floor"] - cfg.side_floor_gap], R, CLOSE, tol=0.003,
                              max_steps=40)
     yield from ex.hold(cfg.release_steps, OPEN, R)
     yield from ex.move(ex.eef_pos() - R[:, 2] * 0.05, R, OPEN, tol=0.01, max_steps=40)

@@ -11,10 +11,7 @@ from srwm.labeling.sources import geometry as geo
 from srwm.labeling.sources.expert.config import GRIPPER_MAX_OPENING
 from srwm.labeling.sources.expert.control import rot
 
-Z = np.array([0.0, 0.0, 1.0])
-TILTS = (np.radians(45), np.radians(60), np.radians(30))  # hand pitch from vertical, preferred first
-PUSH_TILTS = (np.radians(60), np.radians(75))  # pushing: fingertips ahead, the hand well behind
-VOX = 0.005
+Z = np.array([0.0, 0.0, 1.0])  # the tuned tilts, voxel and margins are `ExpertConfig.side_*` fields
 
 
 def own_bodies(ex, goal: str) -> set[int]:
@@ -92,7 +89,7 @@ class Occ:
     """Occupancy of a point set on a voxel grid, grown by `grow` (a cube), for fast
     clearance look-ups of many candidate poses."""
 
-    def __init__(self, pts, lo, hi, grow=0.01, vox=VOX):
+    def __init__(self, pts, lo, hi, grow: float, vox: float):
         self.lo, self.vox = np.asarray(lo, float), vox
         self.n = np.ceil((np.asarray(hi) - self.lo) / vox).astype(int) + 1
         g = np.zeros(self.n, bool)
@@ -139,7 +136,9 @@ def scene_occ(ex, name, own, lo, hi):
     """Everything but the carried object and the robot, within lo..hi."""
     rest = ex.obstacle_points(exclude=(name, *[n for n in ex.inner.fixtures_dict if ex.body_id(n) in own]))
     rest = rest[np.all((rest >= lo) & (rest <= hi), axis=1)]
-    return SceneOcc(Occ(dense(ex, own), lo, hi, grow=0.005, vox=VOX / 2), Occ(rest, lo, hi, grow=0.01))
+    cfg = ex.cfg
+    return SceneOcc(Occ(dense(ex, own), lo, hi, grow=cfg.side_container_grow, vox=cfg.side_voxel / 2),
+                    Occ(rest, lo, hi, grow=cfg.side_scene_grow, vox=cfg.side_voxel))
 
 
 def thin(p: np.ndarray, n: int) -> np.ndarray:
@@ -250,13 +249,14 @@ def trailing_grasps(ex, name: str, u: np.ndarray) -> list[np.ndarray]:
 def grasp_clear(ex, name, q, R, support_z) -> bool:
     """The pitched hand, at the pinch and on its way down to it, clear of everything but the
     object and above the surface the object stands on."""
+    cfg = ex.cfg
     hand = hand_local(ex) @ R.T
     lo, hi = q - 0.3, q + 0.3
     obst = ex.obstacle_points(exclude=(name,))
     obst = obst[np.all((obst >= lo) & (obst <= hi), axis=1)]
-    occ = Occ(obst, lo, hi, grow=0.008)
+    occ = Occ(obst, lo, hi, grow=cfg.side_grasp_grow, vox=cfg.side_voxel)
     return all(occ.hits(hand + p) == 0 and float((hand + p)[:, 2].min()) > support_z + 0.005
-               for p in (q, q - R[:, 2] * 0.07))
+               for p in (q, q - R[:, 2] * cfg.side_grasp_standoff))
 
 
 def fingertip(ex, R, u3) -> np.ndarray:
