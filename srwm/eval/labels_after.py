@@ -110,9 +110,7 @@ class Graded:
     max_lift_cm: float  # highest a goal leaf's target rose above where it started
 
     def as_dict(self) -> dict:
-        return dict(contact=self.contact, grasp=self.grasp, established=self.established,
-                    furthest_phase=self.furthest_phase, min_eef_target_cm=self.min_eef_target_cm,
-                    max_lift_cm=self.max_lift_cm)
+        return dataclasses.asdict(self)
 
 
 def graded_outcome(labels, n_leaves: int, sig=None) -> Graded:
