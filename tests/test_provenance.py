@@ -53,6 +53,9 @@ def test_build_summary_and_retries_round_trip(tmp_path):
     recs[2]["episode"].update(placement="sampled", placement_seed=20002)
     build = build_summary(recs, {"kept": 4, "dropped_replay": {"segment_shuffle": 1}})
     assert build["failed_source_episodes"] == 1 and build["retries"] == 5 and build["retried_then_succeeded"] == 1
+    # the dropped episode is attributed to its benchmark task (inspect prints it), the retried one is not
+    assert build["failed_by_task"] == [dict(suite="libero_spatial", task_id=0, language="pick", failed=1, of=3,
+                                            reasons=["RuntimeError: no grasp"])]
     p = tmp_path / "provenance.mcap"
     write_provenance(p, m, recs, {"manifest": m.hash()}, build)
     prov = read_provenance(p)

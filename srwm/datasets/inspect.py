@@ -33,9 +33,11 @@ def summary(root: str | Path) -> str:
              f"cameras {', '.join(f'{k}={v}' for k, v in meta['cameras'].items())}",
              "tasks"]
     for ti, t in ds.meta.tasks.iterrows() if hasattr(ds.meta.tasks, "iterrows") else []:
-        n = sum(1 for e in eps if e["language"] == ti)
-        ok = sum(1 for e in eps if e["language"] == ti and e["success"])
-        lines.append(f"  [{t['task_index']}] {ti}   episodes {n}, success {ok}/{n}")
+        mine = [e for e in eps if e["language"] == ti]
+        ok = sum(1 for e in mine if e["success"])
+        # the dataset's own task index first, then the benchmark's (suite, task id) it came from
+        src = sorted({f"{e['suite']} {e['task_id']}" for e in mine})
+        lines.append(f"  [{t['task_index']}] ({', '.join(src)}) {ti}   episodes {len(mine)}, success {ok}/{len(mine)}")
     lines.append("coverage  (fraction of frames with mask 1; per-leaf labels over real leaves)")
     leaf_ok = np.zeros((len(ep_idx), schema.MAX_LEAVES), bool)
     for e, L in n_leaves.items():
@@ -65,6 +67,9 @@ def summary(root: str | Path) -> str:
                      f"({b.get('retried_then_succeeded', 0)} retried then succeeded)")
         for reason in b.get("failure_reasons", [])[:5]:
             lines.append(f"  failure: {reason[:110]}")
+        for t in b.get("failed_by_task", []):
+            lines.append(f"  {t['suite']} task {t['task_id']}: {t['failed']}/{t['of']} source episodes dropped"
+                         f" ({'; '.join(t['reasons'])[:80]})  {t['language']}")
     fx = np.asarray(hf["mask.fixture_state"], np.float32) if "mask.fixture_state" in hf.column_names else None
     fleaf = np.zeros_like(leaf_ok)
     for e in eps:

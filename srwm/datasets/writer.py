@@ -673,7 +673,21 @@ def build_summary(records: list[dict], negatives: dict) -> dict:
                 retries=sum(r.get("retries", 0) for r in src.values()),
                 retried_then_succeeded=sum(1 for r in src.values() if r.get("retries") and r.get("success")),
                 failure_reasons=sorted({f["reason"] for r in src.values() for f in r.get("failures", [])}),
+                failed_by_task=_failed_by_task(src.values()),
                 negatives=negatives)
+
+
+def _failed_by_task(src) -> list[dict]:
+    """Per suite task with a dropped source episode: how many of its source episodes were dropped, and why."""
+    out: dict[tuple, dict] = {}
+    for r in src:
+        t = out.setdefault((r["suite"], r["task_id"]), dict(suite=r["suite"], task_id=r["task_id"],
+                                                            language=r["language"], failed=0, of=0, reasons=set()))
+        t["of"] += 1
+        if r.get("dropped") and not r.get("steps"):
+            t["failed"] += 1
+            t["reasons"].update(f["reason"] for f in r.get("failures", []))
+    return [{**t, "reasons": sorted(t["reasons"])} for _, t in sorted(out.items()) if t["failed"]]
 
 
 def input_hashes(m: Manifest, jobs) -> dict:
