@@ -121,18 +121,21 @@ def run_deviation(env, spec: TaskSpec, dev: Deviation, *, source_episode: str = 
         env.step(a)
         actions.append(a)
 
-    held = spec.goal_leaves[0].target if spec.goal_leaves else None
+    # the objects a relation leaf moves (an open / close / turn-on leaf's target is a fixture region, not
+    # something held)
+    movable = [lf.target for lf in spec.goal_leaves if lf.kind == "relation" and lf.target in ex.inner.obj_body_id]
+    held = movable[0] if movable else None
 
     def holding_any():
-        for lf in spec.goal_leaves:
-            if lf.kind == "relation" and ex.holding(lf.target):
-                return lf.target
+        for name in movable:
+            if ex.holding(name):
+                return name
         return None
 
     # ---- valid prefix
     t = 0
     while t < max_steps:
-        if dev.kind == "early_release":
+        if dev.kind == "early_release" and movable:  # else: open the gripper at `start` like the others
             h = holding_any()
             if t >= dev.start and h is not None and _carrying(ex, h):
                 held = h
