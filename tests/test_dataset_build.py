@@ -225,3 +225,40 @@ def test_stats_only_for_continuous_features(smoke):
     for k in ("label.phase", "label.target_id", "mask.predicate", "observation.sim_state_len",
               "observation.sim_state", "label.contact"):
         assert k not in stats, k
+
+
+def test_sigterm_stops_the_workers_and_leaves_a_resumable_stage(tmp_path):
+    """`srwm-label build --workers 2` killed with SIGTERM exits 130 with its worker processes gone (each
+    worker runs a whole task; they used to keep running, orphaned), nothing at the output, the stage kept."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    import psutil
+
+    from srwm.datasets.writer import staging_dir
+
+    man = tmp_path / "two.toml"
+    man.write_text(SMOKE.read_text().replace("indices = [0]", "indices = [0, 1]"))
+    out = tmp_path / "two"
+    proc = subprocess.Popen([sys.executable, "-m", "srwm.cli.label", "build", str(man), "--out", str(out),
+                             "--workers", "2"], env={**os.environ, "MUJOCO_GL": "egl"},
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        me = psutil.Process(proc.pid)
+        deadline = time.time() + 120
+        while time.time() < deadline and sum("spawn_main" in " ".join(c.cmdline()) for c in me.children()) < 2:
+            time.sleep(0.5)
+        workers = [c for c in me.children(recursive=True)]
+        assert len(workers) >= 2, "the build never started its workers"
+        time.sleep(5)  # inside their first episode
+        proc.send_signal(signal.SIGTERM)
+        err = proc.communicate(timeout=60)[1]
+    finally:
+        proc.kill()
+    assert proc.returncode == 130, err[-2000:]
+    gone, alive = psutil.wait_procs(workers, timeout=15)
+    assert not alive, f"workers still running after the build exited: {alive}"
+    assert "--resume" in err and not out.exists() and staging_dir(out).exists()

@@ -11,6 +11,7 @@
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
 
 from srwm.labeling.bddl import BDDLError, parse_bddl
@@ -73,6 +74,10 @@ def _cmd_rollout(args) -> int:
     return 0
 
 
+def _interrupt(signum, frame):
+    raise KeyboardInterrupt
+
+
 def _cmd_build(args) -> int:
     from pathlib import Path
 
@@ -81,6 +86,7 @@ def _cmd_build(args) -> int:
 
     m = load_manifest(args.manifest)
     out = Path(args.out) if args.out else Path("outputs") / "datasets" / m.name
+    signal.signal(signal.SIGTERM, _interrupt)  # a killed build stops its workers and stays resumable
     try:
         build_dataset(m, out, workers=args.workers, resume=args.resume)
     except KeyboardInterrupt:

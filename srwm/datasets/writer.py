@@ -443,6 +443,17 @@ def _json_default(o):
     raise TypeError(f"not JSON serialisable: {type(o).__name__}")
 
 
+def _stop_workers(ex: ProcessPoolExecutor) -> None:
+    """Terminate a pool's workers (each runs a whole task, minutes) and drop queued tasks. Finished
+    episodes are already in the cache, so `--resume` picks up from them."""
+    procs = list((getattr(ex, "_processes", None) or {}).values())  # terminate_workers() is Python 3.14+
+    ex.shutdown(wait=False, cancel_futures=True)
+    for p in procs:
+        p.terminate()
+    for p in procs:
+        p.join(10)
+
+
 def _worker(args):
     m, job, cache = args
     generate_task(m, job, Path(cache))
@@ -730,9 +741,14 @@ def build_dataset(m: Manifest, out: str | Path, workers: int = 1, resume: bool =
         if workers > 1 and len(jobs) > 1:
             import multiprocessing as mp
 
-            with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=mp.get_context("spawn")) as ex:
+            ex = ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=mp.get_context("spawn"))
+            try:
                 for ti in ex.map(_worker, [(m, j, str(cache)) for j in jobs]):
                     bar.update(len(jobs[ti].episodes))
+            except BaseException:  # interrupted or a worker failed: stop the others now, not after their task
+                _stop_workers(ex)
+                raise
+            ex.shutdown()
         else:
             for j in jobs:
                 generate_task(m, j, cache, progress=bar.update)
