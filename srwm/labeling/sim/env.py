@@ -98,6 +98,15 @@ def reset_to(env, state: np.ndarray | None = None, settle: int = SETTLE_STEPS, r
         # gripper model); a fresh env starts it at 0, so a seeded reset must too
         inner = env.env if hasattr(env, "env") else env
         inner.robots[0].gripper.current_action = np.zeros_like(inner.robots[0].gripper.current_action)
+        if not getattr(inner, "hard_reset", True):
+            # LIBERO places an object on / in a fixture's region at fixture pose + R @ site_xpos,
+            # site_xpos read from the sim: right only while the fixture sits where a freshly
+            # loaded model has it. A soft reset keeps the previous placement's fixture pose,
+            # doubling the offset (the bowl "on the stove" lands off the table); so put every
+            # fixture back first. Hard-reset placements, exactly (max |state diff| 0.0).
+            m = inner.sim.model
+            for i, (pos, quat) in _fresh_fixture_poses(inner).items():
+                m.body_pos[i], m.body_quat[i] = pos, quat
         env.seed(seed)
         obs = env.reset()
     if state is not None:
@@ -107,11 +116,26 @@ def reset_to(env, state: np.ndarray | None = None, settle: int = SETTLE_STEPS, r
     return obs
 
 
+def _fresh_fixture_poses(inner) -> dict:
+    """{root body id: (pos, quat)} of every fixture as a freshly loaded model has them
+    (parsed once from the env's own model XML, cached on the env)."""
+    cached = getattr(inner, "_srwm_fresh_fixture_poses", None)
+    if cached is None:
+        import mujoco
+
+        fresh = mujoco.MjModel.from_xml_string(inner.model.get_xml())
+        m = inner.sim.model
+        cached = {m.body_name2id(fx.root_body): (fresh.body(fx.root_body).pos.copy(), fresh.body(fx.root_body).quat.copy())
+                  for fx in inner.fixtures_dict.values()}
+        inner._srwm_fresh_fixture_poses = cached
+    return cached
+
+
 def sample_placement(env, seed: int, settle: int = SETTLE_STEPS):
     """A fresh placement from LIBERO's own sampler: `env.seed(seed); env.reset()` (fixture
     poses, object poses, fixture joints: all drawn from numpy's global RNG), then `settle`
     no-op steps. The seed alone determines the result, in soft- and hard-reset envs alike
-    (checked by resetting twice). Returns the last observation."""
+    (`reset_to` puts the fixtures back first; tests/test_sim_reset.py). Returns the last observation."""
     return reset_to(env, None, settle, reset=True, seed=seed)
 
 
