@@ -10,6 +10,9 @@
 max episode length), every failure with its reason, and the suite total; exits 1 when the
 suite rate is under --min-suite or a task under --min-task (the missed target is printed).
 `--json PATH` writes the per-episode records; `--set key=value` changes an ExpertConfig field (a list field: `key=45,60`).
+`--env build` runs in the dataset build's env (`make_build_env`: offscreen renderer, soft resets) instead of
+the physics-only hard-reset one: a placement that only a soft reset gets wrong shows there (LIBERO places an
+object on a fixture's region relative to the fixture's pose before the reset).
 """
 
 from __future__ import annotations
@@ -65,6 +68,8 @@ def main(argv=None) -> int:
     ap.add_argument("--min-task", type=float, default=None, help="target per-task success rate, e.g. 0.94")
     ap.add_argument("--set", nargs="*", default=[], help="ExpertConfig overrides key=value")
     ap.add_argument("--json", default=None)
+    ap.add_argument("--env", choices=("physics", "build"), default="physics",
+                    help="physics: hard-reset env, no renderer; build: the dataset build's env (soft resets)")
     ap.add_argument("-v", "--verbose", action="store_true")
     args = ap.parse_args(argv)
 
@@ -82,7 +87,11 @@ def main(argv=None) -> int:
     else:
         starts = [("init", k) for k in parse_inits(args.inits)]
         what = f"official inits {args.inits}"
-    print(f"{args.suite}: {what}; expert config {cfg.hash()[:12]}", flush=True)
+    if args.env == "build":
+        from srwm.labeling.sim.render import make_build_env
+
+        make_env = lambda p: make_build_env(p, 96, ("agentview", "robot0_eye_in_hand"))  # noqa: E731
+    print(f"{args.suite}: {what}; {args.env} env; expert config {cfg.hash()[:12]}", flush=True)
     records, rows = [], []
     t_all = time.time()
     for tid in task_ids:
@@ -138,7 +147,7 @@ def main(argv=None) -> int:
     if args.json:
         tmp = args.json + ".tmp"
         with open(tmp, "w") as f:
-            json.dump(dict(suite=args.suite, starts=what, expert_config=cfg.to_dict(), config_hash=cfg.hash(),
+            json.dump(dict(suite=args.suite, starts=what, env=args.env, expert_config=cfg.to_dict(), config_hash=cfg.hash(),
                            episodes=records), f, indent=1)
         os.replace(tmp, args.json)
     missed = []
