@@ -168,3 +168,32 @@ def test_push_sets_aside_an_object_that_bars_every_route():
         assert env.env._check_success()
     finally:
         env.close()
+
+
+@pytest.mark.sim
+def test_bowl_on_the_stove_in_a_soft_reset_env_starts_on_the_stove_and_is_solved():
+    """libero_spatial 7 on placements LIBERO's sampler draws under fresh seeds, in a soft-reset
+    env as the dataset build uses: LIBERO puts the bowl at the stove's pose + the cook region's
+    world position, right only while the stove sits where a fresh model has it. Unless the reset
+    puts the stove back, the second placement in one env lands the bowl off the table (every
+    build episode of the task failed so)."""
+    from libero.libero.envs.env_wrapper import ControlEnv
+
+    from srwm.labeling.sim.env import sample_placement
+    from srwm.labeling.sources.env import task_bddl
+    from srwm.labeling.sources.expert import load_spec, run_expert
+
+    path, _ = task_bddl("libero_spatial", 7)
+    spec = load_spec(path)
+    env = ControlEnv(bddl_file_name=path, horizon=2000, ignore_done=True, hard_reset=False, has_renderer=False,
+                     has_offscreen_renderer=False, use_camera_obs=False)
+    try:
+        for seed in (600002, 600003):
+            sample_placement(env, seed)
+            assert env.env._eval_predicate(["on", "akita_black_bowl_1", "flat_stove_1_cook_region"]), \
+                f"seed {seed}: the bowl does not start on the stove"
+        ep = run_expert(env, spec, record_states=False)
+        assert ep.success, ep.log
+        assert env.env._check_success()
+    finally:
+        env.close()
