@@ -12,9 +12,10 @@ CPU run, else wall), batch, hardware, precision. An existing file at PATH is mer
 replaced: a row with the same (run id, variant, repeat), e.g. written by an inference-latency
 bench, keeps its generation / scoring fields and gets the training ones.
 
-One step = training forward (history + J future frames, expert chunk + hard negatives),
-the eleven losses with all labels present (+ counterfactual terms), backward, AdamW step,
-on inputs and labels with the training windows' shapes. Each variant runs in a fresh
+One step = srwm-train's step: training forward (history + J future frames, expert chunk +
+hard negatives), the eleven losses with all labels present (+ counterfactual terms), backward,
+gradient clipping and the trainer's AdamW (``srwm.train.loop.make_optimizer``: fused where the
+device has the kernel), on inputs and labels with the training windows' shapes. Each variant runs in a fresh
 subprocess so its peak memory is its own: on CPU the peak resident set size above the
 process's RSS before the model was built (weights, gradients, optimiser state,
 activations); on CUDA ``torch.cuda.max_memory_allocated``. Step time is the median
@@ -87,6 +88,8 @@ def child(args) -> dict:
     from srwm.model.factory import build_model
     from srwm.model.inputs import random_inputs
     from srwm.model.losses import srwm_objective
+    from srwm.train.config import TrainConfig
+    from srwm.train.loop import make_optimizer
 
     device = torch.device(args.device)
     cfg = get_config(args.config)
@@ -98,7 +101,8 @@ def child(args) -> dict:
         torch.cuda.reset_peak_memory_stats(device)
     torch.manual_seed(0)
     model = build_model(cfg, args.variant).to(device).train()
-    opt = torch.optim.AdamW(model.parameters(), 1e-4)
+    tcfg = TrainConfig()  # srwm-train's optimiser (groups, fused AdamW where available) and clipping
+    opt = make_optimizer(model, tcfg)
     role_names = getattr(model, "role_names", None)
     amp = torch.autocast("cuda", dtype=torch.bfloat16) if device.type == "cuda" else torch.autocast("cpu", enabled=False)
     wall, cpu = [], []
@@ -112,6 +116,7 @@ def child(args) -> dict:
         total, _ = srwm_objective(out, labels, role_names=role_names)
         opt.zero_grad(set_to_none=True)
         total.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), tcfg.grad_clip)
         opt.step()
         if device.type == "cuda":
             torch.cuda.synchronize(device)
