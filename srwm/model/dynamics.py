@@ -12,6 +12,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
+import torch.nn.functional as F
 from einops import rearrange
 from torch import nn
 
@@ -69,35 +70,45 @@ class GatedStateDynamics(nn.Module):
         self.blocks = nn.ModuleList([Block(dim, cfg.heads, cfg.mlp_ratio, cross=True) for _ in range(cfg.depth)])
         self.norm = nn.LayerNorm(dim)
 
-    def step(self, z, action_token, instruction=None, instruction_mask=None, instruction_kv=None):
-        """One boundary: z (B, S, D), action_token (B, 1, D) -> (z_next, gate).
+    def _update_weights(self):
+        """The gate and update maps fused into one (their inputs are the same h): typed
+        (S, D, 2D) + (S, 2D), else (2D, D) + (2D,); gate first."""
+        cat = -1 if self.typed else 0
+        return torch.cat([self.gate.weight, self.delta.weight], cat), torch.cat([self.gate.bias, self.delta.bias], -1)
 
-        ``instruction_kv``: per block, ``cross_attn.project_kv(instruction)`` (``forward`` computes it
-        once for all J steps: the context is [action token, instruction] and its keys/values are per
-        token, so only the action token's are new at each step)."""
-        ctx, ctx_mask = action_token, None
-        if instruction is not None:
-            ctx = torch.cat([action_token, instruction], dim=1)
-            if instruction_mask is not None:
-                ones = torch.ones(z.shape[0], 1, dtype=torch.bool, device=z.device)
-                ctx_mask = torch.cat([ones, instruction_mask], dim=1)
+    def step(self, z, context_kv, context_mask=None, update_weights=None):
+        """One boundary: z (B, S, D) -> (z_next, gate).
+
+        ``context_kv``: per block, the cross-attention keys/values (B, h, Nc, d) of this step's
+        context [action token, instruction tokens]; ``context_mask`` (B, Nc) bool;
+        ``update_weights``: ``_update_weights()`` (``forward`` computes all three once for the J steps)."""
         h = z + self.type_embed if self.typed else z
-        for i, blk in enumerate(self.blocks):
-            kv = None
-            if instruction_kv is not None:
-                ka, va = blk.cross_attn.project_kv(action_token)
-                ki, vi = instruction_kv[i]
-                kv = (torch.cat([ka, ki], dim=2), torch.cat([va, vi], dim=2))
-            h = blk(h, context=ctx, context_mask=ctx_mask, context_kv=kv)
+        for blk, kv in zip(self.blocks, context_kv):
+            h = blk(h, context_mask=context_mask, context_kv=kv)
         h = self.norm(h)
-        gate = torch.sigmoid(self.gate(h))
-        return z + gate * self.delta(h), gate
+        w, b = self._update_weights() if update_weights is None else update_weights
+        gd = (torch.einsum("bsi,sio->bso", h, w) if self.typed else F.linear(h, w)) + b
+        gate_logit, delta = gd.chunk(2, dim=-1)
+        gate = torch.sigmoid(gate_logit)
+        return z + gate * delta, gate
 
     def forward(self, z0, action_tokens, instruction=None, instruction_mask=None) -> DynamicsOutput:
+        """Everything that does not depend on z is computed once for the J steps: keys and values
+        are per context token, so the instruction's are shared and each step only selects its
+        action token's; the context mask; the fused gate/update weights."""
         z, states, gates = z0, [], []
-        kv = None if instruction is None else [blk.cross_attn.project_kv(instruction) for blk in self.blocks]
+        akv = [blk.cross_attn.project_kv(action_tokens) for blk in self.blocks]  # each (B, h, J, d)
+        ikv = None if instruction is None else [blk.cross_attn.project_kv(instruction) for blk in self.blocks]
+        mask = None
+        if instruction is not None and instruction_mask is not None:
+            ones = torch.ones(z0.shape[0], 1, dtype=torch.bool, device=z0.device)
+            mask = torch.cat([ones, instruction_mask.bool()], dim=1)
+        weights = self._update_weights()
         for j in range(action_tokens.shape[1]):
-            z, g = self.step(z, action_tokens[:, j : j + 1], instruction, instruction_mask, kv)
+            kv = [(ka[:, :, j : j + 1], va[:, :, j : j + 1]) for ka, va in akv]
+            if ikv is not None:
+                kv = [(torch.cat([ka, ki], dim=2), torch.cat([va, vi], dim=2)) for (ka, va), (ki, vi) in zip(kv, ikv)]
+            z, g = self.step(z, kv, mask, weights)
             states.append(z)
             gates.append(g)
         return DynamicsOutput(states=torch.stack(states, 1), gates=torch.stack(gates, 1))

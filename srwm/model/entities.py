@@ -177,12 +177,19 @@ class SoftEntityEncoder(nn.Module):
     def entity_dim(self) -> int:
         return self.queries.shape[1] + GEOM_PER_VIEW * self.num_views + self.cfg.motion_dim + 1
 
-    def _drop_proposals(self, affinities: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Training-time dropout of whole proposal sets and single proposals."""
-        b = mask.shape[0]
-        keep_set = torch.rand(b, 1, device=mask.device) >= self.cfg.drop_proposal_set
-        keep_one = torch.rand(mask.shape, device=mask.device) >= self.cfg.drop_proposal
-        return affinities, mask & keep_set & keep_one
+    def uses_prior(self, proposals: torch.Tensor | None, lambda_seg: float | None) -> bool:
+        lam = self.cfg.lambda_seg if lambda_seg is None else float(lambda_seg)
+        return proposals is not None and lam != 0.0
+
+    def sample_dropout(self, rows: int, num_proposals: int, device=None) -> tuple[torch.Tensor, ...]:
+        """The three training dropouts for ``rows`` frames with ``num_proposals`` (= V * Pn) proposals each:
+        keep the proposal set (rows, 1), keep each proposal (rows, Pt), keep the bias (rows, 1, 1, 1); bool.
+        Drawn in one place so a caller that splits the frames over several calls can draw them once
+        for all frames (same random stream as one call) and hand each call its rows."""
+        keep_set = torch.rand(rows, 1, device=device) >= self.cfg.drop_proposal_set
+        keep_one = torch.rand(rows, num_proposals, device=device) >= self.cfg.drop_proposal
+        keep_bias = torch.rand(rows, 1, 1, 1, device=device) >= self.cfg.drop_bias
+        return keep_set, keep_one, keep_bias
 
     def geometry(self, attention: torch.Tensor) -> torch.Tensor:
         """attention (B, N, V*P) -> per-view centre, spread, mass (B, N, 5V)."""
@@ -202,10 +209,12 @@ class SoftEntityEncoder(nn.Module):
         proposals: torch.Tensor | None = None,
         proposal_mask: torch.Tensor | None = None,
         lambda_seg: float | None = None,
+        dropout: tuple[torch.Tensor, ...] | None = None,
     ) -> SoftEntities:
+        """dropout: this call's rows of ``sample_dropout`` (training with proposals; drawn here when None)."""
         b = tokens.shape[0]
         lam = self.cfg.lambda_seg if lambda_seg is None else float(lambda_seg)
-        use_prior = proposals is not None and lam != 0.0
+        use_prior = self.uses_prior(proposals, lambda_seg)
         if use_prior:
             aff = self.mask_prior.patch_affinities(proposals)
             pmask = (
@@ -215,8 +224,9 @@ class SoftEntityEncoder(nn.Module):
             )
             lam_b = torch.full((b, 1, 1, 1), lam, device=tokens.device, dtype=tokens.dtype)
             if self.training:
-                aff, pmask = self._drop_proposals(aff, pmask)
-                lam_b = lam_b * (torch.rand(b, 1, 1, 1, device=tokens.device) >= self.cfg.drop_bias)
+                keep_set, keep_one, keep_bias = dropout or self.sample_dropout(b, pmask.shape[1], tokens.device)
+                pmask = pmask & keep_set & keep_one
+                lam_b = lam_b * keep_bias
         q = self.queries.expand(b, -1, -1)
         weights = None
         for i, it in enumerate(self.iterations):

@@ -106,13 +106,18 @@ class RoleBinder(nn.Module):
             self.history_attn = Attention(dim, heads)
             self.phase_query = MLP(dim, dim, dim)
 
-    def _bind(self, role, q, k, v, geom, attention):
-        logits = torch.einsum("nkd,nd->nk", k, q) * self.dim**-0.5 + geom @ self.geom_bias[role]
+    def _bind(self, roles, q, k, v, geom):
+        """Eq. (binding) for roles whose queries are ready, in one batch: q (n, R', D), k / v
+        (n, N, D), geom (n, N, G) -> role states (n, R', D) and binding weights (n, R', N)."""
+        u = torch.stack([self.geom_bias[r] for r in roles], dim=-1)  # (G, R')
+        logits = torch.baddbmm(torch.matmul(geom, u).transpose(1, 2), q, k.transpose(1, 2), alpha=self.dim**-0.5)
         b = logits.softmax(-1)
-        z = torch.einsum("nk,nkd->nd", b, v) + self.out[role](q)
-        if self.state_norm is not None:
-            z = self.state_norm[role](z)
-        return z, b, torch.einsum("nk,nkg->ng", b, geom), torch.einsum("nk,nki->ni", b, attention)
+        z = torch.bmm(b, v)
+        zs = []
+        for i, r in enumerate(roles):  # separately parameterised per role (parameter names kept)
+            zr = z[:, i] + self.out[r](q[:, i])
+            zs.append(zr if self.state_norm is None else self.state_norm[r](zr))
+        return torch.stack(zs, dim=1), b
 
     def _phase_history(self, hist: torch.Tensor) -> torch.Tensor:
         """hist (B, T, R', D) -> per-frame aggregate of the last ``history`` frames (B, T, D)."""
@@ -132,14 +137,13 @@ class RoleBinder(nn.Module):
         """leaves (B, L, D), leaf_mask (B, L) bool or None, frame_context (B, T, D), pooled (B, D)
         -> attended leaf (B, T, D) and weights (B, T, L) over the real leaves."""
         q = self.leaf_frame(self.leaf_norm(frame_context + pooled[:, None]))
-        k = self.leaf_key(leaves)
-        logits = torch.einsum("btd,bld->btl", q, k) * self.dim**-0.5
+        logits = torch.bmm(q, self.leaf_key(leaves).transpose(1, 2)) * self.dim**-0.5  # (B, T, L)
         if leaf_mask is not None:
             m = leaf_mask.bool()
             m = torch.where(m.any(-1, keepdim=True), m, torch.ones_like(m))  # no real leaf: attend to all
             logits = logits.masked_fill(~m[:, None], float("-inf"))
         w = logits.softmax(-1)
-        return torch.einsum("btl,bld->btd", w, leaves), w
+        return torch.bmm(w, leaves), w
 
     def forward(
         self,
@@ -159,11 +163,13 @@ class RoleBinder(nn.Module):
         k, v = self.to_k(e), self.to_v(e)
         geom, att = flat.geometry, flat.attention
         bt = k.shape[0]
-        out: dict[str, tuple] = {}
+        # the roles are bound in three batches: gripper / target / goal (queries from proprioception
+        # and the instruction), then relation (reads their states), then phase (reads all four)
+        first = [r for r in ("gripper", "target", "goal") if r in self.roles]
+        queries = []
         active = None
         if "gripper" in self.roles:
-            q = self.base["gripper"] + self.proprio(rearrange(proprio, "b t s -> (b t) s"))
-            out["gripper"] = self._bind("gripper", q, k, v, geom, att)
+            queries.append(self.base["gripper"] + self.proprio(rearrange(proprio, "b t s -> (b t) s")))
         for r in ("target", "goal"):
             if r in self.roles:
                 pooled = getattr(self, f"{r}_pool")(instruction, instruction_mask)[:, 0]
@@ -172,23 +178,32 @@ class RoleBinder(nn.Module):
                 if leaves is not None and frame_context is not None:
                     leaf, active = self._active_leaf(leaves, leaf_mask, frame_context, pooled)
                     q = q + rearrange(self.leaf_out[r](leaf), "b t d -> (b t) d")
-                out[r] = self._bind(r, q, k, v, geom, att)
+                queries.append(q)
+        states, binds = [], []
+        if first:
+            z1, b1 = self._bind(first, torch.stack(queries, dim=1), k, v, geom)
+            states.append(z1)
+            binds.append(b1)
         if "relation" in self.roles:
+            g1 = torch.bmm(b1, geom)  # (BT, R1, G) bound geometry of the first roles
             zero_d = k.new_zeros(bt, self.dim)
             zero_g = k.new_zeros(bt, geom.shape[-1])
-            zg, gg = (out["gripper"][0], out["gripper"][2]) if "gripper" in out else (zero_d, zero_g)
-            zt, gt = (out["target"][0], out["target"][2]) if "target" in out else (zero_d, zero_g)
-            zo, go = (out["goal"][0], out["goal"][2]) if "goal" in out else (zero_d, zero_g)
+            zg, zt, zo = (z1[:, first.index(r)] if r in first else zero_d for r in ("gripper", "target", "goal"))
+            gg, gt, go = (g1[:, first.index(r)] if r in first else zero_g for r in ("gripper", "target", "goal"))
             feats = torch.cat([zg * zt, zt * zo, zg - zt, zt - zo, gg - gt, gt - go], dim=-1)
             if self.relation_norm is not None:
                 feats = self.relation_norm(feats)
             q = self.base["relation"] + self.relation_query(feats)
-            out["relation"] = self._bind("relation", q, k, v, geom, att)
+            zr, br = self._bind(["relation"], q[:, None], k, v, geom)
+            states.append(zr)
+            binds.append(br)
         if "phase" in self.roles:
-            hist = torch.stack([out[r][0] for r in self.roles if r != "phase"], dim=1)
-            hist = rearrange(hist, "(b t) r d -> b t r d", b=b)
+            hist = rearrange(torch.cat(states, dim=1), "(b t) r d -> b t r d", b=b)
             q = rearrange(self.phase_query(self._phase_history(hist)), "b t d -> (b t) d") + self.base["phase"]
-            out["phase"] = self._bind("phase", q, k, v, geom, att)
-        stack = [torch.stack([out[r][i] for r in self.roles], dim=1) for i in range(4)]
+            zp, bp = self._bind(["phase"], q[:, None], k, v, geom)
+            states.append(zp)
+            binds.append(bp)
+        binding = torch.cat(binds, dim=1)  # (BT, R, N), roles in ``self.roles`` order
+        stack = (torch.cat(states, dim=1), binding, torch.bmm(binding, geom), torch.bmm(binding, att))
         tokens, binding, geometry, patch = (rearrange(x, "(b t) r d -> b t r d", b=b) for x in stack)
         return RoleState(tokens=tokens, binding=binding, geometry=geometry, patch_attention=patch, active_leaf=active)

@@ -37,20 +37,44 @@ class RoleStateModel(WorldModel):
         self.action_encoder = ActionEncoder(config.dynamics, d, config.action_dim, config.segment_len, config.num_segments)
         self.dynamics = GatedStateDynamics(config.dynamics, d, len(self.role_names))
 
-    def soft_entities(self, bb: BackboneOutput, proposals, proposal_mask, lambda_seg) -> SoftEntities:
-        """-> SoftEntities with leading dims (B, T)."""
-        b = bb.patch_tokens.shape[0]
-        tokens, diff = self.augment(self.patch_proj(bb.patch_tokens))
+    def soft_entities(self, bb: BackboneOutput, proposals, proposal_mask, lambda_seg, grad_frames: int | None = None) -> SoftEntities:
+        """-> SoftEntities with leading dims (B, T); with grad_frames = n < T the frames from n on
+        are computed under ``no_grad`` (see ``WorldModel.frame_states``), with the same values."""
+        b, t = bb.patch_tokens.shape[:2]
         flat = lambda x: None if x is None else rearrange(x, "b t ... -> (b t) ...")  # noqa: E731
-        ents = self.entities(flat(tokens), flat(diff), flat(proposals), flat(proposal_mask), lambda_seg)
-        return ents.map(lambda x: rearrange(x, "(b t) ... -> b t ...", b=b))
+        if grad_frames is None or grad_frames >= t:
+            tokens, diff = self.augment(self.patch_proj(bb.patch_tokens))
+            ents = self.entities(flat(tokens), flat(diff), flat(proposals), flat(proposal_mask), lambda_seg)
+            return ents.map(lambda x: rearrange(x, "(b t) ... -> b t ...", b=b))
+        n = grad_frames
+        dropout = None
+        if self.training and self.entities.uses_prior(proposals, lambda_seg):
+            # one draw for all T frames in (b t) order, as a single call would make it
+            pt = proposals.shape[2] * proposals.shape[3]
+            dropout = [rearrange(x, "(b t) ... -> b t ...", b=b) for x in self.entities.sample_dropout(b * t, pt, proposals.device)]
+        part = lambda x, s: None if x is None else x[:, s]  # noqa: E731
+        parts = []
+        for s, grad in ((slice(0, n), True), (slice(n, t), False)):
+            with torch.set_grad_enabled(grad and torch.is_grad_enabled()):
+                if grad:
+                    tokens, diff = self.augment(self.patch_proj(bb.patch_tokens[:, s]))
+                else:  # the temporal difference of frame n needs frame n - 1
+                    tokens, diff = (x[:, 1:] for x in self.augment(self.patch_proj(bb.patch_tokens[:, n - 1 :])))
+                drop = None if dropout is None else tuple(flat(x[:, s]) for x in dropout)
+                ents = self.entities(flat(tokens), flat(diff), flat(part(proposals, s)), flat(part(proposal_mask, s)), lambda_seg, drop)
+                parts.append(ents.map(lambda x: rearrange(x, "(b t) ... -> b t ...", b=b)))
+        return SoftEntities(*(torch.cat([getattr(p, f) for p in parts], dim=1) for f in SoftEntities.__dataclass_fields__))
 
-    def frame_states(self, bb, state, instruction, instruction_mask, proposals, proposal_mask, lambda_seg, leaf_mask=None):
-        ents = self.soft_entities(bb, proposals, proposal_mask, lambda_seg)
+    def frame_states(self, bb, state, instruction, instruction_mask, proposals, proposal_mask, lambda_seg, leaf_mask=None, grad_frames=None):
+        t = state.shape[1]
+        n = t if grad_frames is None else min(grad_frames, t)
+        ents = self.soft_entities(bb, proposals, proposal_mask, lambda_seg, n)
         leaves = frame_ctx = None
         if instruction is not None and ("target" in self.role_names or "goal" in self.role_names):
             leaves = self.heads.leaf_context(state.shape[0], instruction, instruction_mask)
             frame_ctx = self.latent_to_model(bb.latent)
+        # one binder call over all frames: its ops are many and small, so a second no-graph call for
+        # the target frames would cost more than the backward it saves (unlike the entity encoder)
         roles = self.binder(ents, state, instruction, instruction_mask, leaves, leaf_mask, frame_ctx)
         extras = {
             "binding": roles.binding,
@@ -60,7 +84,7 @@ class RoleStateModel(WorldModel):
         }
         if roles.active_leaf is not None:
             extras["active_leaf"] = roles.active_leaf
-        return FrameStates(tokens=roles.tokens, extras=extras)
+        return FrameStates(tokens=roles.tokens, extras=extras, leaves=leaves)
 
     def state_condition(self, z, history_latents):
         return z + self.role_embed
@@ -105,14 +129,21 @@ class SlotStateModel(WorldModel):
 
     soft_entities = RoleStateModel.soft_entities
 
-    def frame_states(self, bb, state, instruction, instruction_mask, proposals, proposal_mask, lambda_seg, leaf_mask=None):
+    def frame_states(self, bb, state, instruction, instruction_mask, proposals, proposal_mask, lambda_seg, leaf_mask=None, grad_frames=None):
         """-> tokens (B, T, N, D), or (B, T, N + 1, D) with the instruction token last."""
-        ents = self.soft_entities(bb, proposals, proposal_mask, lambda_seg)
-        tokens = self.slot_proj(ents.vector)
+        t = state.shape[1]
+        n = t if grad_frames is None else min(grad_frames, t)
+        ents = self.soft_entities(bb, proposals, proposal_mask, lambda_seg, n)
+        vec = ents.vector
+        tokens = self.slot_proj(vec[:, :n])
+        if n < t:
+            with torch.no_grad():  # the no-graph target frames (see WorldModel.frame_states)
+                target = self.slot_proj(vec[:, n:])
+            tokens = torch.cat([tokens, target], dim=1)
         if self.state_instruction:
             tok = self.instruction_slot(instruction[:, 0]) + self.instruction_slot_embed  # (B, D)
             tokens = torch.cat([tokens, repeat(tok, "b d -> b t 1 d", t=tokens.shape[1])], dim=2)
-        return FrameStates(tokens=tokens, extras={"entity_confidence": ents.confidence[..., 0]})
+        return FrameStates(tokens=tokens, extras={"entity_confidence": ents.confidence[:, :n, :, 0]})
 
     def predict_states(self, enc, z0, actions):
         instr, imask = (enc.instruction, enc.instruction_mask) if self.state_instruction else (None, None)
@@ -129,8 +160,8 @@ class LatentStateModel(WorldModel):
         super().__init__(config, num_state_types=1)
         self.history_embed = nn.Parameter(torch.randn(config.history, config.d_model) * 0.02)
 
-    def frame_states(self, bb, state, instruction, instruction_mask, proposals, proposal_mask, lambda_seg, leaf_mask=None):
-        return FrameStates(tokens=self.latent_to_model(bb.latent)[:, :, None])
+    def frame_states(self, bb, state, instruction, instruction_mask, proposals, proposal_mask, lambda_seg, leaf_mask=None, grad_frames=None):
+        return FrameStates(tokens=self.latent_to_model(bb.latent)[:, :, None])  # the targets are LeWM's latents
 
     def state_condition(self, z, history_latents):
         h = self.latent_to_model(history_latents)

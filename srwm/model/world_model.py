@@ -46,7 +46,8 @@ MIN_STD = 1e-2
 @dataclass
 class FrameStates:
     tokens: torch.Tensor  # (B, T, S, D) state tokens per frame
-    extras: dict = field(default_factory=dict)  # per-frame diagnostics, leading dims (B, T)
+    extras: dict = field(default_factory=dict)  # per-frame diagnostics, leading dims (B, T') (T' = the gradient frames)
+    leaves: torch.Tensor | None = None  # (B, L_max, D) leaf embeddings when the variant computed them
 
 
 @dataclass
@@ -147,9 +148,16 @@ class WorldModel(nn.Module, abc.ABC):
 
     # ---- variant hooks -------------------------------------------------------------------------
     @abc.abstractmethod
-    def frame_states(self, bb: BackboneOutput, inputs_state, instruction, instruction_mask, proposals, proposal_mask, lambda_seg, leaf_mask=None) -> FrameStates:
+    def frame_states(
+        self, bb: BackboneOutput, inputs_state, instruction, instruction_mask, proposals, proposal_mask, lambda_seg,
+        leaf_mask=None, grad_frames: int | None = None,
+    ) -> FrameStates:
         """Per-frame state tokens of the variant (roles, slots or the monolithic latent);
-        inputs_state is normalised proprioception (B, T, S), leaf_mask (B, L) the real goal leaves."""
+        inputs_state is normalised proprioception (B, T, S), leaf_mask (B, L) the real goal leaves.
+
+        grad_frames = n < T: only the first n frames need a graph (the training forward's history);
+        the later ones are the dynamics' stop-gradient targets, so a variant may compute them under
+        ``no_grad`` (same values, no backward over their rows) and give extras for the first n only."""
 
     @abc.abstractmethod
     def predict_states(self, enc: Encoding, z0: torch.Tensor, actions: torch.Tensor):
@@ -181,7 +189,7 @@ class WorldModel(nn.Module, abc.ABC):
         if instr is not None:
             cond = torch.cat([state_cond, instr + self.instruction_type], dim=1)
             cond_mask = torch.cat([cond_mask, imask], dim=1)
-        leaves = self.heads.leaf_context(b, instr, imask)
+        leaves = frames.leaves if frames.leaves is not None else self.heads.leaf_context(b, instr, imask)
         extras = {k: v[:, t_index] for k, v in frames.extras.items()}
         return Encoding(z, cond, cond_mask, leaves, instr, imask, hist, hist_act, extras)
 
@@ -339,7 +347,8 @@ class WorldModel(nn.Module, abc.ABC):
 
         bb = self.backbone.encode(images)
         instr, imask = self.encode_instruction(inputs.instruction_ids, inputs.instruction_mask)
-        frames = self.frame_states(bb, state, instr, imask, proposals, pmask, lambda_seg, inputs.leaf_mask)
+        # the future frames' states are only the dynamics target, which the loss stops gradients through
+        frames = self.frame_states(bb, state, instr, imask, proposals, pmask, lambda_seg, inputs.leaf_mask, grad_frames=t)
         hist_act = self.embed_past_actions(inputs.past_actions, b, t, bb.latent)
         enc = self._encoding(frames, bb.latent, hist_act, instr, imask, t - 1)
 
@@ -350,7 +359,7 @@ class WorldModel(nn.Module, abc.ABC):
             "lewm_pred": self.backbone.predictor(bb.latent[:, :-1], act_emb),
             "lewm_target": bb.latent[:, 1:],
             "lewm_latents": bb.latent,
-            "dyn_target": frames.tokens[:, t:],
+            "dyn_target": frames.tokens[:, t:],  # a stop-gradient target (frame_states' grad_frames)
         }
         # 2. rollouts of the expert chunk and the hard negatives, in one batch
         acts = actions[:, None]
