@@ -3,6 +3,8 @@
 * ``WorldModel.forward`` builds the future frames' states (the dynamics' stop-gradient target) under
   ``no_grad``: outputs, every parameter gradient and the random stream equal the single pass over
   all frames (``frame_states`` without ``grad_frames``), with mask proposals and their dropouts on.
+* ``EntityIteration.cross_attend`` reads the tokens without projecting them to keys/values: equal
+  to the standard cross-attention over ``norm_kv(tokens)`` it replaced.
 * ``RoleBinder`` binds roles in batches: equal to eq. (binding) role by role (the loop it replaced).
 * ``GatedStateDynamics`` hoists the context keys/values and fuses gate + update: equal to the
   step-by-step rollout it replaced (typed roles and untyped slots, with and without instruction).
@@ -19,7 +21,7 @@ from einops import rearrange, repeat
 
 from srwm.model.config import cpu_config, paper_config
 from srwm.model.dynamics import GatedStateDynamics
-from srwm.model.entities import GEOM_PER_VIEW, SoftEntities
+from srwm.model.entities import GEOM_PER_VIEW, EntityIteration, SoftEntities
 from srwm.model.factory import build_model
 from srwm.model.inputs import random_inputs
 from srwm.model.losses import srwm_objective
@@ -85,6 +87,42 @@ def test_no_graph_targets_give_the_single_pass_outputs_and_gradients(variant):
         close(fast_g[k], ref_g[k], k, scale=top)
     assert torch.equal(fast_rng, ref_rng)  # the dropouts drew the same random numbers, in the same order
     assert fast["dyn_target."].grad_fn is None
+
+
+# ---- EntityIteration: the projected cross-attention it replaced -----------------------------------
+@pytest.mark.parametrize("preset", [cpu_config, paper_config])
+@pytest.mark.parametrize("with_bias", [False, True])
+def test_unprojected_cross_attention_is_attention_over_the_normed_tokens(preset, with_bias):
+    cfg = preset()
+    d, heads, g = cfg.d_model, cfg.entity.heads, torch.Generator().manual_seed(3)
+    torch.manual_seed(0)
+    it = EntityIteration(d, heads, cfg.entity.mlp_ratio)
+    with torch.no_grad():  # non-trivial affine parts and biases, which the folded form must account for
+        for name, p in it.named_parameters():
+            if name.startswith("norm_kv") or name.endswith("bias"):
+                p.copy_(torch.randn(p.shape, generator=g) * 0.5 + (1.0 if name == "norm_kv.weight" else 0.0))
+    q, tokens = torch.randn(3, 6, d, generator=g), 2 + 3 * torch.randn(3, 40, d, generator=g)
+    bias = torch.randn(3, 1, 6, 40, generator=g) if with_bias else None
+    got, w_got = it.cross_attend(it.norm_q(q), it.normalize(tokens), bias, return_weights=True)
+    ref, w_ref = it.cross(it.norm_q(q), it.norm_kv(tokens), bias=bias, return_weights=True)
+    close(got, ref, "out")
+    close(w_got, w_ref, "weights")
+    assert it.cross_attend(it.norm_q(q), it.normalize(tokens), bias)[1] is None
+    params = [p for _, p in it.named_parameters()]
+    ga = torch.autograd.grad(got.square().sum(), params, allow_unused=True)
+    gb = torch.autograd.grad(ref.square().sum(), params, allow_unused=True)
+    top = max(y.abs().max().item() for y in gb if y is not None)
+    inner = it.cross.to_q.out_features
+    for (name, _), x_, y_ in zip(it.named_parameters(), ga, gb):
+        if y_ is None:
+            assert x_ is None, name
+            continue
+        if name == "cross.to_kv.bias":  # the key bias shifts every logit of a query alike: no effect, no gradient
+            close(x_[inner:], y_[inner:], name, scale=top)
+            close(x_[:inner], torch.zeros(inner), name, scale=top)
+            close(y_[:inner], torch.zeros(inner), name, scale=top)
+            continue
+        close(x_, y_, name, scale=top)
 
 
 # ---- RoleBinder: the role-by-role eq. (binding) it replaced --------------------------------------

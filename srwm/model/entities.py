@@ -143,13 +143,44 @@ class EntityIteration(nn.Module):
         self.norm_m = nn.LayerNorm(dim)
         self.mlp = MLP(dim, int(dim * mlp_ratio))
 
-    def forward(self, q, tokens, bias=None, return_weights=False):
-        out = self.cross(self.norm_q(q), self.norm_kv(tokens), bias=bias, return_weights=return_weights)
-        out, w = out if return_weights else (out, None)
+    def forward(self, q, tokens, bias=None, return_weights=False, normed=None):
+        """q (B, N, D), tokens (B, VP, D), bias (B, h|1, N, VP); ``normed`` = ``normalize(tokens)``
+        when the caller shares it across iterations -> (q, head-averaged weights (B, N, VP) or None)."""
+        out, w = self.cross_attend(self.norm_q(q), self.normalize(tokens) if normed is None else normed, bias, return_weights)
         q = q + out
         q = q + self.self_attn(self.norm_s(q))
         q = q + self.mlp(self.norm_m(q))
         return q, w
+
+    def normalize(self, tokens: torch.Tensor) -> torch.Tensor:
+        """``norm_kv`` without its affine part (which ``cross_attend`` folds in): the same for every iteration."""
+        return F.layer_norm(tokens, tokens.shape[-1:], eps=self.norm_kv.eps)
+
+    def cross_attend(self, x, u, bias=None, return_weights=False):
+        """= ``self.cross(x, self.norm_kv(tokens), bias)`` with u = ``normalize(tokens)`` (B, VP, D), to
+        rounding, without projecting the VP tokens to keys and values (N = 6 queries read 128 tokens):
+        with c = norm_kv(tokens) = u * gamma + beta and k = c Wk^T + bk, q.k = ((q Wk) * gamma) . u +
+        a per-query constant (q.(Wk beta + bk)), which the softmax ignores; attention rows sum to 1,
+        so sum_i w_i v_i = ((w u) * gamma + beta) Wv^T + bv. (bk has no effect on the output, so it
+        gets no gradient, where the projected form gave it rounding noise.)"""
+        a = self.cross
+        h, (n, nq, _) = a.heads, x.shape
+        inner = a.to_q.out_features
+        w_k, w_v = a.to_kv.weight[:inner], a.to_kv.weight[inner:]  # (h*dh, D) each
+        gamma, beta = self.norm_kv.weight, self.norm_kv.bias
+        q = rearrange(a.to_q(x), "n q (h d) -> h (n q) d", h=h)
+        qk = torch.bmm(q, rearrange(w_k, "(h d) c -> h d c", h=h)) * gamma  # (h, n*Nq, D)
+        qk = rearrange(qk, "h (n q) c -> n (h q) c", n=n)
+        logits = rearrange(torch.bmm(qk, u.transpose(1, 2)) * a.scale, "n (h q) k -> n h q k", h=h)
+        if bias is not None:
+            logits = logits + bias
+        w = logits.softmax(-1)  # (n, h, Nq, VP)
+        pooled = torch.bmm(rearrange(w, "n h q k -> n (h q) k"), u) * gamma + beta  # (n, h*Nq, D)
+        pooled = rearrange(pooled, "n (h q) c -> h (n q) c", h=h)
+        bv = rearrange(a.to_kv.bias[inner:], "(h d) -> h 1 d", h=h)
+        out = torch.baddbmm(bv, pooled, rearrange(w_v, "(h d) c -> h c d", h=h))  # (h, n*Nq, dh)
+        out = a.to_out(rearrange(out, "h (n q) d -> n q (h d)", n=n))
+        return out, (w.mean(dim=1) if return_weights else None)
 
 
 class SoftEntityEncoder(nn.Module):
@@ -229,11 +260,12 @@ class SoftEntityEncoder(nn.Module):
                 lam_b = lam_b * keep_bias
         q = self.queries.expand(b, -1, -1)
         weights = None
+        normed = self.iterations[0].normalize(tokens)  # the iterations' norm_kv differ only in their affine part
         for i, it in enumerate(self.iterations):
             bias = None
             if use_prior:
                 bias = lam_b * rearrange(self.mask_prior(q, tokens, aff, pmask), "b n i -> b 1 n i")
-            q, weights = it(q, tokens, bias=bias, return_weights=i == len(self.iterations) - 1)
+            q, weights = it(q, tokens, bias=bias, return_weights=i == len(self.iterations) - 1, normed=normed)
         appearance = self.out_norm(q)
         return SoftEntities(
             appearance=appearance,
