@@ -53,8 +53,14 @@ def test_explicit_open_covers_the_implicit_one_and_turnon_goes_first():
     assert [s.kind for s in steps] == ["open", "pick_place"]
     steps = plan_order(spec_of("libero_10", 8))  # turn on the stove, both moka pots on it
     assert steps[0].kind == "turnon" and [s.kind for s in steps[1:]] == ["pick_place", "pick_place"]
-    spec = spec_of("libero_90", 23)  # close the bottom drawer and open the top one
-    assert [s.kind for s in plan_order(spec)] == ["open", "close"]
+    # close the bottom drawer and open the top one: shut first -- the open top drawer would hang
+    # over the bottom one's front, where the hand pushes it (rank alone would open first)
+    spec = spec_of("libero_90", 23)
+    assert [s.kind for s in plan_order(spec)] == ["close", "open"]
+    assert [s.kind for s in plan_order(spec, ordered=False)] == ["close", "open"]  # BDDL order
+    from srwm.labeling.sources.expert.planner import order_steps, steps_of
+    flipped = dataclasses.replace(spec, goal_leaves=spec.goal_leaves[::-1])
+    assert [s.kind for s in order_steps(flipped, steps_of(flipped))] == ["close", "open"]
 
 
 def test_unsupported_leaves_raise_one_error_with_the_reason():

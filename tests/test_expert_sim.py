@@ -197,3 +197,29 @@ def test_bowl_on_the_stove_in_a_soft_reset_env_starts_on_the_stove_and_is_solved
         assert env.env._check_success()
     finally:
         env.close()
+
+
+@pytest.mark.sim
+def test_drawer_pull_the_arm_cannot_finish_is_finished_from_inside():
+    """libero_90 23 ("close the bottom drawer of the cabinet and open the top drawer") on a
+    placement LIBERO's sampler draws under seed 700000 (not a test init): the bottom drawer is
+    shut first (the open top one would hang over its front); the level pull of the top drawer
+    stops 6 mm short of LIBERO's open range, the arm's wrist against the wine rack beside the
+    cabinet, and the drawer is dragged the rest of the way from inside, top down."""
+    from srwm.labeling.sim.env import sample_placement
+    from srwm.labeling.sources.env import make_env, task_bddl
+    from srwm.labeling.sources.expert import load_spec, run_expert
+
+    path, _ = task_bddl("libero_90", 23)
+    spec = load_spec(path)
+    env = make_env(path)
+    try:
+        sample_placement(env, 700000)
+        ep = run_expert(env, spec, record_states=False)
+        assert ep.success, ep.log
+        starts = [m for m in ep.log if m.startswith("start ")]
+        assert starts[0].startswith("start close(white_cabinet_1_bottom_region"), ep.log
+        assert "drag white_cabinet_1_top_region open from inside" in ep.log, ep.log
+        assert env.env._check_success()
+    finally:
+        env.close()

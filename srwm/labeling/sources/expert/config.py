@@ -64,6 +64,7 @@ class ExpertConfig:
     sweep_stall_steps: int = 40  # a door / knob push that turns it less than 0.005 rad in this many steps gives up
     door_standoff: float = 0.12  # a door's handle is approached from this far in front
     door_pull_until: float = 0.6  # rad: a shut door is pulled by its handle this far open at least
+    drag_min_open: float = 0.06  # m: a drawer out this far is dragged open from inside (not pulled by its handle)
     # ---- side entry into a region closed from above (skills/side_entry.py, side_geometry.py)
     side_tilts_deg: tuple[float, ...] = (45.0, 60.0, 30.0)  # trailing grasp: hand pitch off vertical, preferred first
     side_push_tilts_deg: tuple[float, ...] = (60.0, 75.0)  # pushing home: fingertips ahead, the hand well behind

@@ -74,7 +74,9 @@ def dependencies(spec: TaskSpec, steps: list[Step]) -> dict[int, set[int]]:
     - a container opened before something is put in it (an explicit open of its part);
     - an object released in a container before the container is shut on it;
     - bottom up: an object moved before something is put on / in it (the bowl goes into the
-      tray before the other bowl is stacked on it, so the hand never carries a stack)."""
+      tray before the other bowl is stacked on it, so the hand never carries a stack);
+    - one part of a fixture shut before another is opened (an open drawer hangs over the
+      front of the one below, where the hand pushes it shut)."""
     before: dict[int, set[int]] = {i: set() for i in range(len(steps))}
     for i, a in enumerate(steps):
         for j, b in enumerate(steps):
@@ -85,6 +87,9 @@ def dependencies(spec: TaskSpec, steps: list[Step]) -> dict[int, set[int]]:
             if a.kind == "close" and b.kind == "pick_place" and b.leaf.predicate == "in" and _same_part(spec, a.target, b.goal):
                 before[i].add(j)
             if a.kind == "pick_place" and b.kind == "pick_place" and _owner(spec, a.goal) == b.target:
+                before[i].add(j)
+            if (a.kind == "open" and b.kind == "close" and a.target != b.target and a.target in spec.regions
+                    and _owner(spec, a.target) == _owner(spec, b.target)):
                 before[i].add(j)
     return before
 

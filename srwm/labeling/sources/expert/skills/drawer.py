@@ -1,5 +1,7 @@
-"""Drawers (slide joints): pull one open by its handle, push it shut; before opening, make
-room -- move an object a later step picks up from under the drawer's path."""
+"""Drawers (slide joints): pull one open by its handle, push it shut; a pull the arm cannot
+finish (its wrist against a fixture beside the cabinet) is finished from inside the opened
+drawer; before opening, make room -- move an object a later step picks up from under the
+drawer's path."""
 
 from __future__ import annotations
 
@@ -23,10 +25,54 @@ def pull_open(ex, st, jname, qg, sgn):
     goal = ex.eef_pos() + u * (abs(qg - q0) + 0.01)
     yield from ex.move(goal, R, CLOSE, tol=0.004, max_steps=150, v_max=ex.cfg.v_fine,
                          stop=lambda: sgn * (geo.joint_qpos(ex.sim, jname) - qg) > 0)
+    reached = sgn * (geo.joint_qpos(ex.sim, jname) - qg) > 0
     yield from ex.hold(ex.cfg.release_steps, OPEN, R)
     yield from ex.move(ex.eef_pos() + u * 0.08, R, OPEN, tol=0.015, max_steps=50)
+    if not reached:  # the arm was stopped: the hand may still be at the drawer's front, so up before turning
+        yield from ex.move(ex.eef_pos() + [0, 0, 0.06], None, OPEN, tol=0.015, max_steps=40)
     yield from ex.move(ex.eef_pos() + [0, 0, 0.08], ex.current_yaw_safe(), OPEN, tol=0.02, rot_tol=0.15,
                          max_steps=60)
+
+
+def front_panel(ex, jname: str, u) -> np.ndarray:
+    """World points of the drawer's front panel: of the part's geoms reaching within 6 cm of
+    its outermost point along u (the handle, the panel), the broadest across u."""
+    b = geo.joint_body(ex.sim, jname)
+    ex.part_cloud(jname)
+    _, data = geo.raw(ex.sim)
+    ws = [loc @ data.geom_xmat[g].reshape(3, 3).T + data.geom_xpos[g] for g, loc in zip(ex.clouds[("part", b)].geoms,
+                                                                                       ex.clouds[("part", b)].local)]
+    u_max = max(float((w @ u).max()) for w in ws)
+    side = np.array([-u[1], u[0], 0.0])
+    near = [w for w in ws if float((w @ u).max()) > u_max - 0.06]
+    return max(near, key=lambda w: float(np.ptp(w @ side)) * float(np.ptp(w[:, 2])))
+
+
+def drag_from_inside(ex, st, jname, qg, sgn):
+    """Finish opening a drawer already out far enough for the fingers to get in behind its
+    front: closed fingers, top down, side by side along the front panel's inner face, drag it
+    the rest of the way. The arm is then above the scene, not reaching out level with the
+    drawer (the wrist of a level pull met a wine rack beside the cabinet)."""
+    _, axis = geo.joint_axis_world(ex.sim, jname)
+    u = sgn * axis
+    u[2] = 0
+    u /= np.linalg.norm(u)
+    side = np.array([-u[1], u[0], 0.0])
+    panel = front_panel(ex, jname, u)
+    inner = float((panel @ u).min())
+    part = ex.part_cloud(jname)
+    z = max(float(panel[:, 2].max()) - 0.03, float(part[:, 2].min()) + 0.015)
+    p = side * float((panel @ side).mean()) + u * (inner - 0.015)
+    p[2] = z
+    yaw = ex.yaw_for_closing(side[:2])
+    ex.log.append(f"drag {st.target} open from inside")
+    if ex.prev[6] < 0:
+        yield from ex.hold(8, CLOSE)
+    yield from ex.approach_from_above(p, yaw, CLOSE)
+    q = geo.joint_qpos(ex.sim, jname)
+    yield from ex.move(ex.eef_pos() + u * (abs(qg - q) + 0.015), yaw, CLOSE, tol=0.004, max_steps=100,
+                       v_max=ex.cfg.v_fine, stop=lambda: sgn * (geo.joint_qpos(ex.sim, jname) - qg) > 0)
+    yield from ex.move(ex.eef_pos() + [0, 0, 0.08], yaw, CLOSE, tol=0.02, max_steps=50)
 
 
 def push_shut(ex, st, jname, qg, sgn):

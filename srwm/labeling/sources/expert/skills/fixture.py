@@ -24,7 +24,12 @@ def actuate(ex, st):
     sgn = 1.0 if qg > q else -1.0
     if int(model.jnt_type[jid]) == int(mujoco.mjtJoint.mjJNT_SLIDE):
         if state == "open":  # pull out by the handle; shutting is a push
-            yield from drawer.pull_open(ex, st, jname, qg, sgn)
+            shut = ex.q_goal(fobj, "closed", q)
+            if abs(q - shut) < ex.cfg.drag_min_open:
+                yield from drawer.pull_open(ex, st, jname, qg, sgn)
+            q = geo.joint_qpos(ex.sim, jname)
+            if sgn * (q - qg) <= 0 and abs(q - shut) >= ex.cfg.drag_min_open:
+                yield from drawer.drag_from_inside(ex, st, jname, qg, sgn)
         else:
             yield from drawer.push_shut(ex, st, jname, qg, sgn)
     elif state in ("on", "off"):
