@@ -40,7 +40,7 @@ class PatchTokenAugmenter(nn.Module):
     """Add normalised coordinates, view identity and temporal differences to patch tokens.
 
     patch_tokens: (B, T, V, P, D) -> tokens (B, T, V*P, D), temporal differences (B, T, V*P, D).
-    The first frame's difference is zero.
+    The first frame's difference is zero, or taken from ``prev`` (B, V, P, D), the frame before it.
     """
 
     def __init__(self, dim: int, num_views: int, grid: int, num_freqs: int = 8):
@@ -54,9 +54,10 @@ class PatchTokenAugmenter(nn.Module):
         self.view_embed = nn.Parameter(torch.randn(num_views, dim) * 0.02)
         self.diff_proj = nn.Linear(dim, dim)
 
-    def forward(self, patch_tokens: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(self, patch_tokens: torch.Tensor, prev: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         x = rearrange(patch_tokens, "b t v p d -> b t (v p) d")
-        diff = torch.cat([torch.zeros_like(x[:, :1]), x[:, 1:] - x[:, :-1]], dim=1)
+        first = torch.zeros_like(x[:, :1]) if prev is None else x[:, :1] - rearrange(prev, "b v p d -> b 1 (v p) d")
+        diff = torch.cat([first, x[:, 1:] - x[:, :-1]], dim=1)
         ang = self.coords[..., None] * self.freqs  # (VP, 2, F)
         fourier = rearrange(torch.cat([ang.sin(), ang.cos()], dim=-1), "n c f -> n (c f)")
         view = repeat(self.view_embed, "v d -> (v p) d", p=self.grid**2)

@@ -56,10 +56,9 @@ class RoleStateModel(WorldModel):
         parts = []
         for s, grad in ((slice(0, n), True), (slice(n, t), False)):
             with torch.set_grad_enabled(grad and torch.is_grad_enabled()):
-                if grad:
-                    tokens, diff = self.augment(self.patch_proj(bb.patch_tokens[:, s]))
-                else:  # the temporal difference of frame n needs frame n - 1
-                    tokens, diff = (x[:, 1:] for x in self.augment(self.patch_proj(bb.patch_tokens[:, n - 1 :])))
+                # the temporal difference of frame n needs frame n - 1
+                prev = None if grad else self.patch_proj(bb.patch_tokens[:, n - 1])
+                tokens, diff = self.augment(self.patch_proj(bb.patch_tokens[:, s]), prev)
                 drop = None if dropout is None else tuple(flat(x[:, s]) for x in dropout)
                 ents = self.entities(flat(tokens), flat(diff), flat(part(proposals, s)), flat(part(proposal_mask, s)), lambda_seg, drop)
                 parts.append(ents.map(lambda x: rearrange(x, "(b t) ... -> b t ...", b=b)))
