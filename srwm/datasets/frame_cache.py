@@ -95,8 +95,9 @@ def open_frame_cache(ds, camera_keys: tuple[str, ...], size: int, cache_dir: Pat
                               "pass WindowConfig.cache_dir") from None
     tmp = path.with_name(path.name + f".{os.getpid()}.tmp")
     out = np.lib.format.open_memmap(tmp, mode="w+", dtype=np.uint8, shape=shape)
-    hf = ds.hf_dataset.with_format("numpy")
-    timestamps = np.asarray(hf["timestamp"], dtype=np.float64)
+    from srwm.datasets.schema import frame_columns
+
+    timestamps = frame_columns(ds.hf_dataset, ["timestamp"])["timestamp"].astype(np.float64)
     episodes = [ds.meta.episodes[i] for i in range(ds.meta.total_episodes)]
     try:
         from tqdm import tqdm

@@ -23,7 +23,7 @@ def summary(root: str | Path) -> str:
 
     root = Path(root)
     ds, meta = _load(root)
-    hf = ds.hf_dataset.with_format("numpy")
+    hf = schema.frame_columns(ds.hf_dataset)
     eps = [json.loads(l) for l in (root / "meta" / "srwm_episodes.jsonl").read_text().splitlines()]
     n_leaves = {e["dataset_episode"]: len(e["taskspec"]["goal_leaves"]) for e in eps}
     ep_idx = np.asarray(hf["episode_index"])
@@ -42,7 +42,7 @@ def summary(root: str | Path) -> str:
     leaf_ok = np.zeros((len(ep_idx), schema.MAX_LEAVES), bool)
     for e, L in n_leaves.items():
         leaf_ok[ep_idx == e, :L] = True
-    for k in [c for c in hf.column_names if c.startswith("mask.")]:
+    for k in [c for c in hf if c.startswith("mask.")]:
         v = np.asarray(hf[k], dtype=np.float32)
         if v.ndim == 2 and v.shape[1] == schema.MAX_LEAVES:
             cov = v[leaf_ok].mean() if leaf_ok.any() else 0.0
@@ -70,7 +70,7 @@ def summary(root: str | Path) -> str:
         for t in b.get("failed_by_task", []):
             lines.append(f"  {t['suite']} task {t['task_id']}: {t['failed']}/{t['of']} source episodes dropped"
                          f" ({'; '.join(t['reasons'])[:80]})  {t['language']}")
-    fx = np.asarray(hf["mask.fixture_state"], np.float32) if "mask.fixture_state" in hf.column_names else None
+    fx = np.asarray(hf["mask.fixture_state"], np.float32) if "mask.fixture_state" in hf else None
     fleaf = np.zeros_like(leaf_ok)
     for e in eps:
         for i, lf in enumerate(e["taskspec"]["goal_leaves"]):
@@ -78,7 +78,7 @@ def summary(root: str | Path) -> str:
                 fleaf[ep_idx == e["dataset_episode"], i] = True
     if fx is not None and fleaf.any():
         st = np.asarray(hf["label.fixture_state"])[fleaf & (fx > 0)]
-        rest = np.asarray(hf["label.fixture_rest"], np.float32)[fleaf] if "label.fixture_rest" in hf.column_names \
+        rest = np.asarray(hf["label.fixture_rest"], np.float32)[fleaf] if "label.fixture_rest" in hf \
             else np.zeros(1)
         lines.append(f"fixture   state coverage on fixture leaves {fx[fleaf].mean():.3f}; open/on {int((st == 1).sum())}, "
                      f"closed/off {int((st == 0).sum())} ({int((rest > 0).sum())} by the rest tolerance "
@@ -108,7 +108,7 @@ def plot_episode(root: str | Path, episode: int, out: str | Path, n_strip: int =
 
     root = Path(root)
     ds, meta = _load(root)
-    hf = ds.hf_dataset.with_format("numpy")
+    hf = schema.frame_columns(ds.hf_dataset)
     ep_idx = np.asarray(hf["episode_index"])
     rows = np.flatnonzero(ep_idx == episode)
     if not len(rows):

@@ -103,3 +103,11 @@ def label_keys(feats: dict) -> list[str]:
 
 __all__ = ["SCHEMA_VERSION", "CONTROL_HZ", "MAX_LEAVES", "CAMERA_KEYS", "SOURCES", "NEGATIVE_TYPES",
            "EVENT_LABELS", "PHASES", "features", "binding_names", "label_keys"]
+
+
+def frame_columns(hf, names=None) -> dict:
+    """Columns of a LeRobot frame table (`LeRobotDataset.hf_dataset`) as numpy arrays (N, ...), read in
+    one batch. `np.asarray(hf.with_format("numpy")[name])` formats a `datasets` 4 column row by row:
+    about 5 s per column of a 10k-frame build, 20x the batch read (the training windows read ~60)."""
+    names = list(hf.column_names if names is None else names)
+    return dict(hf.select_columns(names).with_format("numpy")[:])

@@ -108,15 +108,16 @@ def read_columns(root: Path, ds, cams: list[str]) -> dict[str, np.ndarray]:
         for role in ("target", "goal"):
             for g in ("box", "center"):
                 names += [f"label.{role}_{g}.{cam}", f"mask.{role}_{g}.{cam}"]
-    hf = ds.hf_dataset.with_format("numpy")
-    if "mask.action" in hf.column_names:  # optional: older builds mark positives in the episode records
+    from srwm.datasets.schema import frame_columns
+
+    have = ds.hf_dataset.column_names
+    if "mask.action" in have:  # optional: older builds mark positives in the episode records
         names.append("mask.action")
-    missing = [n for n in names if n not in hf.column_names]
+    missing = [n for n in names if n not in have]
     if missing:
         raise WindowError(f"{root}: the frame table has no feature {missing[0]!r} (missing: {missing})")
     out = {}
-    for n in names:
-        v = np.asarray(hf[n])
+    for n, v in frame_columns(ds.hf_dataset, names).items():
         if v.ndim == 2 and v.shape[1] == 1:
             v = v[:, 0]
         out[n] = v.astype(np.float32) if v.dtype == np.float64 else v
