@@ -1,6 +1,7 @@
 """Training step time and peak memory: SR-WM vs LeWM latent + FM, measured in the same run.
 
     python bench/train_step.py                       # cpu config, batch 32 (paper's efficiency batch), 1 thread
+    python bench/train_step.py --batch 16            # the cpu preset's registered training batch
     python bench/train_step.py --batch 8 --steps 20
     python bench/train_step.py --config paper --device cuda   # where a GPU is present
     python bench/train_step.py --batch 32 --repeats 5 --record outputs/costs/train.cost.parquet
@@ -186,11 +187,13 @@ def main(argv=None) -> int:
     p.add_argument("--config", default="cpu")
     p.add_argument("--batch", type=int, default=32)
     p.add_argument("--negatives", type=int, default=4)
-    p.add_argument("--steps", type=int, default=6)
-    p.add_argument("--warmup", type=int, default=2)
+    # the median of 6 steps after 2 warm-up steps swung 1.18-1.46 between identical runs on a quiet 2-core
+    # machine; 20 steps after 5 gave 1.18-1.24
+    p.add_argument("--steps", type=int, default=20)
+    p.add_argument("--warmup", type=int, default=5)
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--device", default="cpu")
-    p.add_argument("--repeats", type=int, default=1, help="fresh subprocess measurements per variant (Table 7: 5)")
+    p.add_argument("--repeats", type=int, default=3, help="fresh subprocess measurements per variant (Table 7: 5)")
     p.add_argument("--record", default=None, help="merge TrainCostRecords into this *.cost.parquet")
     p.add_argument("--variant", default=None, help=argparse.SUPPRESS)  # child mode
     args = p.parse_args(argv)
