@@ -251,7 +251,7 @@ def test_sigterm_stops_the_workers_and_leaves_a_resumable_stage(tmp_path):
         deadline = time.time() + 120
         while time.time() < deadline and sum("spawn_main" in " ".join(c.cmdline()) for c in me.children()) < 2:
             time.sleep(0.5)
-        workers = [c for c in me.children(recursive=True)]
+        workers = me.children(recursive=True)
         assert len(workers) >= 2, "the build never started its workers"
         time.sleep(5)  # inside their first episode
         proc.send_signal(signal.SIGTERM)

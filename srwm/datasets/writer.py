@@ -680,12 +680,17 @@ def build_summary(records: list[dict], negatives: dict) -> dict:
     for r in records:  # one entry per source episode (its windows share the record's episode)
         src.setdefault(r["episode"]["index"], r)
     return dict(source_episodes=len(src),
-                failed_source_episodes=sum(1 for r in src.values() if r.get("dropped") and not r.get("steps")),
+                failed_source_episodes=sum(1 for r in src.values() if _source_failed(r)),
                 retries=sum(r.get("retries", 0) for r in src.values()),
                 retried_then_succeeded=sum(1 for r in src.values() if r.get("retries") and r.get("success")),
                 failure_reasons=sorted({f["reason"] for r in src.values() for f in r.get("failures", [])}),
                 failed_by_task=_failed_by_task(src.values()),
                 negatives=negatives)
+
+
+def _source_failed(r: dict) -> bool:
+    """A source episode that produced nothing (dropped before any step was kept)."""
+    return bool(r.get("dropped")) and not r.get("steps")
 
 
 def _failed_by_task(src) -> list[dict]:
@@ -695,7 +700,7 @@ def _failed_by_task(src) -> list[dict]:
         t = out.setdefault((r["suite"], r["task_id"]), dict(suite=r["suite"], task_id=r["task_id"],
                                                             language=r["language"], failed=0, of=0, reasons=set()))
         t["of"] += 1
-        if r.get("dropped") and not r.get("steps"):
+        if _source_failed(r):
             t["failed"] += 1
             t["reasons"].update(f["reason"] for f in r.get("failures", []))
     return [{**t, "reasons": sorted(t["reasons"])} for _, t in sorted(out.items()) if t["failed"]]
