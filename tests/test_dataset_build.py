@@ -262,3 +262,30 @@ def test_sigterm_stops_the_workers_and_leaves_a_resumable_stage(tmp_path):
     gone, alive = psutil.wait_procs(workers, timeout=15)
     assert not alive, f"workers still running after the build exited: {alive}"
     assert "--resume" in err and not out.exists() and staging_dir(out).exists()
+
+
+def test_a_task_the_expert_cannot_solve_is_reported_and_the_build_finishes(tmp_path):
+    """A manifest with one task the expert cannot solve in the manifest's step budget (libero_10 task 2, the
+    stove then the moka pot, takes the expert about 835 steps; the budget is 300) still builds: the solvable
+    task's episode is written, the other task's source episode is dropped after its retries, and the build
+    summary and `srwm-label inspect` name that task with the reason."""
+    from srwm.datasets.inspect import summary
+    from srwm.datasets.writer import build_dataset
+
+    man = tmp_path / "unsolved.toml"
+    text = SMOKE.read_text().replace('indices = [0]\n', 'indices = [0]\n\n[[tasks]]\nsuite = "libero_10"\nindices = [2]\n', 1)
+    assert text.count("[[tasks]]") == 2 and "max_steps = 300" in text
+    man.write_text(text)
+    out = build_dataset(load_manifest(man), tmp_path / "unsolved", log=lambda *a: None)
+
+    ds = _load(out)
+    assert ds.num_episodes == 1  # the libero_spatial episode, not the dropped one
+    b = json.loads((out / "meta" / "srwm.json").read_text())["build"]
+    assert b["failed_source_episodes"] == 1 and b["retries"] == 2  # smoke's max_retries
+    (t,) = b["failed_by_task"]
+    assert (t["suite"], t["task_id"], t["failed"], t["of"]) == ("libero_10", 2, 1, 1), t
+    assert t["reasons"] and all("not solved" in r or "step" in r for r in t["reasons"]), t["reasons"]
+    report = summary(out)
+    assert "libero_10 task 2: 1/1 source episodes dropped" in report, report
+    dropped = [e for e in read_provenance(out / "provenance.mcap")["episodes"] if e.get("dropped")]
+    assert [(e["suite"], e["task_id"], e["retries"]) for e in dropped] == [("libero_10", 2, 2)], dropped

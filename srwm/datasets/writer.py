@@ -395,7 +395,7 @@ def generate_task(m: Manifest, job: TaskJob, cache: Path, progress=None) -> None
             sep, run, failures = _run_source(m, sources, env, spec, init_states, e)
             meta = dict(episode=asdict(run), task_index=job.task_index, suite=job.suite, task_id=job.task_id,
                         language=job.language, task_language=job.language, bddl_language=job.bddl_language,
-                        bddl_path=job.bddl_path, retries=len(failures), failures=failures,
+                        bddl_path=job.bddl_path, retries=run.attempt, failures=failures,  # attempts after the first
                         success=bool(sep is not None and sep.success))
             if sep is None:
                 meta.update(dropped=failures[-1]["reason"] if failures else "no source episode", pool=run.source,
