@@ -223,3 +223,48 @@ def test_drawer_pull_the_arm_cannot_finish_is_finished_from_inside():
         assert env.env._check_success()
     finally:
         env.close()
+
+
+@pytest.mark.sim
+def test_drawer_with_a_handle_too_low_to_pinch_is_hooked_open():
+    """libero_90 6 ("open the bottom drawer of the cabinet") on a placement LIBERO's sampler
+    draws under seed 900000 (not a test init): the bottom drawer's handle is 4.6 cm over the
+    table, where the level pinch's hand would meet the table; the closed fingers, pitched
+    down, hook behind the bar and pull it open. The middle drawer of libero_goal's cabinet
+    (11.9 cm up) is not hooked: that suite's pinch is unchanged."""
+    import numpy as np
+
+    from srwm.labeling.sim.env import sample_placement
+    from srwm.labeling.sources import geometry as geo
+    from srwm.labeling.sources.env import make_env, task_bddl
+    from srwm.labeling.sources.expert import load_spec, run_expert
+    from srwm.labeling.sources.expert.core import Expert
+    from srwm.labeling.sources.expert.skills import drawer
+
+    def pull_dir(ex, jname):
+        u = geo.joint_axis_world(ex.sim, jname)[1] * -1.0  # these drawers open toward -axis
+        u[2] = 0
+        return u / np.linalg.norm(u)
+
+    path, _ = task_bddl("libero_goal", 0)
+    env = make_env(path)
+    try:
+        sample_placement(env, 900000)
+        ex = Expert(env, load_spec(path))
+        assert not drawer.handle_low(ex, "wooden_cabinet_1_middle_level", pull_dir(ex, "wooden_cabinet_1_middle_level"))
+    finally:
+        env.close()
+
+    path, _ = task_bddl("libero_90", 6)
+    spec = load_spec(path)
+    env = make_env(path)
+    try:
+        sample_placement(env, 900000)
+        ex = Expert(env, spec)
+        assert drawer.handle_low(ex, "wooden_cabinet_1_bottom_level", pull_dir(ex, "wooden_cabinet_1_bottom_level"))
+        ep = run_expert(env, spec, record_states=False)
+        assert ep.success, ep.log
+        assert "hook wooden_cabinet_1_bottom_region open by its low handle" in ep.log, ep.log
+        assert env.env._check_success()
+    finally:
+        env.close()

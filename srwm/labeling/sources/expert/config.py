@@ -65,6 +65,11 @@ class ExpertConfig:
     door_standoff: float = 0.12  # a door's handle is approached from this far in front
     door_pull_until: float = 0.6  # rad: a shut door is pulled by its handle this far open at least
     drag_min_open: float = 0.06  # m: a drawer out this far is dragged open from inside (not pulled by its handle)
+    hook_max_height: float = 0.08  # m: a shut drawer's handle lower than this over the table is hooked, not pinched
+    hook_tilt_deg: float = 45.0  # ... the closed fingers pointing down this far off vertical, toward the cabinet
+    hook_behind: float = 0.004  # ... their tips this far behind the handle bar's back, in the gap to the front
+    hook_depth: float = 0.002  # ... and this far below the bar's top
+    hook_press: float = 0.02  # ... pulled with the target this far below the tips (they stay behind the bar)
     # ---- side entry into a region closed from above (skills/side_entry.py, side_geometry.py)
     side_tilts_deg: tuple[float, ...] = (45.0, 60.0, 30.0)  # trailing grasp: hand pitch off vertical, preferred first
     side_push_tilts_deg: tuple[float, ...] = (60.0, 75.0)  # pushing home: fingertips ahead, the hand well behind

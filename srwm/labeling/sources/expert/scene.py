@@ -224,8 +224,8 @@ class Scene:
             self.clouds[key] = geo.BodyCloud(self.sim, b, bodies=[b])
         return self.clouds[key].world(self.sim)
 
-    def handle(self, jname: str, u: np.ndarray):
-        """Centre, thickness along u, of the part's outermost collision geom along u (the handle)."""
+    def handle_points(self, jname: str, u: np.ndarray) -> np.ndarray:
+        """World points (N, 3) of the part's outermost collision geom along u (the handle)."""
         b = geo.joint_body(self.sim, jname)
         key = ("part", b)
         self.part_cloud(jname)
@@ -237,7 +237,11 @@ class Scene:
             c = w.mean(0)
             if best is None or c @ u > best[0] @ u:
                 best = (c, w)
-        c, w = best
+        return best[1]
+
+    def handle(self, jname: str, u: np.ndarray):
+        """Centre, thickness along u, of the part's outermost collision geom along u (the handle)."""
+        w = self.handle_points(jname, u)
         pr = w @ u
         return (w.max(0) + w.min(0)) / 2, float(pr.max() - pr.min())
 

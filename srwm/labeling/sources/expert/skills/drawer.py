@@ -1,5 +1,5 @@
-"""Drawers (slide joints): pull one open by its handle, push it shut; a pull the arm cannot
-finish (its wrist against a fixture beside the cabinet) is finished from inside the opened
+"""Drawers (slide joints): pull one open by its handle (hook a handle too low over the table
+to pinch), push it shut; a pull the arm cannot finish (its wrist against a fixture beside the cabinet) is finished from inside the opened
 drawer; before opening, make room -- move an object a later step picks up from under the
 drawer's path."""
 
@@ -32,6 +32,55 @@ def pull_open(ex, st, jname, qg, sgn):
         yield from ex.move(ex.eef_pos() + [0, 0, 0.06], None, OPEN, tol=0.015, max_steps=40)
     yield from ex.move(ex.eef_pos() + [0, 0, 0.08], ex.current_yaw_safe(), OPEN, tol=0.02, rot_tol=0.15,
                          max_steps=60)
+
+
+def handle_low(ex, jname: str, u) -> bool:
+    """The handle of a shut drawer is too low over the table for the level pinch: its hand,
+    closing top-and-bottom, reaches 10 cm below the bar (a cabinet's bottom drawer, 4.6 cm
+    up). The table is read under the bar's front, looking through the objects (only the
+    fixture's own geometry decides)."""
+    hc, t = ex.handle(jname, u)
+    z = ex.surface_z([hc[:2] + u[:2] * (t / 2 + 0.02)], hc[2], skip=tuple(ex.inner.objects_dict))
+    return z is not None and hc[2] - z < ex.cfg.hook_max_height
+
+
+def hook_open(ex, st, jname, qg, sgn):
+    """Drawer with a low handle: the closed fingers, pitched down toward the cabinet with the
+    hand up and out in front (clear of the table below and of the handle above), come down
+    behind the handle bar and pull it out, pressing down so they stay behind it."""
+    cfg = ex.cfg
+    _, axis = geo.joint_axis_world(ex.sim, jname)
+    u = sgn * axis
+    u[2] = 0
+    u /= np.linalg.norm(u)
+    side = np.array([-u[1], u[0], 0.0])
+    tilt = np.radians(cfg.hook_tilt_deg)
+    a = -u * np.sin(tilt) - np.array([0, 0, 1.0]) * np.cos(tilt)  # approach axis: down and in
+    R = ex.frame_for_near(a, side)
+    tip = 0.009  # the fingertips ahead of the eef site along the approach axis
+    w = ex.handle_points(jname, u)
+    hc, t = ex.handle(jname, u)
+    hook = hc - u * (t / 2 + cfg.hook_behind)
+    hook[2] = float(w[:, 2].max()) - cfg.hook_depth
+    p = hook - a * tip
+    pre = p - a * 0.06
+    ex.log.append(f"hook {st.target} open by its low handle")
+    if ex.prev[6] < 0:
+        yield from ex.hold(8, CLOSE)
+    eef = ex.eef_pos()
+    z_cruise = max(ex.cruise_z(eef, pre), pre[2] + 0.05)
+    yield from ex.move([*eef[:2], max(eef[2], z_cruise)], None, CLOSE, tol=0.02, max_steps=60)
+    yield from ex.move([*pre[:2], max(eef[2], z_cruise)], R, CLOSE, tol=0.015, rot_tol=0.1, max_steps=150)
+    yield from ex.move(pre, R, CLOSE, tol=0.008, rot_tol=0.06, max_steps=100)
+    yield from ex.move(p, R, CLOSE, tol=0.004, max_steps=80, v_max=cfg.v_fine)
+    for _ in range(cfg.fixture_steps):
+        if sgn * (geo.joint_qpos(ex.sim, jname) - qg) > 0:
+            break
+        yield ex.action(ex.eef_pos() + u * 0.02 - np.array([0, 0, cfg.hook_press]), R, CLOSE, cfg.v_fine)
+    # back along the fingers (up and out, over the bar), then up and turn level
+    yield from ex.move(ex.eef_pos() - a * 0.05, R, CLOSE, tol=0.01, max_steps=40)
+    yield from ex.move(ex.eef_pos() + [0, 0, 0.06], ex.current_yaw_safe(), CLOSE, tol=0.02, rot_tol=0.15,
+                       max_steps=60)
 
 
 def front_panel(ex, jname: str, u) -> np.ndarray:

@@ -4,6 +4,7 @@ a drawer pull or push (slide joint), a sweep about the hinge (a door) or a knob 
 from __future__ import annotations
 
 import mujoco
+import numpy as np
 
 from srwm.labeling.sources import geometry as geo
 from srwm.labeling.sources.expert.skills import drawer, hinge, knob
@@ -26,7 +27,11 @@ def actuate(ex, st):
         if state == "open":  # pull out by the handle; shutting is a push
             shut = ex.q_goal(fobj, "closed", q)
             if abs(q - shut) < ex.cfg.drag_min_open:
-                yield from drawer.pull_open(ex, st, jname, qg, sgn)
+                u = sgn * geo.joint_axis_world(ex.sim, jname)[1]
+                u[2] = 0
+                u /= np.linalg.norm(u)
+                pull = drawer.hook_open if drawer.handle_low(ex, jname, u) else drawer.pull_open
+                yield from pull(ex, st, jname, qg, sgn)
             q = geo.joint_qpos(ex.sim, jname)
             if sgn * (q - qg) <= 0 and abs(q - shut) >= ex.cfg.drag_min_open:
                 yield from drawer.drag_from_inside(ex, st, jname, qg, sgn)
