@@ -268,3 +268,47 @@ def test_drawer_with_a_handle_too_low_to_pinch_is_hooked_open():
         assert env.env._check_success()
     finally:
         env.close()
+
+
+@pytest.mark.sim
+def test_shallow_bowl_is_pinched_over_its_floor_and_a_35mm_bowl_is_not_pushed():
+    """libero_90 36 and 37 (the white bowl onto / to the right of the plate) on placements
+    LIBERO's sampler draws under seed 900000 (not test inits). The white bowl is 3.5 cm deep:
+    the usual pinch 2.2 cm under its rim put the inner fingertip on its floor, the finger
+    (not its pad) on the wall, and every grasp slipped; the pinch now keeps the hand
+    `rim_floor_clear` over the floor. At 3.45 cm it is no longer pushed to a table zone
+    (there was no push route) but picked. The black bowls of the evaluation suites (5 cm)
+    keep their pinch height."""
+    from srwm.labeling.sim.env import sample_placement
+    from srwm.labeling.sources.env import make_env, task_bddl
+    from srwm.labeling.sources.expert import load_spec, run_expert
+    from srwm.labeling.sources.expert.core import Expert
+    from srwm.labeling.sources.expert.skills import grasp
+
+    path, _ = task_bddl("libero_spatial", 0)
+    env = make_env(path)
+    try:
+        sample_placement(env, 900000)
+        ex = Expert(env, load_spec(path))
+        now = [q.tolist() for _, q, _ in grasp.rim_sides(ex, "akita_black_bowl_1")]
+        ex.cfg.rim_floor_clear = -1.0  # the floor clause off: the pinch as it was before it
+        assert now == [q.tolist() for _, q, _ in grasp.rim_sides(ex, "akita_black_bowl_1")]
+    finally:
+        env.close()
+
+    for task, goal in ((36, "plate_1"), (37, "kitchen_table_plate_right_region")):
+        path, _ = task_bddl("libero_90", task)
+        spec = load_spec(path)
+        env = make_env(path)
+        try:
+            sample_placement(env, 900000)
+            ex = Expert(env, spec)
+            sh = ex.shape("white_bowl_1")
+            z_rim = {float(q[2]) for _, q, _ in grasp.rim_sides(ex, "white_bowl_1")}
+            assert min(z_rim) > sh.top - ex.cfg.rim_depth + 0.003  # raised over the floor
+            ep = run_expert(env, spec, record_states=False)
+            assert ep.success, ep.log
+            assert not any("grasp of white_bowl_1 failed" in m for m in ep.log), ep.log
+            assert env.env._check_success(), goal
+        finally:
+            env.close()

@@ -45,13 +45,14 @@ class ExpertConfig:
     across_turn_deg: float = 45.0  # a narrow grasp may turn this far off the short side to clear a neighbour
     rim_inset: float = 0.012  # rim grasp: the pinch this far in from the outer edge
     rim_depth: float = 0.022  # ... and this far below the rim's top
+    rim_floor_clear: float = 0.015  # ... but the hand this far over the floor inside at least (a shallow bowl)
     lift_after_grasp: float = 0.05
     # ---- lay down on a shelf (skills/lay_down.py)
     lay_min_tilt_deg: float = 30.0  # a site box tilted more than this off level is a shelf
     lay_tilt_deg: float = 30.0  # laying an object on a shelf: its held end this far above level
     lay_shift: float = 0.02  # ... and the object this far toward its base end from the region centre
     # ---- push (skills/push.py)
-    push_max_height: float = 0.035  # flatter wide objects bound for a table zone are pushed
+    push_max_height: float = 0.03  # flatter wide objects bound for a table zone are pushed (a 3.5 cm bowl is picked by its rim)
     push_grid: float = 0.015  # push route grid step (m)
     push_reapproach: int = 8  # come round behind the object at most this many times
     push_steps: int = 250  # control steps of one push leg at most

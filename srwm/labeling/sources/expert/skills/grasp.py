@@ -81,12 +81,20 @@ def rim_sides(ex, name: str, ang0: float = 0.0, shift=(0.0, 0.0), n: int = 24):
     sh = ex.shape(name)
     pts = ex.cloud(ex.body_id(name))
     c = sh.center + np.asarray(shift)
+    # the inner floor: a shallow bowl's floor is where the inner fingertip would press at
+    # the usual depth under the rim (the finger, not its pad, then meets the wall)
+    mid = pts[np.linalg.norm(pts[:, :2] - sh.center, axis=1) < 0.2 * min(sh.length, sh.width) + 0.005]
+    z_floor = float(mid[:, 2].max()) + ex.cfg.rim_floor_clear if len(mid) else -np.inf
     for ang in ang0 + np.linspace(-np.pi, np.pi, n, endpoint=False):
         d = np.array([np.cos(ang), np.sin(ang)])
         proj = (pts[:, :2] - sh.center) @ d
         r = float(proj.max())
         rim = pts[proj > r - 0.02]
-        q = np.array([*(c + d * (r - ex.cfg.rim_inset)), max(float(rim[:, 2].max()) - ex.cfg.rim_depth, sh.bottom + 0.008)])
+        z_top = float(rim[:, 2].max())
+        z = max(z_top - ex.cfg.rim_depth, sh.bottom + 0.008)
+        if z_floor > z:
+            z = min(z_floor, z_top - 0.006)
+        q = np.array([*(c + d * (r - ex.cfg.rim_inset)), z])
         yield ang, q, d
 
 
