@@ -312,3 +312,27 @@ def test_shallow_bowl_is_pinched_over_its_floor_and_a_35mm_bowl_is_not_pushed():
             assert env.env._check_success(), goal
         finally:
             env.close()
+
+
+@pytest.mark.sim
+def test_open_drawer_over_a_narrow_object_is_shut_while_it_is_moved_clear():
+    """libero_90 5 ("put the chocolate pudding in the top drawer of the cabinet and close it")
+    on a placement LIBERO's sampler draws under seed 900000 (not a test init): the pudding
+    (8 cm long, gripped only across) lies where the across grasp puts the hand's long side
+    under the open top drawer; the drawer is shut, the pudding set down clear of its path,
+    the drawer pulled open again, and the pudding put in."""
+    from srwm.labeling.sim.env import sample_placement
+    from srwm.labeling.sources.env import make_env, task_bddl
+    from srwm.labeling.sources.expert import load_spec, run_expert
+
+    path, _ = task_bddl("libero_90", 5)
+    spec = load_spec(path)
+    env = make_env(path)
+    try:
+        sample_placement(env, 900000)
+        ep = run_expert(env, spec, record_states=False)
+        assert ep.success, ep.log
+        assert "shut wooden_cabinet_1_top_region to make room for chocolate_pudding_1" in ep.log, ep.log
+        assert env.env._check_success()
+    finally:
+        env.close()
