@@ -82,6 +82,12 @@ class ExpertConfig:
     side_scene_grow: float = 0.01  # ... to the rest of the scene
     side_grasp_grow: float = 0.008  # ... of the hand on its way down to the pinch
     side_way_grow: float = 0.012  # ... of object and hand on the carry to the stage point
+    # ---- a standing slab laid flat into a shelf layer too low for it upright (skills/book.py)
+    book_max_thickness: float = 0.045  # a slab: thinner than this, and at least twice as long and tall
+    book_min_room: float = 0.015  # fits a layer when this much lower than its height (thickness lying)
+    book_entry_gap: float = 0.02  # entering, its underside this far over the layer's floor
+    book_stage_gap: float = 0.03  # the stage point: its leading end this far short of the front
+    book_hand_margin: float = 0.005  # the fingertips stay this far short of the container's front
 
     def to_dict(self) -> dict:
         return asdict(self)

@@ -4,13 +4,16 @@ region closed from above, else pick it up and place it."""
 from __future__ import annotations
 
 from srwm.labeling.sources.expert.errors import LeafFailed
-from srwm.labeling.sources.expert.skills import grasp, place, push, side_entry
+from srwm.labeling.sources.expert.skills import book, grasp, place, push, side_entry
 
 
 def pick_place(ex, step):
     name = step.target
     if not ex.holding(name) and push.pushable(ex, name, step.goal):
         yield from push.push(ex, name, step.leaf)
+        return
+    if (lay := book.lay_in_plan(ex, step)) is not None:  # a book into a shelf layer lower than it
+        yield from book.lay_in(ex, step, lay)
         return
     if step.leaf.predicate == "in" and (side := closed_above(ex, step.goal)) is not None:
         # in through the open side; where no way in is found, the top-down place below
