@@ -31,7 +31,7 @@ from srwm.labeling.sources import geometry as geo
 from srwm.labeling.sources.expert.config import CLOSE, OPEN
 from srwm.labeling.sources.expert.errors import LeafFailed
 from srwm.labeling.sources.expert.skills import grasp
-from srwm.labeling.sources.expert.skills.side_geometry import dense, hand_local, own_bodies, ray
+from srwm.labeling.sources.expert.skills.side_geometry import dense, hand_local, open_side, own_bodies, ray
 
 Z = np.array([0.0, 0.0, 1.0])
 
@@ -67,24 +67,10 @@ def lay_in_plan(ex, st):
     # the open side: of the container frame's horizontal axes, one along which rays out of the
     # layer meet nothing of the container; the one facing the robot where several do
     mid = np.array([*c[:2], 0.5 * (floor + ceil)])
-    sid = model.site(ex.inner.object_sites_dict[goal].name).id
-    M = data.xmat[int(model.site_bodyid[sid])].reshape(3, 3)
-    base = np.asarray(ex.robot.base_pos)[:2]
-    best = None
-    for k in range(2):
-        ax = M[:, k] - Z * (M[:, k] @ Z)
-        if np.linalg.norm(ax) < 0.5:
-            continue
-        ax /= np.linalg.norm(ax)
-        for e in (ax, -ax):
-            side = np.array([-e[1], e[0], 0.0])
-            if all(ray(ex, mid + side * o, e, own, 0.5) is None for o in (-0.02, 0.0, 0.02)):
-                facing = float(e[:2] @ (base - c[:2]))
-                if best is None or facing > best[0]:
-                    best = (facing, e[:2])
-    if best is None:
+    e = open_side(ex, goal, mid, own, np.asarray(ex.robot.base_pos)[:2])
+    if e is None:
         return None
-    u = -best[1]
+    u = -e[:2]
     lat = np.array([-u[1], u[0]])
     pts = dense(ex, own)
     near = pts[(np.abs((pts[:, :2] - c[:2]) @ lat) < float(np.abs(half @ np.abs(lat))))

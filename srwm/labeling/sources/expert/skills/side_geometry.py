@@ -55,7 +55,6 @@ def entry_side(ex, goal: str):
     """
     if goal not in ex.inner.object_sites_dict:
         return None
-    model, data = geo.raw(ex.sim)
     c = ex.region_box(goal)[0]
     own = own_bodies(ex, goal)
     up = ray(ex, c, Z, own, 0.3)
@@ -64,9 +63,20 @@ def entry_side(ex, goal: str):
         return None
     ceil, floor = float(c[2] + up), float(c[2] - down)
     mid = np.array([*c[:2], 0.5 * (floor + ceil)])
+    base = np.array(ex.sim.data.get_body_xpos(ex.robot.robot_model.root_body))
+    e = open_side(ex, goal, mid, own, base[:2])
+    if e is None:
+        return None
+    return dict(u=-e[:2], floor=floor, ceil=ceil, own=own)
+
+
+def open_side(ex, goal: str, mid, own: set[int], base_xy):
+    """The way out of region `goal`'s layer (3,): of its container frame's horizontal axes, one along
+    which rays from `mid` (3,) meet nothing of the container `own`; the one facing the robot base
+    `base_xy` (2,) where several do. None when the layer is closed all round."""
+    model, data = geo.raw(ex.sim)
     sid = model.site(ex.inner.object_sites_dict[goal].name).id
     M = data.xmat[int(model.site_bodyid[sid])].reshape(3, 3)
-    base = np.array(ex.sim.data.get_body_xpos(ex.robot.robot_model.root_body))
     best = None
     for k in range(2):
         ax = M[:, k] - Z * (M[:, k] @ Z)
@@ -76,12 +86,10 @@ def entry_side(ex, goal: str):
         for e in (ax, -ax):
             side = np.array([-e[1], e[0], 0.0])
             if all(ray(ex, mid + side * o, e, own, 0.5) is None for o in (-0.02, 0.0, 0.02)):
-                facing = float(e[:2] @ (base[:2] - c[:2]))
+                facing = float(e[:2] @ (base_xy - mid[:2]))
                 if best is None or facing > best[0]:
                     best = (facing, e)
-    if best is None:
-        return None
-    return dict(u=-best[1][:2], floor=floor, ceil=ceil, own=own)
+    return None if best is None else best[1]
 
 
 # ----------------------------------------------------------------- geometry helpers
