@@ -1,9 +1,28 @@
 """The scripted expert solves one task of each LIBERO goal form (real simulator, no cameras)."""
 
+import contextlib
+
 import numpy as np
 import pytest
 
 from srwm.labeling.sources.expert import solve_task as expert_episode
+
+
+@contextlib.contextmanager
+def sampled_scene(suite: str, task_id: int, seed: int):
+    """(env, spec) on the placement LIBERO's own sampler draws for the task under `seed` (a
+    training-distribution scene, never a test init); the env is closed on exit."""
+    from srwm.labeling.sim.env import sample_placement
+    from srwm.labeling.sources.env import make_env, task_bddl
+    from srwm.labeling.sources.expert import load_spec
+
+    path, _ = task_bddl(suite, task_id)
+    env = make_env(path)
+    try:
+        sample_placement(env, seed)
+        yield env, load_spec(path)
+    finally:
+        env.close()
 
 # (suite, task id, official init, goal form, a line the expert must have logged or None,
 # whether the goal survives letting go: the caddy compartment's box starts 3 mm above its floor,
@@ -148,16 +167,10 @@ def test_push_sets_aside_an_object_that_bars_every_route():
     """libero_goal 5 on a placement LIBERO's own sampler draws under seed 500000 (a training-
     distribution scene, not a test init): the cream cheese stands so near the stove's front
     zone that the plate fits there only once the cheese is set down elsewhere."""
-    from srwm.labeling.sim.env import sample_placement
-    from srwm.labeling.sources.env import make_env, task_bddl
-    from srwm.labeling.sources.expert import Expert, load_spec, run_expert
+    from srwm.labeling.sources.expert import Expert, run_expert
     from srwm.labeling.sources.expert.skills.push import push_route
 
-    path, _ = task_bddl("libero_goal", 5)
-    spec = load_spec(path)
-    env = make_env(path)
-    try:
-        sample_placement(env, 500000)
+    with sampled_scene("libero_goal", 5, 500000) as (env, spec):
         ex = Expert(env, spec)
         goal = "main_table_stove_front_region"
         assert push_route(ex, "plate_1", goal) is None
@@ -166,8 +179,6 @@ def test_push_sets_aside_an_object_that_bars_every_route():
         assert ep.success, ep.log
         assert "move cream_cheese_1 out of the way of pushing plate_1" in ep.log, ep.log
         assert env.env._check_success()
-    finally:
-        env.close()
 
 
 @pytest.mark.sim
@@ -206,23 +217,15 @@ def test_drawer_pull_the_arm_cannot_finish_is_finished_from_inside():
     shut first (the open top one would hang over its front); the level pull of the top drawer
     stops 6 mm short of LIBERO's open range, the arm's wrist against the wine rack beside the
     cabinet, and the drawer is dragged the rest of the way from inside, top down."""
-    from srwm.labeling.sim.env import sample_placement
-    from srwm.labeling.sources.env import make_env, task_bddl
-    from srwm.labeling.sources.expert import load_spec, run_expert
+    from srwm.labeling.sources.expert import run_expert
 
-    path, _ = task_bddl("libero_90", 23)
-    spec = load_spec(path)
-    env = make_env(path)
-    try:
-        sample_placement(env, 700000)
+    with sampled_scene("libero_90", 23, 700000) as (env, spec):
         ep = run_expert(env, spec, record_states=False)
         assert ep.success, ep.log
         starts = [m for m in ep.log if m.startswith("start ")]
         assert starts[0].startswith("start close(white_cabinet_1_bottom_region"), ep.log
         assert "drag white_cabinet_1_top_region open from inside" in ep.log, ep.log
         assert env.env._check_success()
-    finally:
-        env.close()
 
 
 @pytest.mark.sim
@@ -234,10 +237,8 @@ def test_drawer_with_a_handle_too_low_to_pinch_is_hooked_open():
     (11.9 cm up) is not hooked: that suite's pinch is unchanged."""
     import numpy as np
 
-    from srwm.labeling.sim.env import sample_placement
     from srwm.labeling.sources import geometry as geo
-    from srwm.labeling.sources.env import make_env, task_bddl
-    from srwm.labeling.sources.expert import load_spec, run_expert
+    from srwm.labeling.sources.expert import run_expert
     from srwm.labeling.sources.expert.core import Expert
     from srwm.labeling.sources.expert.skills import drawer
 
@@ -246,28 +247,17 @@ def test_drawer_with_a_handle_too_low_to_pinch_is_hooked_open():
         u[2] = 0
         return u / np.linalg.norm(u)
 
-    path, _ = task_bddl("libero_goal", 0)
-    env = make_env(path)
-    try:
-        sample_placement(env, 900000)
-        ex = Expert(env, load_spec(path))
+    with sampled_scene("libero_goal", 0, 900000) as (env, spec):
+        ex = Expert(env, spec)
         assert not drawer.handle_low(ex, "wooden_cabinet_1_middle_level", pull_dir(ex, "wooden_cabinet_1_middle_level"))
-    finally:
-        env.close()
 
-    path, _ = task_bddl("libero_90", 6)
-    spec = load_spec(path)
-    env = make_env(path)
-    try:
-        sample_placement(env, 900000)
+    with sampled_scene("libero_90", 6, 900000) as (env, spec):
         ex = Expert(env, spec)
         assert drawer.handle_low(ex, "wooden_cabinet_1_bottom_level", pull_dir(ex, "wooden_cabinet_1_bottom_level"))
         ep = run_expert(env, spec, record_states=False)
         assert ep.success, ep.log
         assert "hook wooden_cabinet_1_bottom_region open by its low handle" in ep.log, ep.log
         assert env.env._check_success()
-    finally:
-        env.close()
 
 
 @pytest.mark.sim
@@ -279,29 +269,18 @@ def test_shallow_bowl_is_pinched_over_its_floor_and_a_35mm_bowl_is_not_pushed():
     `rim_floor_clear` over the floor. At 3.45 cm it is no longer pushed to a table zone
     (there was no push route) but picked. The black bowls of the evaluation suites (5 cm)
     keep their pinch height."""
-    from srwm.labeling.sim.env import sample_placement
-    from srwm.labeling.sources.env import make_env, task_bddl
-    from srwm.labeling.sources.expert import load_spec, run_expert
+    from srwm.labeling.sources.expert import run_expert
     from srwm.labeling.sources.expert.core import Expert
     from srwm.labeling.sources.expert.skills import grasp
 
-    path, _ = task_bddl("libero_spatial", 0)
-    env = make_env(path)
-    try:
-        sample_placement(env, 900000)
-        ex = Expert(env, load_spec(path))
+    with sampled_scene("libero_spatial", 0, 900000) as (env, spec):
+        ex = Expert(env, spec)
         now = [q.tolist() for _, q, _ in grasp.rim_sides(ex, "akita_black_bowl_1")]
         ex.cfg.rim_floor_clear = -1.0  # the floor clause off: the pinch as it was before it
         assert now == [q.tolist() for _, q, _ in grasp.rim_sides(ex, "akita_black_bowl_1")]
-    finally:
-        env.close()
 
     for task, goal in ((36, "plate_1"), (37, "kitchen_table_plate_right_region")):
-        path, _ = task_bddl("libero_90", task)
-        spec = load_spec(path)
-        env = make_env(path)
-        try:
-            sample_placement(env, 900000)
+        with sampled_scene("libero_90", task, 900000) as (env, spec):
             ex = Expert(env, spec)
             sh = ex.shape("white_bowl_1")
             z_rim = {float(q[2]) for _, q, _ in grasp.rim_sides(ex, "white_bowl_1")}
@@ -310,8 +289,6 @@ def test_shallow_bowl_is_pinched_over_its_floor_and_a_35mm_bowl_is_not_pushed():
             assert ep.success, ep.log
             assert not any("grasp of white_bowl_1 failed" in m for m in ep.log), ep.log
             assert env.env._check_success(), goal
-        finally:
-            env.close()
 
 
 @pytest.mark.sim
@@ -321,18 +298,10 @@ def test_open_drawer_over_a_narrow_object_is_shut_while_it_is_moved_clear():
     (8 cm long, gripped only across) lies where the across grasp puts the hand's long side
     under the open top drawer; the drawer is shut, the pudding set down clear of its path,
     the drawer pulled open again, and the pudding put in."""
-    from srwm.labeling.sim.env import sample_placement
-    from srwm.labeling.sources.env import make_env, task_bddl
-    from srwm.labeling.sources.expert import load_spec, run_expert
+    from srwm.labeling.sources.expert import run_expert
 
-    path, _ = task_bddl("libero_90", 5)
-    spec = load_spec(path)
-    env = make_env(path)
-    try:
-        sample_placement(env, 900000)
+    with sampled_scene("libero_90", 5, 900000) as (env, spec):
         ep = run_expert(env, spec, record_states=False)
         assert ep.success, ep.log
         assert "shut wooden_cabinet_1_top_region to make room for chocolate_pudding_1" in ep.log, ep.log
         assert env.env._check_success()
-    finally:
-        env.close()
