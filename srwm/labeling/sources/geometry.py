@@ -136,6 +136,13 @@ def joint_body(sim, joint_name: str) -> int:
     return int(model.jnt_bodyid[j])
 
 
+def is_slide(sim, joint_name: str) -> bool:
+    """The joint slides (a drawer) rather than turns (a door, a knob)."""
+    model, _ = raw(sim)
+    j = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, joint_name)
+    return int(model.jnt_type[j]) == int(mujoco.mjtJoint.mjJNT_SLIDE)
+
+
 def joint_range(sim, joint_name: str) -> tuple[float, float]:
     model, _ = raw(sim)
     j = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, joint_name)

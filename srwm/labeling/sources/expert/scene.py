@@ -239,9 +239,10 @@ class Scene:
                 best = (c, w)
         return best[1]
 
-    def handle(self, jname: str, u: np.ndarray):
-        """Centre, thickness along u, of the part's outermost collision geom along u (the handle)."""
-        w = self.handle_points(jname, u)
+    def handle(self, jname: str, u: np.ndarray, w: np.ndarray | None = None):
+        """Centre, thickness along u, of the part's outermost collision geom along u (the handle);
+        `w` its points when the caller already has them (`handle_points`)."""
+        w = self.handle_points(jname, u) if w is None else w
         pr = w @ u
         return (w.max(0) + w.min(0)) / 2, float(pr.max() - pr.min())
 

@@ -1,7 +1,7 @@
 """Drawers (slide joints): pull one open by its handle (hook a handle too low over the table
-to pinch), push it shut; a pull the arm cannot finish (its wrist against a fixture beside the cabinet) is finished from inside the opened
-drawer; before opening, make room -- move an object a later step picks up from under the
-drawer's path."""
+to pinch), push it shut; a pull the arm cannot finish (its wrist against a fixture beside
+the cabinet) is finished from inside the opened drawer; before opening, make room -- move
+an object a later step picks up from under the drawer's path."""
 
 from __future__ import annotations
 
@@ -59,7 +59,7 @@ def hook_open(ex, st, jname, qg, sgn):
     R = ex.frame_for_near(a, side)
     tip = 0.009  # the fingertips ahead of the eef site along the approach axis
     w = ex.handle_points(jname, u)
-    hc, t = ex.handle(jname, u)
+    hc, t = ex.handle(jname, u, w)
     hook = hc - u * (t / 2 + cfg.hook_behind)
     hook[2] = float(w[:, 2].max()) - cfg.hook_depth
     p = hook - a * tip
@@ -161,11 +161,8 @@ def make_room(ex, st):
     """Before pulling a part out (a drawer), move each object a later step must pick up from
     under the part's path to a free spot on the table: once open, the part would hang over
     it and leave the hand no way down to it (the bowl in front of the cabinet)."""
-    import mujoco
-
     jname, fobj, state = ex.fixture_step(st)
-    model, _ = geo.raw(ex.sim)
-    if int(model.jnt_type[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, jname)]) != int(mujoco.mjtJoint.mjJNT_SLIDE):
+    if not geo.is_slide(ex.sim, jname):
         return
     q = geo.joint_qpos(ex.sim, jname)
     _, axis = geo.joint_axis_world(ex.sim, jname)
@@ -217,53 +214,3 @@ def room_spot(ex, name: str, swept: np.ndarray, R: float):
         if best is not None:
             return best[1]
     return None
-
-
-
-
-def shut_to_grasp(ex, step):
-    """A narrow object bound for an open drawer that the hand cannot come down to, the drawer
-    hanging over it (the pudding's across grasp puts the hand's long side under the drawer):
-    shut the drawer, set the object down clear of the drawer's path, pull the drawer open
-    again. Nothing happens (no action) for any other step."""
-    import mujoco
-
-    from srwm.labeling.sources.expert.config import GRIPPER_MAX_OPENING
-    from srwm.labeling.sources.expert.planner import Step
-
-    name = step.target
-    sh = ex.shape(name)
-    if step.leaf is None or step.leaf.predicate != "in" or sh.width > GRIPPER_MAX_OPENING - ex.cfg.grasp_width_margin:
-        return
-    ent = ex.articulated_entity(step.goal) if step.goal in ex.inner.object_sites_dict else None
-    if ent is None:
-        return
-    jname, fobj = ex.articulation(ent)
-    model, _ = geo.raw(ex.sim)
-    if int(model.jnt_type[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, jname)]) != int(mujoco.mjtJoint.mjJNT_SLIDE):
-        return
-    q = geo.joint_qpos(ex.sim, jname)
-    shut = ex.q_goal(fobj, "closed", q)
-    if abs(q - shut) < ex.cfg.drag_min_open:
-        return
-    p = np.array([*sh.center, max(sh.bottom + 0.015, sh.top - ex.cfg.grasp_depth)])
-    others = ex.obstacle_points(exclude=(name,))
-    if ex.gripper_hits(p, sh.short_axis, others) == 0:
-        return
-    part = ex.part_cloud(jname)
-    if not any(ex.gripper_hits(np.array([*(sh.center + sl * sh.long_axis), p[2]]), c, part)
-               for c in (sh.short_axis, sh.long_axis) for sl in (-0.01, 0.0, 0.01)):
-        return
-    ex.log.append(f"shut {ent} to make room for {name}")
-    yield from push_shut(ex, step, jname, shut, 1.0 if shut > q else -1.0)
-    q = geo.joint_qpos(ex.sim, jname)
-    _, axis = geo.joint_axis_world(ex.sim, jname)
-    part = ex.part_cloud(jname)
-    swept = np.concatenate([part + f * axis * (ex.q_goal(fobj, "open", q) - q) for f in np.linspace(0, 1, 6)])
-    spot = room_spot(ex, name, swept, 0.5 * max(sh.length, sh.width))
-    if spot is not None and (yield from grasp.pick(ex, name)):
-        origin = spot + (ex.obj_pos(name)[:2] - ex.shape(name).center)
-        yield from place.put_down(ex, name, origin, sh.bottom)
-    from srwm.labeling.sources.expert.skills import fixture
-
-    yield from fixture.actuate(ex, Step("open", None, ent, "open", implicit=True))

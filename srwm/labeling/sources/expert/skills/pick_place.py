@@ -4,7 +4,7 @@ region closed from above, else pick it up and place it."""
 from __future__ import annotations
 
 from srwm.labeling.sources.expert.errors import LeafFailed
-from srwm.labeling.sources.expert.skills import book, drawer, grasp, place, push, side_entry
+from srwm.labeling.sources.expert.skills import book, fixture, grasp, place, push, side_entry
 
 
 def pick_place(ex, step):
@@ -19,7 +19,7 @@ def pick_place(ex, step):
         # in through the open side; where no way in is found, the top-down place below
         if (yield from side_entry.pick_place_side(ex, step, side)):
             return
-    yield from drawer.shut_to_grasp(ex, step)
+    yield from fixture.shut_to_grasp(ex, step)
     ok = yield from grasp.pick(ex, name)
     if not ok:
         raise LeafFailed(f"could not grasp {name}")
