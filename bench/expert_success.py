@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import subprocess
 import sys
 import time
 import traceback
@@ -43,6 +44,20 @@ def parse_inits(text: str) -> list[int]:
         except ValueError:
             raise SystemExit(f"--inits: bad item {part!r} (want N or A-B)") from None
     return out
+
+
+def code_version() -> str | None:
+    """The commit the bench runs (with "+dirty" for uncommitted changes), or None outside git:
+    the env's reset is not in the expert config's hash, so a record names its code too."""
+    here = os.path.dirname(os.path.abspath(__file__))
+    try:
+        rev = subprocess.run(["git", "-C", here, "rev-parse", "--short=12", "HEAD"], capture_output=True,
+                             text=True, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "-C", here, "status", "--porcelain", "--untracked-files=no"],
+                               capture_output=True, text=True, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return None
+    return rev + ("+dirty" if dirty else "")
 
 
 def parse_set(items: list[str]) -> dict:
@@ -148,7 +163,7 @@ def main(argv=None) -> int:
         tmp = args.json + ".tmp"
         with open(tmp, "w") as f:
             json.dump(dict(suite=args.suite, starts=what, env=args.env, expert_config=cfg.to_dict(), config_hash=cfg.hash(),
-                           episodes=records), f, indent=1)
+                           code=code_version(), episodes=records), f, indent=1)
         os.replace(tmp, args.json)
     missed = []
     if args.min_suite is not None and rate < args.min_suite:
