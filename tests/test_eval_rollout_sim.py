@@ -197,3 +197,45 @@ def test_only_cameras_state_and_instruction_reach_the_model(checkpoint, envs):
     second = seen[1]
     assert torch.allclose(second.past_actions[0, 0], torch.from_numpy(res.actions[4:8]).float())
     os.environ.setdefault("MUJOCO_GL", "egl")
+
+
+def test_labels_after_a_run_read_the_states_in_the_rollouts_own_scene(tmp_path, monkeypatch):
+    """A sampled placement's reset puts libero_goal's cabinet, stove and wine rack elsewhere than the
+    label env's own reset does (1.5 cm at seed 7001), and a flattened state does not hold fixture poses.
+    So a rollout's log stores the model's body poses and `label_run` writes them back before reading
+    the states."""
+    from types import SimpleNamespace
+
+    import srwm.labeling.sim.recorder as recorder
+    from srwm.eval.labels_after import label_run
+    from srwm.eval.runner import LOGS_SUBDIR, write_log
+    from srwm.labeling.sim.env import flat_state, make_env, sample_placement, task_ref
+    from srwm.labeling.sim.render import make_build_env
+
+    ref = task_ref("libero_goal", 1)  # "put the bowl on the stove"
+    env = make_build_env(ref.bddl_path, 64, ["agentview"])
+    fresh = make_env(ref.bddl_path, render=False)  # the env label_run builds
+    try:
+        sample_placement(env, 7001, settle=1)
+        rollout_scene = env.env.sim.model.body_pos.copy()
+        assert np.abs(rollout_scene - fresh.env.sim.model.body_pos).max() > 0.005  # else this test proves nothing
+        key = "srwm__test_t01_i7001_s0__selector"
+        job = SimpleNamespace(key=key, task=1, init=7001, seed=0, rule=SimpleNamespace(name="selector", stream=None))
+        res = SimpleNamespace(replans=[], safety=SimpleNamespace(events=[]), success=False, steps=1,
+                              states=np.stack([flat_state(env)] * 2), actions=np.zeros((1, 7)))
+        write_log(tmp_path / LOGS_SUBDIR / f"{key}.npz", job, res, SimpleNamespace(suite="libero_goal", env=env),
+                  {}, segment_len=8)
+    finally:
+        env.close()
+        fresh.close()
+    seen = []
+    real = recorder.label_states
+
+    def spy(env, spec, states, *a, **kw):
+        seen.append(env.env.sim.model.body_pos.copy())
+        return real(env, spec, states, *a, **kw)
+
+    monkeypatch.setattr(recorder, "label_states", spy)
+    s = label_run(tmp_path, plots=0)
+    assert s["rollouts"] == 1 and len(seen) == 1
+    np.testing.assert_array_equal(seen[0], rollout_scene)

@@ -228,6 +228,7 @@ def label_run(run_dir: Path, plots: int = 4, resume: bool = False) -> dict:
     from srwm.labeling.fixtures import resolve_fixture_joints
     from srwm.labeling.sim.env import make_env, task_ref
     from srwm.labeling.sim.recorder import label_states
+    from srwm.labeling.sim.scene import set_model_scene
 
     run_dir = Path(run_dir)
     # a log being written is "<key>.npz.tmp.npz" until its atomic rename: never read one
@@ -250,10 +251,16 @@ def label_run(run_dir: Path, plots: int = 4, resume: bool = False) -> dict:
         ref = task_ref(suite, task)
         spec = resolve_fixture_joints(parse_bddl(ref.bddl_path))
         env = make_env(ref.bddl_path, render=False)
+        own_scene = (env.env.sim.model.body_pos.copy(), env.env.sim.model.body_quat.copy())
         try:
             for f, meta in items:
                 with np.load(f) as z:
                     states, replans = z["states"], json.loads(str(z["replans"]))
+                    # the rollout's fixture poses: a reset under another seed than this env's (a
+                    # sampled placement) put the cabinet or the stove up to 1.5 cm elsewhere; a log
+                    # from before they were stored gets the env's own
+                    scene = (z["body_pos"], z["body_quat"]) if "body_pos" in z.files else own_scene
+                set_model_scene(env, *scene)
                 sig, labels = label_states(env, spec, states)
                 truths = replan_truths(labels, replans, meta["segment_len"], spec.n_leaves, len(states))
                 all_truths += truths
