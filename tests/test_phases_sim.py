@@ -89,7 +89,7 @@ def test_the_mixed_libero_10_tasks_are_found_by_parsing():
 
 @pytest.mark.parametrize("task", MIXED_LIBERO_10)
 def test_object_leaf_reads_grasp_transport_align_release_then_fixture_phases(rollout, task):
-    spec, ep, sig, lab, _ = rollout("libero_10", task)
+    spec, ep, sig, lab, qpos = rollout("libero_10", task)
     ph, act = lab.phase, lab.active_leaf
     T = len(ph)
     assert lab.phase_valid[lab.phase_valid_mask].all(), "an expert demo reads an illegal phase transition"
@@ -109,8 +109,18 @@ def test_object_leaf_reads_grasp_transport_align_release_then_fixture_phases(rol
         rel = _first(mine & (ph == ev.RELEASE))
         assert (np.diff(gap[rel - 1: rel + cfg.open_lookahead + 1]) > cfg.open_eps).any(), (task, r, rel)
         assert gap[mine & (ph == ev.RELEASE)].min() >= gap[rel - 1] - 1e-3
-        # the leaf is established by the release, and stays the active leaf until then
-        assert lab.predicate[min(T - 1, rel + cfg.release_window), r]
+        # the leaf is established by the release, or for an `In <drawer>` leaf by the close of that
+        # drawer after it: LIBERO's drawer region is fixed to the cabinet, so an object let go in a
+        # drawer pulled out past the region is in only once the drawer is pushed shut (libero_10
+        # task 3 from seed 0 lets the bowl go 12 cm out of the region)
+        by = rel + cfg.release_window
+        shut = [f for f in fixtures if spec.goal_leaves[f].predicate == "close"
+                and spec.goal_leaves[f].target == spec.goal_leaves[r].goal]
+        if r in qpos and shut:
+            work = np.flatnonzero((act == shut[0]) & np.isin(ph, (ev.INTERACT, ev.TRANSITION)))
+            assert work.size, (task, r, "the drawer is never shut")
+            by = max(by, int(work[-1]) + cfg.release_window)
+        assert lab.predicate[min(T - 1, by), r], (task, r, rel, by)
         # a fixture leaf worked on after this object (close the drawer / the door) starts after its release
         for f in fixtures:
             work = np.flatnonzero((act == f) & np.isin(ph, (ev.INTERACT, ev.TRANSITION)))
