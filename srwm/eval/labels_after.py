@@ -228,7 +228,7 @@ def label_run(run_dir: Path, plots: int = 4, resume: bool = False) -> dict:
     from srwm.labeling.fixtures import resolve_fixture_joints
     from srwm.labeling.sim.env import make_env, task_ref
     from srwm.labeling.sim.recorder import label_states
-    from srwm.labeling.sim.scene import set_model_scene
+    from srwm.labeling.sim.scene import body_poses, set_model_scene
 
     run_dir = Path(run_dir)
     # a log being written is "<key>.npz.tmp.npz" until its atomic rename: never read one
@@ -251,7 +251,7 @@ def label_run(run_dir: Path, plots: int = 4, resume: bool = False) -> dict:
         ref = task_ref(suite, task)
         spec = resolve_fixture_joints(parse_bddl(ref.bddl_path))
         env = make_env(ref.bddl_path, render=False)
-        own_scene = (env.env.sim.model.body_pos.copy(), env.env.sim.model.body_quat.copy())
+        own_scene = body_poses(env)
         try:
             for f, meta in items:
                 with np.load(f) as z:

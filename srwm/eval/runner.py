@@ -113,12 +113,14 @@ def write_log(path: Path, job: Job, res, te, timings: dict, segment_len: int) ->
     meta = dict(job=job.key, suite=te.suite, task=job.task, init=job.init, seed=job.seed, rule=job.rule.name,
                 stream=job.rule.stream, success=res.success, steps=res.steps, timings=timings, segment_len=segment_len,
                 distance_to_official=timings.pop("distance_to_official", None))
+    from srwm.labeling.sim.scene import body_poses
+
     # the fixtures' poses of this rollout's reset live in the model, not in `states`: the
     # labels after the run (labels_after) put them back before reading the states
-    model = te.env.env.sim.model
+    body_pos, body_quat = body_poses(te.env)
     _atomic_npz(path, states=res.states, actions=res.actions, replans=np.array(json.dumps(replans)),
                 events=np.array(json.dumps(events)), meta=np.array(json.dumps(meta)),
-                body_pos=np.array(model.body_pos), body_quat=np.array(model.body_quat))
+                body_pos=body_pos, body_quat=body_quat)
 
 
 def run_group(args) -> list[str]:

@@ -98,14 +98,15 @@ def reset_to(env, state: np.ndarray | None = None, settle: int = SETTLE_STEPS, r
         # gripper model); a fresh env starts it at 0, so a seeded reset must too
         inner = env.env if hasattr(env, "env") else env
         inner.robots[0].gripper.current_action = np.zeros_like(inner.robots[0].gripper.current_action)
-        if getattr(inner, "hard_reset", True) and hasattr(inner, "object_property_initializers"):
+        if getattr(inner, "hard_reset", True):
             # LIBERO's hard reset reloads the model and so appends the task's fixture-state
             # samplers (a drawer shut, a stove off) again to a list it never clears: each reset
             # drew one more sample before placing the fixtures, so their poses (1-2 cm) and an
             # init state's scene depended on how many episodes the env had run. Cleared, the
             # reload leaves one per state, what a soft-reset env (the build's, the eval's) draws.
-            inner.object_property_initializers.clear()
-        if not getattr(inner, "hard_reset", True):
+            if hasattr(inner, "object_property_initializers"):
+                inner.object_property_initializers.clear()
+        else:
             # LIBERO places an object on / in a fixture's region at fixture pose + R @ site_xpos,
             # site_xpos read from the sim: right only while the fixture sits where a freshly
             # loaded model has it. A soft reset keeps the previous placement's fixture pose,

@@ -74,11 +74,17 @@ class Scene:
         return len(self.states) - 1
 
 
+def body_poses(env) -> tuple[np.ndarray, np.ndarray]:
+    """(body_pos (nbody, 3), body_quat (nbody, 4)) float64 copies: the fixtures' poses of the
+    env's current reset, which the flattened state does not hold (`set_model_scene` writes them back)."""
+    m = _inner(env).sim.model
+    return np.array(m.body_pos, dtype=np.float64), np.array(m.body_quat, dtype=np.float64)
+
+
 def capture_scene(env) -> dict:
     """The model-side scene of the env's current reset: XML and body poses."""
-    m = _inner(env).sim.model
-    return dict(model_xml=m.get_xml(), body_pos=np.array(m.body_pos, dtype=np.float64),
-                body_quat=np.array(m.body_quat, dtype=np.float64))
+    pos, quat = body_poses(env)
+    return dict(model_xml=_inner(env).sim.model.get_xml(), body_pos=pos, body_quat=quat)
 
 
 def capture_replay(env) -> tuple[np.ndarray, np.ndarray]:
