@@ -149,8 +149,13 @@ def test_paper_config_shapes(smoke_dataset, tmp_path):
     assert x.images.shape == (2, mc.history, 2, 3, 224, 224) and x.past_actions.shape == (2, 2, 4, 7)
     assert x.future_images.shape == (2, 4, 2, 3, 224, 224) and x.instruction_ids.shape == (2, 24)
     assert batch.labels["goal_patch"].shape == (2, 2 * 16 * 16)
-    n = len(w.parts[0].cols["index"])  # one episode
-    assert len(w) == n - (mc.history - 1) * 2 - mc.num_segments * 2  # no window runs past the episode end
+    n = len(w.parts[0].cols["index"])  # one episode, from its rollout's frame 0
+    # no window runs past the episode end; the first frames' history repeats frame 0, as in closed loop
+    assert len(w) == n - mc.num_segments * 2
+    first = w[0]["inputs"]
+    assert torch.equal(first["images"][0], first["images"][-1]) and torch.equal(first["state"][0], first["state"][-1])
+    noop = torch.tensor([0, 0, 0, 0, 0, 0, -1], dtype=first["past_actions"].dtype)
+    assert torch.equal(first["past_actions"], noop.expand_as(first["past_actions"]))
 
 
 @pytest.mark.sim
@@ -293,5 +298,10 @@ def test_a_short_deviation_window_borrows_its_rollouts_frames(tmp_path):
     s0 = ep_rows[2][0]  # repair rows hold source frames 15..49
     np.testing.assert_array_equal(a["span"][dev][0], list(range(18, 26)) + [s0 + k for k in range(11, 14)])
     exp = a["pool"] == "expert"
-    np.testing.assert_array_equal(a["source_frame"][exp], np.arange(2, 20))  # futures run on into the rollout
+    np.testing.assert_array_equal(a["source_frame"][exp], np.arange(0, 20))  # futures run on into the rollout
+    # the rollout's first two frames: history before frame 0 is frame 0 (pre_start frames of no-ops)
+    np.testing.assert_array_equal(a["pre_start"][exp][:3], [2, 1, 0])
+    np.testing.assert_array_equal(a["span"][exp][0][:4], [0, 0, 0, 1])
+    np.testing.assert_array_equal(a["span"][exp][1][:4], [0, 0, 1, 2])
+    assert (a["pre_start"][~exp] == 0).all()  # windows inside the rollout never pad
     np.testing.assert_array_equal(a["positive"][exp], a["source_frame"][exp] + 8 <= 20)  # no deviation step in a positive

@@ -13,8 +13,11 @@ of each frame), `past_actions` (T-1, segment_len, 7) between the history frames,
 future frames at the boundaries t + j * segment_len / stride, j = 1..J, where its labels
 are read. A window needs all of those frames in its source rollout -- its own dataset
 episode first, then the neighbouring pool windows of the same rollout, which the builder
-writes as separate episodes: anchors are only the frames that have them (nothing is padded
-or repeated).
+writes as separate episodes: anchors are only the frames that have them. The one exception is
+what the evaluator itself sees at a rollout's start: history frames before the rollout's frame 0
+repeat frame 0, with no-op past actions (`eval.observe.History`, LeRobot's policies fill their
+observation queues the same way), so windows anchored at frames 0 .. (T-1) * segment_len / stride - 1
+exist and equal the evaluator's first inputs.
 
 Labels at boundary j: states (contact, grasp, conjunction, phase, fixture) are the
 boundary frame's; events are aggregated over the segment's frames -- establish: any
@@ -48,6 +51,7 @@ from srwm.datasets.window_meta import (  # noqa: F401
     LEAF_LABELS, SCALAR_LABELS, WindowError, _ranges, aggregate_norm_stats, check_time_base, episode_stats,
     read_columns, read_meta, recorded_time_base, split_episodes,
 )
+from srwm.labeling.sim.env import NOOP_ACTION
 from srwm.model.inputs import CAMERA_KEYS, ModelInputs
 from srwm.model.instruction import InstructionVocabulary, split_words
 from srwm.model.losses import boxes_to_patch_distribution
@@ -163,13 +167,18 @@ def anchors(root: Path, cfg: WindowConfig, part, ep_rows: dict) -> dict[str, np.
             tl.setdefault(fs + k, a + k)
     rollout_ids = {r: i for i, r in enumerate(timeline)}
     cols = {k: [] for k in ("row", "episode", "frame", "pool", "positive", "stratum", "has_negative", "leaf_mask",
-                            "span", "rollout", "source_frame")}
+                            "span", "rollout", "source_frame", "pre_start")}
     for e, rec, pool, a, b, rollout, fs in eps:
         leaves = [l["predicate"] for l in rec["taskspec"]["goal_leaves"]]
         leaf_mask = (np.arange(cfg.max_leaves) < len(leaves)).astype(np.float32)
         tl = timeline[rollout]
         for f in range(b - a):
             span = [a + f + k if 0 <= f + k < b - a else tl.get(fs + f + k, -1) for k in d]
+            # before the rollout's first frame the evaluator has nothing but that frame: its history
+            # repeats frame 0 with no-op past actions (eval.observe.History); so does the window
+            pre_start = max(0, -(fs + f + int(d[0])))
+            if pre_start:
+                span[:pre_start] = [tl.get(0, -1)] * pre_start
             if min(span) < 0:
                 continue
             span = np.array(span, np.int64)
@@ -186,12 +195,13 @@ def anchors(root: Path, cfg: WindowConfig, part, ep_rows: dict) -> dict[str, np.
             for k, v in (("row", t), ("episode", e), ("frame", f), ("pool", pool), ("positive", positive),
                          ("stratum", f"{rec.get('language', '')}|{pred}|{phase}|{event}"),
                          ("has_negative", any(n["rank"] for n in negs[:cfg.num_negatives])), ("leaf_mask", leaf_mask),
-                         ("span", span), ("rollout", rollout_ids[rollout]), ("source_frame", fs + f)):
+                         ("span", span), ("rollout", rollout_ids[rollout]), ("source_frame", fs + f),
+                         ("pre_start", pre_start)):
                 cols[k].append(v)
     out = {k: np.array(v) for k, v in cols.items()}
     out["leaf_mask"] = out["leaf_mask"].reshape(-1, cfg.max_leaves).astype(np.float32)
     out["span"] = out["span"].reshape(-1, len(d)).astype(np.int64)
-    for k in ("row", "episode", "frame", "rollout", "source_frame"):
+    for k in ("row", "episode", "frame", "rollout", "source_frame", "pre_start"):
         out[k] = out[k].astype(np.int64)
     out["positive"] = out["positive"].astype(bool)
     out["has_negative"] = out["has_negative"].astype(bool)
@@ -326,7 +336,8 @@ class TrainingWindows(torch.utils.data.Dataset):
             "instruction_ids": ids[0],
             "instruction_mask": mask[0],
             "actions": torch.from_numpy(sub[span[h0:h0 + n_chunk]].reshape(cfg.chunk_len, -1)),
-            "past_actions": torch.from_numpy(sub[span[:h0]].reshape(cfg.history - 1, cfg.segment_len, -1)),
+            "past_actions": torch.from_numpy(_past_actions(sub, span[:h0], int(a["pre_start"]))
+                                             .reshape(cfg.history - 1, cfg.segment_len, -1)),
             "future_images": torch.from_numpy(np.ascontiguousarray(p.frames[fut])),
             "future_state": torch.from_numpy(c["observation.state"][fut]),
             "leaf_mask": torch.from_numpy(p.anchors["leaf_mask"][j] > 0.5),
@@ -363,6 +374,14 @@ class TrainingWindows(torch.utils.data.Dataset):
             out[f"mask.{role}_center"] = torch.from_numpy(valid.astype(np.float32))
         out["_grid"] = torch.tensor(self.cfg.patch_grid)
         return out
+
+
+def _past_actions(substeps: np.ndarray, rows: np.ndarray, pre_start: int) -> np.ndarray:
+    """(F, stride, 7) executed actions of the history frames `rows`; the first `pre_start` lie before
+    the rollout's frame 0, where the evaluator's wait executed no-ops (`NOOP_ACTION`)."""
+    out = substeps[rows].copy()
+    out[:pre_start] = NOOP_ACTION
+    return out
 
 
 def collate_windows(items: list[dict]) -> WindowBatch:

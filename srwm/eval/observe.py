@@ -20,7 +20,7 @@ import numpy as np
 
 @dataclass
 class Observation:
-    step: int  # control step after the wait steps (negative: during the wait)
+    step: int  # control step after the wait steps
     images: np.ndarray  # (V, S, S, 3) uint8, dataset orientation
     state: np.ndarray  # (8,) float32 observation.state
     masks: np.ndarray | None = None  # (V, Pn, Hm, Wm) float32 mask proposals (oracle / corrupt only)

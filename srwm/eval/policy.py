@@ -5,7 +5,8 @@ in eval mode, its config, variant, instruction vocabulary, the training normalis
 statistics and an ``info`` dict with the checkpoint's sha256 and how it was selected.
 ``random:<variant>[:<config>]`` builds a freshly initialised model (seeded) for
 pipeline checks and benches; its records say so (``checkpoint_sha256`` =
-``random-init:<variant>:<config>:<seed>``, selection split ``None``).
+``random-init:<variant>:<config>:<seed>``, selection split ``None``). ``replay:<dataset dir>``
+executes a built dataset's own actions through the evaluator's path (``eval.replay``).
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ class Generator:
     vocabulary: object  # InstructionVocabulary
     norm_stats: dict | None
     info: dict = field(default_factory=dict)
+    replay: object | None = None  # eval.replay.ReplayModel: told each rollout's start and every replan's step
 
     @property
     def sha256(self) -> str:
@@ -55,6 +57,10 @@ def random_generator(variant: str = "srwm", config: str = "cpu", seed: int = 0) 
 
 def load_generator(path: str, device: str = "cpu") -> Generator:
     """A run config's checkpoint path -> Generator (see module docstring)."""
+    if path.startswith("replay:"):
+        from srwm.eval.replay import replay_generator
+
+        return replay_generator(path.split(":", 1)[1])
     if path.startswith("random:"):
         parts = path.split(":")[1:]
         variant = parts[0] if parts and parts[0] else "srwm"

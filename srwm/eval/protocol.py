@@ -112,6 +112,8 @@ class RunConfig:
         return self.protocol.step_limit or STEP_LIMITS[self.suite]
 
     def resolve(self, p: str) -> str:
+        if p.startswith("replay:"):  # replay:<dataset dir>, relative to the config like any path
+            return "replay:" + self.resolve(p.split(":", 1)[1])
         if not p or p.startswith("random:") or Path(p).is_absolute():
             return p
         return str(Path(self.root) / p)

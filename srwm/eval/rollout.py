@@ -191,17 +191,16 @@ def run_rollout(te: TaskEnv, gen, rule: Rule, init_state: np.ndarray | None, ini
         reset_to(env, init_state, settle=0, reset=True, seed=env_seed)
     start_state = flat_state(env)
     physics += time.perf_counter() - t0
-    need = set(hist.needed_steps(0))
-    for w in range(st.wait_steps):  # the no-op wait; history frames before step 0 come from it
+    if gen.replay is not None:  # a dataset replay: the episode built under this placement
+        gen.replay.begin(te.suite, te.task, placement_seed)
+    for w in range(st.wait_steps):  # the no-op wait (the dataset's episodes start after the same settle)
         tp = time.perf_counter()
         env.step(NOOP_ACTION)
         physics += time.perf_counter() - tp
-        idx = w - st.wait_steps + 1
-        hist.add_action(idx - 1, NOOP_ACTION)
-        if idx in need:
-            hist.add_obs(obs.observe(idx))
-    if st.wait_steps == 0:
-        hist.add_obs(obs.observe(0))
+        hist.add_action(w - st.wait_steps, NOOP_ACTION)
+    # history before step 0 repeats the step-0 frame with no-op past actions, as the training
+    # windows anchored at a rollout's first frames have it (datasets.windows.anchors)
+    hist.add_obs(obs.observe(0))
 
     states, actions, replans = [flat_state(env)], [], []
     seeds_first: tuple[int, ...] = tuple(noise_seed(st.noise_seed, te.task, init_index, env_seed, 0, k)
@@ -216,6 +215,8 @@ def run_rollout(te: TaskEnv, gen, rule: Rule, init_state: np.ndarray | None, ini
         if input_hook is not None:
             input_hook(inputs)
         tm = time.perf_counter()
+        if gen.replay is not None:
+            gen.replay.seek(t)
         ks = first_pass(rule, st.K, rng)
         seeds = [noise_seed(st.noise_seed, te.task, init_index, env_seed, r, k) for k in ks]
         enc, cands, sel, heads = rm.first(inputs, seeds)
