@@ -112,7 +112,9 @@ def test_the_evaluators_first_chunk_is_the_checkpoints_chunk_on_that_window(smok
     same = (ev_chunk - chunks[0]).abs().max().item()
     other = (chunks[8] - chunks[0]).abs().max().item()  # another frame's window: what a mismatch looks like
     assert same < 0.05 and same < other / 5, (same, other)
-    np.testing.assert_allclose(res.actions[:8], ev_chunk[0, 0, :8].numpy(), atol=1e-6)  # what was executed
+    # what was executed: that chunk's prefix through the safety layer's bounds
+    want = np.clip(ev_chunk[0, 0, :8].numpy(), res.safety.low, res.safety.high)
+    np.testing.assert_allclose(res.actions[:8], want, atol=1e-6)
 
 
 def test_replay_of_the_smoke_episode_succeeds_through_srwm_eval(smoke_dataset, episode0, tmp_path):

@@ -1,9 +1,12 @@
 """`srwm-eval`: closed-loop LIBERO evaluation of registered run configs.
 
-    srwm-eval RUN.toml [--out DIR] [--workers N] [--resume] [--video]
+    srwm-eval run RUN.toml [--out DIR] [--workers N] [--resume] [--video]   (`srwm-eval RUN.toml` too)
         every (checkpoint, task, test init, seed, rule) rollout of a run config -> records
     srwm-eval calibrate RUN.toml [--out DIR] [--workers N]
         fixed streams + selector on sampled validation placements -> the run's calibration file
+    srwm-eval select RUN.toml [--out DIR] [--workers N] [--resume]
+        every eligible checkpoint of the registered training runs on sampled validation placements;
+        the best success rate becomes each run's selection.json (eval.select)
     srwm-eval label RUN_DIR [--plots N] [--resume]
         label every evaluated rollout from its stored states; violation precision / recall; graded outcome
         (contact, grasp, furthest phase, eef-target distance) per checkpoint / rule; timelines
@@ -18,41 +21,57 @@ from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
+COMMANDS = ("run", "calibrate", "select", "label")
+
 
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="srwm-eval", description=__doc__.split("\n")[0])
-    p.add_argument("config", help="run config (data_manifests/runs/*.toml), or 'calibrate' / 'label'")
-    p.add_argument("target", nargs="?", help="RUN.toml after 'calibrate', RUN_DIR after 'label'")
-    p.add_argument("--out", help="run directory (default outputs/eval/<run name>)")
-    p.add_argument("--workers", type=int, default=1, help="parallel rollout processes")
-    p.add_argument("--resume", action="store_true",
-                   help="continue a run directory (label: its ground_truth.json), skipping finished rollouts")
-    p.add_argument("--video", action="store_true", help="write an MP4 per rollout")
-    p.add_argument("--plots", type=int, default=4, help="label: timeline PNGs to draw")
+    sub = p.add_subparsers(dest="command", required=True)
+    for name, what in (("run", "evaluate a run config"), ("calibrate", "calibrate on sampled validation placements"),
+                       ("select", "rank eligible checkpoints by closed-loop validation success")):
+        sp = sub.add_parser(name, help=what)
+        sp.add_argument("config", metavar="RUN.toml", help="run config (data_manifests/runs/*.toml)")
+        sp.add_argument("--out", help="run directory (default outputs/eval/<run name>[-calibration|-select])")
+        sp.add_argument("--workers", type=int, default=1, help="parallel rollout processes")
+        if name != "calibrate":
+            sp.add_argument("--resume", action="store_true", help="continue a run directory, skipping finished rollouts")
+        if name == "run":
+            sp.add_argument("--video", action="store_true", help="write an MP4 per rollout")
+    sl = sub.add_parser("label", help="label every evaluated rollout of a run directory")
+    sl.add_argument("run_dir", metavar="RUN_DIR")
+    sl.add_argument("--plots", type=int, default=4, help="timeline PNGs to draw")
+    sl.add_argument("--resume", action="store_true", help="continue from its ground_truth.json")
     return p
 
 
 def main(argv=None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] not in COMMANDS and not argv[0].startswith("-"):
+        argv.insert(0, "run")  # `srwm-eval RUN.toml`: the run command, as before subcommands
     args = _parser().parse_args(argv)
     from srwm.eval.protocol import RunConfigError, load_run_config
     from srwm.eval.records import RecordError
 
     try:
-        if args.config == "label":
+        if args.command == "label":
             return _label(args)
-        calib = args.config == "calibrate"
-        path = args.target if calib else args.config
-        if path is None:
-            print("srwm-eval calibrate: needs RUN.toml", file=sys.stderr)
-            return 2
-        cfg = load_run_config(path)
-        if calib:
+        cfg = load_run_config(args.config)
+        if args.command == "calibrate":
             from srwm.eval.parallel import calibrate
 
             out = Path(args.out or f"outputs/eval/{cfg.name}-calibration")
             cal = calibrate(cfg, out, args.workers)
             print(f"calibration -> {cal}")
             print(Path(cal).read_text())
+            return 0
+        if args.command == "select":
+            from srwm.eval.select import select
+
+            out = Path(args.out or f"outputs/eval/{cfg.name}-select")
+            for name, sel in select(cfg, out, args.workers, args.resume).items():
+                rates = ", ".join(f"{s}: {100 * c['success']:.0f}%" for s, c in sel["candidates"].items())
+                print(f"{name}: selected step {sel['step']} ({100 * sel['value']:.1f}% on {cfg.name}); {rates}")
+            print(_success_table(out))
             return 0
         from srwm.eval.parallel import evaluate
 
@@ -97,10 +116,7 @@ def _success_table(out: Path) -> str:
 def _label(args) -> int:
     from srwm.eval.labels_after import label_run
 
-    if not args.target:
-        print("srwm-eval label: needs RUN_DIR", file=sys.stderr)
-        return 2
-    summary = label_run(Path(args.target), plots=args.plots, resume=args.resume)
+    summary = label_run(Path(args.run_dir), plots=args.plots, resume=args.resume)
     graded = summary.pop("graded")
     for k, v in summary.items():
         print(f"{k:<28} {v}")

@@ -93,6 +93,9 @@ class TrainConfig:
     precision: str = "auto"  # auto (bf16 where the device has it) | bf16 | fp32
     device: str = "auto"  # auto | cpu | cuda
     keep_last: int = 5  # checkpoints kept besides the selected one (0 = keep all)
+    # also keep every checkpoint whose step is a multiple of this (0 = none): the registered subset that
+    # `srwm-eval select` ranks by closed-loop validation success after training
+    keep_every: int = 0
     loss_weights: dict = field(default_factory=dict)  # LossWeights overrides
     acceptance: AcceptanceConfig = field(default_factory=AcceptanceConfig)
 

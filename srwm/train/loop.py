@@ -36,7 +36,8 @@ from .sigreg_dist import GlobalSigReg
 from .validate import apply_action_mask, batch_inputs, float_outputs, validate
 
 #: config fields that may change when a run is resumed (stopping criteria and where it runs)
-RESUMABLE_CHANGES = ("max_steps", "max_minutes", "epochs", "device", "num_workers", "precision")
+RESUMABLE_CHANGES = ("max_steps", "max_minutes", "epochs", "device", "num_workers", "precision", "keep_every",
+                     "keep_last")
 
 
 class NonFiniteLoss(RuntimeError):
@@ -182,7 +183,7 @@ def train(cfg: TrainConfig, run_dir: str | Path, resume: bool = False, log=print
             last_ckpt = ck.save_checkpoint(
                 run_dir, step, raw, cfg.variant, data.vocabulary, data.norm_stats, {**extra, "step": step, "tag": tag},
                 opt, sched, data.sampler_state(consumed), {"epoch": data.sampler.epoch})
-            _prune(run_dir, cfg.keep_last, accept)
+            _prune(run_dir, cfg.keep_last, accept, cfg.keep_every)
         acc.wait_for_everyone()
         return last_ckpt
 
@@ -290,14 +291,17 @@ def _val_line(v: dict) -> str:
             f"{'eligible' if v.get('eligible') else 'NOT eligible: ' + '; '.join(v.get('reasons', []))}")
 
 
-def _prune(run_dir: Path, keep_last: int, accept: Acceptance) -> None:
-    """Delete old checkpoints beyond the last ``keep_last``, never the selected one or ``last``."""
+def _prune(run_dir: Path, keep_last: int, accept: Acceptance, keep_every: int = 0) -> None:
+    """Delete old checkpoints beyond the last ``keep_last``, never the selected one, ``last``, or a
+    step that is a multiple of ``keep_every``."""
     if keep_last <= 0:
         return
     root = run_dir / ck.CHECKPOINTS
     steps = sorted(int(p.name) for p in root.iterdir() if p.is_dir() and not p.is_symlink() and p.name.isdigit())
     sel = accept.selected()
     keep = set(steps[-keep_last:]) | ({sel.step} if sel else set())
+    if keep_every > 0:
+        keep |= {s for s in steps if s % keep_every == 0}
     import shutil
 
     for s in steps:

@@ -1,0 +1,79 @@
+"""`srwm-eval select`: eligible checkpoints ranked by closed-loop success on sampled validation placements."""
+
+import json
+
+import pytest
+import torch
+
+from srwm.eval.protocol import RunConfigError, load_run_config
+
+pytestmark = pytest.mark.sim
+torch.set_num_threads(1)
+
+SELECT = """
+name = "select_test"
+suite = "libero_spatial"
+tasks = [0]
+placement = "{placement}"
+placement_seeds = [3]
+placement_split = "{split}"
+seeds = [0]
+
+[[checkpoints]]
+name = "srwm"
+path = "{run}"
+
+[decision]
+K = 1
+rules = ["candidate0"]
+prefix_steps = 8
+
+[protocol]
+step_limit = 8
+render_size = 64
+"""
+
+
+@pytest.fixture(scope="module")
+def train_run(smoke_dataset, tmp_path_factory):
+    from srwm.train.config import AcceptanceConfig, TrainConfig
+    from srwm.train.loop import train
+
+    run = tmp_path_factory.mktemp("select") / "train"
+    cfg = TrainConfig(data=[str(smoke_dataset)], max_steps=4, batch_size=2, device="cpu", precision="fp32",
+                      sigreg_projections=32, warmup_steps=1, log_every=1, val_max_windows=4, val_every_steps=2, val_split="train",  # smoke has no val episode
+                      keep_last=1, keep_every=2,
+                      acceptance=AcceptanceConfig(min_shuffle_gap=-1.0, min_rank_acc=0.0, floor={},
+                                                 max_relative_drop=1.0))
+    train(cfg, run, log=lambda *a: None)
+    return run
+
+
+def test_select_ranks_every_kept_eligible_checkpoint_by_validation_success(train_run, tmp_path):
+    from srwm.cli.eval import main
+    from srwm.train.checkpoint import load_policy
+
+    kept = sorted(p.name for p in (train_run / "checkpoints").iterdir() if p.name.isdigit())
+    assert kept == ["000002", "000004"]  # keep_every kept step 2 although keep_last is 1
+    (tmp_path / "sel.toml").write_text(SELECT.format(placement="sampled", split="val", run=train_run))
+    assert main(["select", str(tmp_path / "sel.toml"), "--out", str(tmp_path / "out")]) == 0
+    sel = json.loads((train_run / "selection.json").read_text())
+    assert sel["selected_by"] == "closed_loop_validation" and sel["split"] == "val"
+    assert set(sel["candidates"]) == {"2", "4"} and sel["step"] in (2, 4)
+    assert sel["value"] == max(c["success"] for c in sel["candidates"].values())
+    v = sel["validation"]
+    assert v["placement_seeds"] == [3] and len(v["rollout_keys"]) == 2
+    assert all((tmp_path / "out" / "rollouts" / f"{k}.rollouts.parquet").exists() for k in v["rollout_keys"])
+    assert load_policy(train_run).info["step"] == sel["step"]  # what a run config's path now loads
+
+
+@pytest.mark.parametrize("placement,split", [("official", "test"), ("sampled", "train")])
+def test_select_refuses_anything_but_validation_placements(train_run, tmp_path, placement, split):
+    from srwm.eval.select import select
+
+    text = SELECT.format(placement=placement, split=split, run=train_run)
+    if placement == "official":
+        text = text.replace("placement_seeds = [3]", "test_inits = [0]").replace('placement_split = "test"\n', "")
+    (tmp_path / "sel.toml").write_text(text)
+    with pytest.raises(RunConfigError, match="validation placements"):
+        select(load_run_config(tmp_path / "sel.toml"), tmp_path / "out")
