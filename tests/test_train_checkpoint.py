@@ -4,7 +4,6 @@ and a checkpoint written by one process loads and predicts identically in anothe
 import json
 import subprocess
 import sys
-from pathlib import Path
 
 import torch
 

@@ -158,9 +158,6 @@ class WindowSampler(Sampler[int]):
     def __len__(self) -> int:
         return len(self._order(self.epoch))
 
-    def set_epoch(self, epoch: int) -> None:
-        self.epoch, self.position = int(epoch), 0
-
     # ---- resume --------------------------------------------------------------------------------
     def _settings(self) -> dict:
         return dict(seed=self.seed, batch_size=self.batch_size, segment_cap=self.segment_cap,

@@ -97,12 +97,8 @@ def features(cameras: list[str], image_size: int, sim_state_dim: int, stride: in
     return f
 
 
-def label_keys(feats: dict) -> list[str]:
-    return [k for k in feats if k.startswith("label.")]
-
-
 __all__ = ["SCHEMA_VERSION", "CONTROL_HZ", "MAX_LEAVES", "CAMERA_KEYS", "SOURCES", "NEGATIVE_TYPES",
-           "EVENT_LABELS", "PHASES", "features", "binding_names", "label_keys"]
+           "EVENT_LABELS", "PHASES", "features", "binding_names"]
 
 
 def frame_columns(hf, names=None) -> dict:

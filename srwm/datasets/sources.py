@@ -90,17 +90,6 @@ def place(env, init_state, job) -> dict:
     return capture_scene(env)
 
 
-def gripper_ctrl(env) -> np.ndarray:
-    """The gripper controller's state (robosuite `gripper.current_action`), a copy."""
-    inner = env.env if hasattr(env, "env") else env
-    return np.array(inner.robots[0].gripper.current_action, dtype=np.float64)
-
-
-def set_gripper_ctrl(env, value: np.ndarray) -> None:
-    inner = env.env if hasattr(env, "env") else env
-    inner.robots[0].gripper.current_action = np.array(value, dtype=np.float64)
-
-
 class _ExecutedActions:
     """Env proxy for the expert: adds seeded Gaussian noise to each action it executes and
     keeps what was executed (the expert stays closed loop and corrects the noise), with
@@ -320,4 +309,4 @@ def make_source(manifest, source: str | None = None) -> Source:
 
 
 __all__ = ["SourceEpisode", "SourceWindow", "Source", "ExpertSource", "HDF5Source", "DeviationSource",
-           "make_source", "place", "as_stored", "release_tail", "gripper_ctrl", "set_gripper_ctrl"]
+           "make_source", "place", "as_stored", "release_tail"]

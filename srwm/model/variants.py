@@ -10,6 +10,7 @@ from torch import nn
 
 from .config import ROLES, ModelConfig
 from .dynamics import ActionEncoder, GatedStateDynamics
+from .backbone import BackboneOutput
 from .entities import GEOM_PER_VIEW, SoftEntities
 from .roles import RoleBinder
 from .world_model import FrameStates, WorldModel

@@ -24,15 +24,6 @@ class RecordStore:
     duplicates: dict[str, list[str]] = field(default_factory=dict)  # run id -> what is duplicated, with files
     roots: tuple[Path, ...] = ()
 
-    def run_files(self, run_id: str) -> list[str]:
-        files = set()
-        for df in (self.rollouts, self.validation, self.costs):
-            if len(df):
-                files |= set(df.loc[df.run_id == run_id, "record_file"])
-        if run_id in self.manifests:
-            files.add(str(self.manifests[run_id][1]))
-        return sorted(files)
-
     def known_runs(self) -> set[str]:
         runs = set(self.manifests)
         for df in (self.rollouts, self.validation, self.costs):

@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from srwm.labeling.sources.expert import CLOSE, OPEN, Expert, ExpertConfig
+from srwm.labeling.sources.expert import OPEN, Expert, ExpertConfig
 from srwm.labeling.taskspec import TaskSpec
 
 DEVIATION_KINDS = ("noise", "early_release", "detour", "pause")

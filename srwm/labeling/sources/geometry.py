@@ -143,10 +143,3 @@ def is_slide(sim, joint_name: str) -> bool:
     return int(model.jnt_type[j]) == int(mujoco.mjtJoint.mjJNT_SLIDE)
 
 
-def joint_range(sim, joint_name: str) -> tuple[float, float]:
-    model, _ = raw(sim)
-    j = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, joint_name)
-    return float(model.jnt_range[j][0]), float(model.jnt_range[j][1])
-
-
-_geom_local_points = geom_local_points  # the old name

@@ -197,22 +197,6 @@ def replay_states(env, states: np.ndarray, on_frame=None):
         yield t
 
 
-def bddl_for(demo: DemoFile, scratch_dir: str | Path | None = None) -> str:
-    """A BDDL path to build the env from: the stored file name if it exists, else the
-    stored content written to `scratch_dir`."""
-    if demo.bddl_file_name and Path(demo.bddl_file_name).exists():
-        return demo.bddl_file_name
-    if not demo.bddl_file_content:
-        raise DemoFormatError(demo.path, "data.attrs['bddl_file_content']",
-                              "missing and bddl_file_name does not exist here")
-    import tempfile
-
-    d = Path(scratch_dir or tempfile.mkdtemp(prefix="srwm_bddl_"))
-    p = d / (Path(demo.bddl_file_name or "task.bddl").name)
-    p.write_text(demo.bddl_file_content)
-    return str(p)
-
-
 def episode_from_expert(ep, name: str = "demo_0", **attrs) -> DemoEpisode:
     """Wrap an `expert.Episode` (states include the final post-action state) for export."""
     T = ep.length
@@ -221,4 +205,4 @@ def episode_from_expert(ep, name: str = "demo_0", **attrs) -> DemoEpisode:
 
 
 __all__ = ["DemoFormatError", "DemoEpisode", "DemoFile", "read_demo_file", "write_demo_file",
-           "replay_states", "bddl_for", "episode_from_expert"]
+           "replay_states", "episode_from_expert"]

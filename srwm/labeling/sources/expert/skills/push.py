@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from srwm.labeling.sources import geometry as geo
 from srwm.labeling.sources.expert.config import CLOSE, GRIPPER_MAX_OPENING, OPEN
 from srwm.labeling.sources.expert.errors import LeafFailed
 from srwm.labeling.sources.expert.skills import drawer, grasp, place
