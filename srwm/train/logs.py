@@ -94,12 +94,6 @@ class RunLog:
         return plot_curves(self.rows(self.train), self.rows(self.val), Path(out))
 
 
-def plot_run(run_dir: Path | str) -> Path | None:
-    """Redraw ``RUN/curves.png`` from a run's logs (read only: unlike ``RunLog`` it never truncates them)."""
-    logs = Path(run_dir) / "logs"
-    return plot_curves(RunLog.rows(logs / "train.jsonl"), RunLog.rows(logs / "val.jsonl"), Path(run_dir) / "curves.png")
-
-
 def plot_curves(train: list, val: list, out: Path) -> Path | None:
     """Panels: loss groups, loss terms, validation metrics, val FM action error (log) with the lr."""
     if not train:
@@ -116,7 +110,8 @@ def plot_curves(train: list, val: list, out: Path) -> Path | None:
             axes[0].plot(steps, [r.get(key) for r in train], label=key)
     axes[0].set_yscale("log")
     axes[0].set_title("training loss (groups)")
-    terms = [k for k in train[0] if k not in ("step", "epoch", "lr", "seconds", "total") and not k.startswith(("group.", "cf."))]
+    terms = [k for k in train[0] if k not in ("step", "epoch", "lr", "seconds", "total", "data_s", "compute_s")
+             and not k.startswith(("group.", "cf."))]
     for key in terms:
         axes[1].plot(steps, [r.get(key) for r in train], label=key, lw=0.8)
     axes[1].set_yscale("symlog", linthresh=1e-3)

@@ -151,7 +151,7 @@ def train(cfg: TrainConfig, run_dir: str | Path, resume: bool = False, log=print
     sig = GlobalSigReg(cfg.sigreg_projections, cfg.seed)
     accept = Acceptance(cfg.acceptance, split=cfg.val_split)
 
-    step, consumed, start_epoch, last_ckpt = 0, None, 0, None
+    step, consumed, last_ckpt = 0, None, None
     last = run_dir / ck.CHECKPOINTS / "last"
     if resume and last.exists():
         last_ckpt = last.resolve()
@@ -190,18 +190,24 @@ def train(cfg: TrainConfig, run_dir: str | Path, resume: bool = False, log=print
     def evaluate(epoch: int) -> None:
         nonlocal last_val
         if main and data.val is not None:
+            tv = time.monotonic()
             m = validate(raw, data.val_loader(), weights, device, acc.autocast, cfg.seed, cfg.val_max_windows)
             last_val = {"step": step, "epoch": epoch, **{k: v for k, v in m.items() if k != "losses"},
                         "val_losses": m["losses"]}
+            tc = time.monotonic()
             ckpt = save("validation")
             verdict = accept.judge(step, last_val, ckpt / ck.PRETRAINED)
             accept.write(run_dir)
             last_val.update(eligible=verdict.eligible, reasons=verdict.reasons)
-            runlog.log_val(last_val)
             sel = accept.selected()
             write_validation_row(run_dir, cfg, step, epoch, m, ck.sha256_file(ckpt / ck.PRETRAINED / ck.WEIGHTS_NAME),
                                  None if sel is None else sel.step)
+            tp = time.monotonic()
             runlog.plot(run_dir / "curves.png")
+            # where a validation's wall time goes (bench/train_wall.py reads these)
+            last_val.update(validate_s=round(tc - tv, 3), checkpoint_s=round(tp - tc, 3),
+                            plot_s=round(time.monotonic() - tp, 3))
+            runlog.log_val(last_val)
             bar.write(_val_line(last_val))
         else:
             save("epoch")
@@ -213,7 +219,9 @@ def train(cfg: TrainConfig, run_dir: str | Path, resume: bool = False, log=print
             if cfg.epochs is not None and epoch >= cfg.epochs:
                 break
             batches, consumed = data.epoch_batches(rank)
+            t_wait = time.monotonic()
             for idx_batch, batch in batches:
+                t_batch = time.monotonic()
                 torch.manual_seed(cfg.seed * 1_000_003 + step * 7919 + rank)
                 batch = batch.to(device)
                 sig.step = step
@@ -238,8 +246,10 @@ def train(cfg: TrainConfig, run_dir: str | Path, resume: bool = False, log=print
                 step += 1
                 consumed += len(idx_batch) * world
                 if main:
+                    # data_s: waiting for the loader's batch; compute_s: forward, losses, backward, step
                     row = {"step": step, "epoch": epoch, "lr": sched.get_last_lr()[0], "total": float(total.detach()),
-                           **{k: float(v.detach()) for k, v in terms.items()}, "seconds": round(time.monotonic() - t0, 3)}
+                           **{k: float(v.detach()) for k, v in terms.items()}, "seconds": round(time.monotonic() - t0, 3),
+                           "data_s": round(t_batch - t_wait, 4), "compute_s": round(time.monotonic() - t_batch, 4)}
                     if step % cfg.log_every == 0 or step == 1:
                         runlog.log_train(row)
                     runlog.log_batch({"step": step, **{k: batch.meta[k] for k in ("pool", "dataset", "episode_index",
@@ -264,6 +274,7 @@ def train(cfg: TrainConfig, run_dir: str | Path, resume: bool = False, log=print
                     break
                 if cfg.val_every_steps and step % cfg.val_every_steps == 0:
                     evaluate(epoch)
+                t_wait = time.monotonic()
             else:
                 consumed = None  # epoch finished: the sampler is at the next epoch's start
                 evaluate(epoch)
