@@ -174,6 +174,13 @@ def test_safety_layer_clips_counts_and_never_bypasses():
     assert (p.on_rejected(0, 4, prior) == 1.0).all() and p.clips == 28  # the prior is clipped too
     g = SafetyLayer(-np.ones(7), np.ones(7), gripper="sign")
     assert list(g.filter(np.c_[np.zeros((3, 6)), [-0.3, 0.0, 0.7]], 0)[:, 6]) == [-1.0, 1.0, 1.0]
+    # hysteresis: closes only above +0.5, opens only below -0.5, in between keeps the hand's state
+    h = SafetyLayer(-np.ones(7), np.ones(7), gripper="hysteresis", gripper_threshold=0.5)
+    cmd = [-0.3, 0.4, 0.6, 0.1, -0.4, 0.2, -0.7, 0.3]
+    out = h.filter(np.c_[np.zeros((8, 6)), cmd], 0)[:, 6]
+    assert list(out) == [-1.0, -1.0, 1.0, 1.0, 1.0, 1.0, -1.0, -1.0]
+    h.executed(np.r_[np.zeros(6), 1.0])  # a chunk starts from the state its predecessor left the hand in
+    assert list(h.filter(np.c_[np.zeros((2, 6)), [0.0, -0.2]], 8)[:, 6]) == [1.0, 1.0]
 
 
 def test_sampled_placement_runs_plan_train_rows_and_refuse_mixes(tmp_path):

@@ -34,6 +34,7 @@ WAIT_STEPS = 10
 #: the decision rules of Table 1, in the order a run executes them per init
 
 FALLBACKS = ("safe_stop", "prior")
+GRIPPER_MODES = ("continuous", "sign", "hysteresis")
 
 
 class RunConfigError(ValueError):
@@ -70,7 +71,8 @@ class ProtocolConfig:
     cameras: tuple[str, ...] = ("agentview", "robot0_eye_in_hand")
     mask_condition: str = "none"  # oracle / corrupt: simulator segmentation reaches the model (registered)
     mask_corruption: float = 0.3  # corrupt: fraction of mask pixels flipped (seeded)
-    gripper: str = "continuous"  # "sign": the executed gripper command is binarised to -1 / +1
+    gripper: str = "continuous"  # "sign": the executed gripper command is binarised to -1 / +1; "hysteresis":
+    gripper_threshold: float = 0.5  # binarised too, closing above +threshold, opening below -threshold (eval.safety)
 
 
 @dataclass(frozen=True)
@@ -134,6 +136,8 @@ class RunConfig:
         if not self.sampled:  # official runs hash as before the sampled option existed (resume stays valid)
             for k in ("placement", "placement_seeds", "placement_split"):
                 d.pop(k)
+        if self.protocol.gripper != "hysteresis":  # likewise runs from before the hysteresis option
+            d["protocol"].pop("gripper_threshold")
         return d
 
     def hash(self) -> str:
@@ -183,8 +187,10 @@ def _validate(c: RunConfig, file: str) -> None:
         bad(f"decision.fallback {d.fallback!r} is not one of {FALLBACKS}")
     if d.prefix_steps < 1:
         bad("decision.prefix_steps must be >= 1")
-    if c.protocol.gripper not in ("continuous", "sign"):
-        bad(f"protocol.gripper {c.protocol.gripper!r} is not 'continuous' or 'sign'")
+    if c.protocol.gripper not in GRIPPER_MODES:
+        bad(f"protocol.gripper {c.protocol.gripper!r} is not one of {list(GRIPPER_MODES)}")
+    if not 0.0 <= c.protocol.gripper_threshold < 1.0:
+        bad(f"protocol.gripper_threshold {c.protocol.gripper_threshold} is not in [0, 1)")
     if c.protocol.mask_condition not in ("none", "oracle", "corrupt"):
         bad(f"protocol.mask_condition {c.protocol.mask_condition!r} is not one of {MASK_CONDITIONS}")
     needs_cal = {"best_fixed", "full_resampling", "suffix_repair"} & set(d.rules)

@@ -36,7 +36,8 @@ class RolloutSettings:
     max_calls: int = 0  # per replan; 0 = K (no extra calls)
     fallback: str = "safe_stop"
     delta_dup: float = 0.05
-    gripper: str = "continuous"  # or "sign" (see SafetyLayer)
+    gripper: str = "continuous"  # or "sign" / "hysteresis" (see SafetyLayer)
+    gripper_threshold: float = 0.5
 
 
 @dataclass
@@ -174,7 +175,7 @@ def run_rollout(te: TaskEnv, gen, rule: Rule, init_state: np.ndarray | None, ini
         raise ValueError(f"prefix_steps {st.prefix_steps} > chunk length H={H}")
     max_calls = st.max_calls or st.K
     rm = ReplanModel(gen, st)
-    safety = SafetyLayer.for_env(env, st.fallback, st.gripper)
+    safety = SafetyLayer.for_env(env, st.fallback, st.gripper, st.gripper_threshold)
     rng = rule_rng(st.noise_seed, te.task, init_index, env_seed, rule.name if rule.stream is None else f"fixed{rule.stream}")
     hist = History(cfg.history, seg)
     obs = te.observer

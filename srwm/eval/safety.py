@@ -33,13 +33,19 @@ class SafetyLayer:
     safe_stops: int = 0
     stale: int = 0
     last_gripper: float = -1.0  # robosuite: -1 open
-    gripper: str = "continuous"  # registered: "sign" executes the gripper command as -1 / +1 (OpenVLA-style)
+    # registered: "sign" executes the gripper command as -1 / +1 (OpenVLA-style); "hysteresis" as -1 / +1 too,
+    # but it closes only above +gripper_threshold and opens only below -gripper_threshold (in between the
+    # hand keeps its state): a generator whose samples waver around 0 at the grasp does not flutter the fingers
+    gripper: str = "continuous"
+    gripper_threshold: float = 0.5
 
     @classmethod
-    def for_env(cls, env, fallback: str = "safe_stop", gripper: str = "continuous") -> "SafetyLayer":
+    def for_env(cls, env, fallback: str = "safe_stop", gripper: str = "continuous",
+                gripper_threshold: float = 0.5) -> "SafetyLayer":
         inner = env.env if hasattr(env, "env") else env
         low, high = inner.action_spec
-        return cls(np.asarray(low, np.float64), np.asarray(high, np.float64), fallback, gripper=gripper)
+        return cls(np.asarray(low, np.float64), np.asarray(high, np.float64), fallback, gripper=gripper,
+                   gripper_threshold=gripper_threshold)
 
     def safe_stop(self, n: int) -> np.ndarray:
         """(n, 7): hold position and orientation, keep the last gripper command."""
@@ -62,6 +68,11 @@ class SafetyLayer:
             self.events.append(SafetyEvent(step, "clip", f"{n} dims clipped, worst excess {worst:.3f}"))
         if self.gripper == "sign":
             out[:, -1] = np.where(out[:, -1] >= 0.0, self.high[-1], self.low[-1])
+        elif self.gripper == "hysteresis":
+            closed = self.last_gripper >= 0.0  # the hand's state before this chunk
+            for i, g in enumerate(out[:, -1]):
+                closed = True if g > self.gripper_threshold else False if g < -self.gripper_threshold else closed
+                out[i, -1] = self.high[-1] if closed else self.low[-1]
         return out
 
     def on_rejected(self, step: int, n: int, prior: np.ndarray | None) -> np.ndarray:
