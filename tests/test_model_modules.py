@@ -347,6 +347,11 @@ def test_fm_candidates_differ_and_are_reproducible_from_seeds():
     assert torch.equal(candidate_noise(torch.tensor([[5]]), (H, A)), candidate_noise(torch.tensor([[5]]), (H, A)))
     # more steps changes the integration
     assert not torch.allclose(a, fm.sample(cond, cmask, 4, steps=8, seeds=seeds))
+    # noise_scale 0 integrates from zero noise: every seed gives the same chunk; 0.5 lies between
+    zero = fm.sample(cond, cmask, 4, steps=4, seeds=seeds, noise_scale=0.0)
+    assert torch.allclose(zero[:, :1].expand_as(zero), zero)
+    half = fm.sample(cond, cmask, 4, steps=4, seeds=seeds, noise_scale=0.5)
+    assert (half - zero).abs().mean() < (a - zero).abs().mean()
 
 
 def test_fm_suffix_inpainting_pins_prefix_exactly():

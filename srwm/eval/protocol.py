@@ -57,6 +57,7 @@ class DecisionConfig:
     rules: tuple[str, ...] = RULES
     prefix_steps: int = 8  # control steps executed per replan (<= H)
     flow_steps: int = 0  # FM Euler steps; 0 = the model's own default
+    noise_scale: float = 1.0  # FM initial noise scale (1 = the paper's sampler; 0 = from zero noise)
     noise_seed: int = 0  # base of every candidate's recorded noise seed
     fallback: str = "safe_stop"  # when no chunk passes acceptance within the budget
     delta_dup: float = 0.05  # near-duplicate threshold (RMS over the normalised chunk) for effective coverage
@@ -138,6 +139,8 @@ class RunConfig:
                 d.pop(k)
         if self.protocol.gripper != "hysteresis":  # likewise runs from before the hysteresis option
             d["protocol"].pop("gripper_threshold")
+        if self.decision.noise_scale == 1.0:  # and before the noise-scale option
+            d["decision"].pop("noise_scale")
         return d
 
     def hash(self) -> str:
@@ -189,6 +192,8 @@ def _validate(c: RunConfig, file: str) -> None:
         bad("decision.prefix_steps must be >= 1")
     if c.protocol.gripper not in GRIPPER_MODES:
         bad(f"protocol.gripper {c.protocol.gripper!r} is not one of {list(GRIPPER_MODES)}")
+    if not c.decision.noise_scale >= 0.0:
+        bad(f"decision.noise_scale {c.decision.noise_scale} must be >= 0")
     if not 0.0 <= c.protocol.gripper_threshold < 1.0:
         bad(f"protocol.gripper_threshold {c.protocol.gripper_threshold} is not in [0, 1)")
     if c.protocol.mask_condition not in ("none", "oracle", "corrupt"):

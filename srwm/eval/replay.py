@@ -114,10 +114,10 @@ class ReplayModel:
             a = np.concatenate([a, np.repeat(NOOP_ACTION[None], self.H - len(a), 0)])
         return a
 
-    def generate(self, enc, num_candidates: int = 1, steps=None, seeds=None, prefix=None, prefix_mask=None):
+    def generate(self, enc, num_candidates: int = 1, steps=None, seeds=None, prefix=None, prefix_mask=None, noise_scale=1.0):
         return torch.from_numpy(self.chunk())[None, None].expand(1, num_candidates, -1, -1).clone()
 
-    def repair(self, enc, chunk, violation_segment, num_candidates: int = 1, steps=None, seeds=None):
+    def repair(self, enc, chunk, violation_segment, num_candidates: int = 1, steps=None, seeds=None, noise_scale=1.0):
         return self.generate(enc, num_candidates)
 
     def score(self, enc, actions, leaf_mask=None):

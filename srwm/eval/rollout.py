@@ -31,6 +31,7 @@ class RolloutSettings:
     step_limit: int
     wait_steps: int = 10
     flow_steps: int = 0  # 0 = the model's default
+    noise_scale: float = 1.0  # the FM sampler's initial noise scale (1 = the paper's)
     noise_seed: int = 0
     eta: float = float("-inf")
     max_calls: int = 0  # per replan; 0 = K (no extra calls)
@@ -144,7 +145,7 @@ class ReplanModel:
         with torch.no_grad():
             enc = self.model.encode(inputs)
             s = torch.tensor([seeds], dtype=torch.long)
-            cands = self.model.generate(enc, len(seeds), self.steps, s)
+            cands = self.model.generate(enc, len(seeds), self.steps, s, noise_scale=self.st.noise_scale)
             sel, heads, _ = self.model.score(enc, cands, self.leaf_mask)
         return enc, cands, sel, heads
 
@@ -154,9 +155,10 @@ class ReplanModel:
         with torch.no_grad():
             s = torch.tensor([[seed]], dtype=torch.long)
             if kind == "full":
-                chunk = self.model.generate(enc, 1, self.steps, s)
+                chunk = self.model.generate(enc, 1, self.steps, s, noise_scale=self.st.noise_scale)
             else:
-                chunk = self.model.repair(enc, anchor_chunk[None], torch.tensor([jstar]), 1, self.steps, s)
+                chunk = self.model.repair(enc, anchor_chunk[None], torch.tensor([jstar]), 1, self.steps, s,
+                                          noise_scale=self.st.noise_scale)
             sel, heads, _ = self.model.score(enc, chunk, self.leaf_mask)
         return chunk[0, 0], sel, heads
 

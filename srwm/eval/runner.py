@@ -153,6 +153,7 @@ def run_group(args) -> list[str]:
         for job in jobs:
             st = RolloutSettings(K=d.K, prefix_steps=d.prefix_steps, step_limit=cfg.step_limit,
                                  wait_steps=p.wait_steps, flow_steps=d.flow_steps, noise_seed=d.noise_seed,
+                                 noise_scale=d.noise_scale,
                                  eta=s["eta"] if job.rule.name in REPLAN_RULES else float("-inf"),
                                  max_calls=s["max_calls"], fallback=d.fallback, delta_dup=d.delta_dup,
                                  gripper=p.gripper, gripper_threshold=p.gripper_threshold)

@@ -98,19 +98,22 @@ class FlowMatchingHead(nn.Module):
         seeds: torch.Tensor | None = None,
         prefix: torch.Tensor | None = None,
         prefix_mask: torch.Tensor | None = None,
+        noise_scale: float = 1.0,
     ) -> torch.Tensor:
         """K candidates per sample in one batched call -> (B, K, H, A).
 
         seeds: (B, K) int64 noise seeds (default ``default_seeds``); prefix (B, H, A)
         or (B, K, H, A) with prefix_mask (B, H) or (B, K, H) bool: those steps are
         pinned to ``prefix`` exactly, the rest is resampled (suffix inpainting).
+        noise_scale: the initial noise's scale (1 = the trained prior; < 1 samples nearer the
+        mode, 0 integrates the flow from zero noise: a registered evaluation setting).
         """
         b, k = cond.shape[0], num_candidates
         steps = steps or self.cfg.sample_steps
         seeds = default_seeds(b, k) if seeds is None else seeds
         a = rearrange(
             candidate_noise(seeds, (self.chunk_len, self.action_dim), cond.device, cond.dtype), "b k h a -> (b k) h a"
-        )
+        ) * noise_scale
         ctx, pooled = self.context(cond, cond_mask)
         ctx = repeat(ctx, "b n d -> (b k) n d", k=k)
         pooled = repeat(pooled, "b d -> (b k) d", k=k)

@@ -231,14 +231,15 @@ class WorldModel(nn.Module, abc.ABC):
         heads = self.semantics(enc, states)
         return self.selector.select(heads, leaf_mask), heads, states
 
-    def generate(self, enc: Encoding, num_candidates: int = 4, steps: int | None = None, seeds=None, prefix=None, prefix_mask=None):
+    def generate(self, enc: Encoding, num_candidates: int = 4, steps: int | None = None, seeds=None, prefix=None, prefix_mask=None,
+                 noise_scale: float = 1.0):
         """K raw chunks (B, K, H, A) from independent per-candidate noise, one batched FM call.
 
         prefix (B, H, A) or (B, K, H, A) raw, prefix_mask (B, H) / (B, K, H): pinned steps are
         returned exactly as given (not through a normalise/un-normalise round trip)."""
         norm_prefix = None if prefix is None else self.normalize_actions(prefix)
         out = self.unnormalize_actions(
-            self.fm_head.sample(enc.cond, enc.cond_mask, num_candidates, steps, seeds, norm_prefix, prefix_mask)
+            self.fm_head.sample(enc.cond, enc.cond_mask, num_candidates, steps, seeds, norm_prefix, prefix_mask, noise_scale)
         )
         if prefix is not None and prefix_mask is not None:
             k = out.shape[1]
@@ -252,9 +253,11 @@ class WorldModel(nn.Module, abc.ABC):
         steps = torch.arange(self.config.chunk_len, device=violation_segment.device)
         return steps[None] < (violation_segment[:, None] * self.config.segment_len)
 
-    def repair(self, enc: Encoding, chunk: torch.Tensor, violation_segment: torch.Tensor, num_candidates: int = 1, steps=None, seeds=None):
+    def repair(self, enc: Encoding, chunk: torch.Tensor, violation_segment: torch.Tensor, num_candidates: int = 1, steps=None, seeds=None,
+               noise_scale: float = 1.0):
         """Resample the suffix from segment j* of ``chunk`` (B, H, A); the prefix stays exactly pinned."""
-        return self.generate(enc, num_candidates, steps, seeds, prefix=chunk, prefix_mask=self.suffix_mask(violation_segment))
+        return self.generate(enc, num_candidates, steps, seeds, prefix=chunk, prefix_mask=self.suffix_mask(violation_segment),
+                             noise_scale=noise_scale)
 
     @torch.no_grad()
     def replan(self, inputs: ModelInputs, num_candidates: int = 4, steps: int | None = None, seeds=None, lambda_seg=None, leaf_mask=None) -> dict:
