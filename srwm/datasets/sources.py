@@ -24,6 +24,7 @@ from typing import Iterator, Protocol
 
 import numpy as np
 
+from srwm.labeling.sim.env import unwrap_env
 from srwm.labeling.taskspec import TaskSpec
 from srwm.vocab import GRIPPER_OPEN as OPEN
 
@@ -169,7 +170,7 @@ def _with_tail(env, actions, states, ctrl, warm, n: int):
 
 
 def _success(env) -> bool:
-    inner = env.env if hasattr(env, "env") else env
+    inner = unwrap_env(env)
     return bool(inner._check_success())
 
 
@@ -217,7 +218,7 @@ class HDF5Source:
         ep = next((e for e in f.episodes if e.name == demo), None)
         if ep is None:
             raise DemoFormatError(path, f"data/{demo}", "missing demo group")
-        inner = env.env if hasattr(env, "env") else env
+        inner = unwrap_env(env)
         S = inner.sim.get_state().flatten().shape[0]
         if ep.states.shape[1] != S:
             raise DemoFormatError(path, f"data/{demo}/states",

@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from srwm.labeling.sim.env import unwrap_env
 
 @dataclass
 class SafetyEvent:
@@ -42,7 +43,7 @@ class SafetyLayer:
     @classmethod
     def for_env(cls, env, fallback: str = "safe_stop", gripper: str = "continuous",
                 gripper_threshold: float = 0.5) -> "SafetyLayer":
-        inner = env.env if hasattr(env, "env") else env
+        inner = unwrap_env(env)
         low, high = inner.action_spec
         return cls(np.asarray(low, np.float64), np.asarray(high, np.float64), fallback, gripper=gripper,
                    gripper_threshold=gripper_threshold)

@@ -48,6 +48,7 @@ from pathlib import Path
 
 import numpy as np
 
+from srwm.labeling.sim.env import unwrap_env
 from srwm.labeling.events import EpisodeSignals, label_episode
 from srwm.labeling.sim.scene import REPLAY_TOL, restore_state, set_model_scene
 from srwm.labeling.sim.signals import SignalReader
@@ -327,7 +328,7 @@ def make_task_negatives(env, spec: TaskSpec, episodes: list[dict], cfg, stride: 
 
 
 def _set_gripper(env, g) -> None:
-    inner = env.env if hasattr(env, "env") else env
+    inner = unwrap_env(env)
     inner.robots[0].gripper.current_action = np.array(g, dtype=np.float64)
 
 

@@ -87,6 +87,11 @@ def make_env(bddl_path: str, camera_size: int = 128, render: bool = True,
     return env  # the constructor has already reset the scene; init states set it from here
 
 
+def unwrap_env(env):
+    """The robosuite env inside LIBERO's wrapper (`OffScreenRenderEnv` / `ControlEnv` keep it as `.env`)."""
+    return env.env if hasattr(env, "env") else env
+
+
 def reset_to(env, state: np.ndarray | None = None, settle: int = SETTLE_STEPS, reset: bool = False,
              seed: int = 0):
     """Optionally `env.seed(seed); env.reset()` first (fresh, reproducible controller state
@@ -96,7 +101,7 @@ def reset_to(env, state: np.ndarray | None = None, settle: int = SETTLE_STEPS, r
     if reset:
         # the Panda gripper's command ramp survives a soft reset (robosuite keeps it on the
         # gripper model); a fresh env starts it at 0, so a seeded reset must too
-        inner = env.env if hasattr(env, "env") else env
+        inner = unwrap_env(env)
         inner.robots[0].gripper.current_action = np.zeros_like(inner.robots[0].gripper.current_action)
         if getattr(inner, "hard_reset", True):
             # LIBERO's hard reset reloads the model and so appends the task's fixture-state
@@ -149,11 +154,11 @@ def sample_placement(env, seed: int, settle: int = SETTLE_STEPS):
 
 def set_state(env, state: np.ndarray) -> None:
     """Restore a flattened MuJoCo state (as stored per frame) without stepping."""
-    sim = env.env.sim if hasattr(env, "env") else env.sim
+    sim = unwrap_env(env).sim
     sim.set_state_from_flattened(state)
     sim.forward()
 
 
 def flat_state(env) -> np.ndarray:
-    sim = env.env.sim if hasattr(env, "env") else env.sim
+    sim = unwrap_env(env).sim
     return np.asarray(sim.get_state().flatten(), dtype=np.float64)

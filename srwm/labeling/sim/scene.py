@@ -45,15 +45,12 @@ from pathlib import Path
 
 import numpy as np
 
+from srwm.labeling.sim.env import unwrap_env
 REPLAY_TOL = 1e-6
 SCENE_DIR = "srwm_scenes"
 # controller state vector: gripper.current_action (2), OSC goal_ori row-major (9), OSC initial_joint (7)
 CTRL_LAYOUT = (("gripper_current_action", 2), ("goal_ori", 9), ("initial_joint", 7))
 CTRL_DIM = sum(n for _, n in CTRL_LAYOUT)
-
-
-def _inner(env):
-    return env.env if hasattr(env, "env") else env
 
 
 @dataclass
@@ -77,19 +74,19 @@ class Scene:
 def body_poses(env) -> tuple[np.ndarray, np.ndarray]:
     """(body_pos (nbody, 3), body_quat (nbody, 4)) float64 copies: the fixtures' poses of the
     env's current reset, which the flattened state does not hold (`set_model_scene` writes them back)."""
-    m = _inner(env).sim.model
+    m = unwrap_env(env).sim.model
     return np.array(m.body_pos, dtype=np.float64), np.array(m.body_quat, dtype=np.float64)
 
 
 def capture_scene(env) -> dict:
     """The model-side scene of the env's current reset: XML and body poses."""
     pos, quat = body_poses(env)
-    return dict(model_xml=_inner(env).sim.model.get_xml(), body_pos=pos, body_quat=quat)
+    return dict(model_xml=unwrap_env(env).sim.model.get_xml(), body_pos=pos, body_quat=quat)
 
 
 def capture_replay(env) -> tuple[np.ndarray, np.ndarray]:
     """(ctrl (CTRL_DIM,), warmstart (nv,)) as they are before the next action."""
-    inner = _inner(env)
+    inner = unwrap_env(env)
     robot = inner.robots[0]
     c = robot.controller
     g = getattr(robot.gripper, "current_action", None)
@@ -101,7 +98,7 @@ def capture_replay(env) -> tuple[np.ndarray, np.ndarray]:
 
 def set_replay(env, ctrl: np.ndarray | None, warmstart: np.ndarray | None) -> None:
     """Write a captured controller state (and warm start) back; the state must be set first."""
-    inner = _inner(env)
+    inner = unwrap_env(env)
     robot = inner.robots[0]
     c = robot.controller
     if warmstart is not None:
@@ -116,7 +113,7 @@ def set_replay(env, ctrl: np.ndarray | None, warmstart: np.ndarray | None) -> No
 
 def set_model_scene(env, body_pos: np.ndarray, body_quat: np.ndarray) -> None:
     """Write body poses into an env built from the same BDDL (same model structure)."""
-    m = _inner(env).sim.model
+    m = unwrap_env(env).sim.model
     if m.body_pos.shape != np.shape(body_pos):
         raise ValueError(f"scene has {len(body_pos)} bodies, the env's model {m.nbody}: not the same task")
     m.body_pos[:] = body_pos
@@ -132,7 +129,7 @@ def body_poses_from_xml(env, xml: str) -> dict:
     -> dict(model_xml, body_pos, body_quat) as `capture_scene` returns."""
     import xml.etree.ElementTree as ET
 
-    m = _inner(env).sim.model
+    m = unwrap_env(env).sim.model
     pos, quat = np.array(m.body_pos, np.float64), np.array(m.body_quat, np.float64)
     names = {m.body(i).name: i for i in range(m.nbody)}
     for b in ET.fromstring(xml).iter("body"):
@@ -147,18 +144,18 @@ def body_poses_from_xml(env, xml: str) -> dict:
 def apply_scene(env, scene: Scene) -> None:
     """Make env's model the scene's: body poses in place when the model matches (fast,
     exact: LIBERO's reset changes only these), else `reset_from_xml_string` (a recompile)."""
-    m = _inner(env).sim.model
+    m = unwrap_env(env).sim.model
     if m.body_pos.shape == scene.body_pos.shape:
         set_model_scene(env, scene.body_pos, scene.body_quat)
     else:
-        _inner(env).reset_from_xml_string(scene.model_xml)
-    _inner(env).sim.forward()
+        unwrap_env(env).reset_from_xml_string(scene.model_xml)
+    unwrap_env(env).sim.forward()
 
 
 def restore_state(env, state: np.ndarray, ctrl: np.ndarray | None = None,
                   warmstart: np.ndarray | None = None) -> None:
     """Set a flattened MuJoCo state plus the controller state captured with it."""
-    sim = _inner(env).sim
+    sim = unwrap_env(env).sim
     sim.set_state_from_flattened(np.asarray(state, dtype=np.float64))
     if warmstart is not None:
         sim.data.qacc_warmstart[:] = warmstart

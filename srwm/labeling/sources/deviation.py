@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from srwm.labeling.sim.env import unwrap_env
 from srwm.labeling.sources.expert import OPEN, Expert, ExpertConfig
 from srwm.labeling.taskspec import TaskSpec
 
@@ -72,13 +73,13 @@ class DeviationEpisode:
 
 
 def _gripper(env):
-    inner = env.env if hasattr(env, "env") else env
+    inner = unwrap_env(env)
     return inner.robots[0].gripper
 
 
 def restore(env, state: np.ndarray, gripper_state: np.ndarray | None = None) -> None:
     """Restore a stored frame: MuJoCo state plus the gripper controller's own state."""
-    inner = env.env if hasattr(env, "env") else env
+    inner = unwrap_env(env)
     inner.sim.set_state_from_flattened(np.asarray(state, dtype=np.float64))
     inner.sim.forward()
     if gripper_state is not None:
@@ -89,7 +90,7 @@ def _snapshot(env):
     """(sim state, (controller state, warm start)) before the next action."""
     from srwm.labeling.sim.scene import capture_replay
 
-    inner = env.env if hasattr(env, "env") else env
+    inner = unwrap_env(env)
     return inner.sim.get_state().flatten().copy(), capture_replay(env)
 
 
@@ -241,7 +242,7 @@ def _violation(ex: Expert, spec: TaskSpec, truth_before, held, holding_before) -
 
 def replay_suffix(env, ep: DeviationEpisode) -> bool:
     """Execute the stored corrective suffix open loop from the stored deviated state."""
-    inner = env.env if hasattr(env, "env") else env
+    inner = unwrap_env(env)
     w = ep.window("repair")
     restore(env, ep.states[w.suffix_start], ep.gripper_state[w.suffix_start])
     for a in ep.actions[w.suffix_start:]:

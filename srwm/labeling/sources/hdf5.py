@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
+from srwm.labeling.sim.env import unwrap_env
 
 class DemoFormatError(ValueError):
     """A demo file that does not follow the robomimic/LIBERO layout."""
@@ -188,7 +189,7 @@ def replay_states(env, states: np.ndarray, on_frame=None):
 
     Yields t for each frame, so callers can read signals / render in between.
     """
-    sim = env.env.sim if hasattr(env, "env") else env.sim
+    sim = unwrap_env(env).sim
     for t, s in enumerate(np.asarray(states, dtype=np.float64)):
         sim.set_state_from_flattened(s)
         sim.forward()

@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from srwm.labeling.sim.env import unwrap_env
 from srwm.labeling.sources import geometry as geo
 from srwm.labeling.sources.expert.config import CLOSE, OPEN, ExpertConfig
 from srwm.labeling.sources.expert.control import Control
@@ -42,7 +43,7 @@ class Expert(Scene, Control, Fixtures):
 
     def __init__(self, env, spec: TaskSpec, config: ExpertConfig | None = None):
         self.env = env
-        self.inner = env.env if hasattr(env, "env") else env
+        self.inner = unwrap_env(env)
         self.sim = self.inner.sim
         self.spec = spec
         self.cfg = config or ExpertConfig()
