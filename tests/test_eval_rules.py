@@ -262,3 +262,11 @@ def test_label_resume_reuses_stored_truths_without_the_simulator(tmp_path):
     (tmp_path / "ground_truth.json").write_text("{broken")
     with pytest.raises(ValueError, match="ground_truth.json: not a ground-truth file"):
         label_run(tmp_path, plots=0, resume=True)
+
+
+@pytest.mark.parametrize("path", sorted((Path(__file__).resolve().parents[1] / "data_manifests" / "runs").glob("*.toml")),
+                         ids=lambda p: p.stem)
+def test_registered_run_configs_load(path):
+    cfg = load_run_config(path)
+    assert cfg.name == path.stem and cfg.units() and len(cfg.hash()) == 64
+    assert all(u[2] != "test" or u[0] < 10 for u in cfg.units())  # learned-policy runs test on inits 0-9 only
