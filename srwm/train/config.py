@@ -96,6 +96,9 @@ class TrainConfig:
     # also keep every checkpoint whose step is a multiple of this (0 = none): the registered subset that
     # `srwm-eval select` ranks by closed-loop validation success after training
     keep_every: int = 0
+    # redraw curves.png at a validation only when this many seconds have passed since the last drawing
+    # (and always at the end): matplotlib took ~1.5 s a drawing, more than the validation itself
+    plot_every_s: float = 300.0
     loss_weights: dict = field(default_factory=dict)  # LossWeights overrides
     acceptance: AcceptanceConfig = field(default_factory=AcceptanceConfig)
 

@@ -37,7 +37,7 @@ from .validate import apply_action_mask, batch_inputs, float_outputs, validate
 
 #: config fields that may change when a run is resumed (stopping criteria and where it runs)
 RESUMABLE_CHANGES = ("max_steps", "max_minutes", "epochs", "device", "num_workers", "precision", "keep_every",
-                     "keep_last")
+                     "keep_last", "plot_every_s")
 
 
 class NonFiniteLoss(RuntimeError):
@@ -175,6 +175,7 @@ def train(cfg: TrainConfig, run_dir: str | Path, resume: bool = False, log=print
     extra = {"data_manifest_hashes": data_manifest_hashes(cfg.data), "train_config_sha256": cfg.sha256(),
              "train_config": cfg.to_dict(), "table4": cfg.table4}
     t0, status, last_val = time.monotonic(), "finished", None
+    last_plot = [float("-inf")]  # when curves.png was last drawn (the first validation draws it)
     bar = tqdm(total=cfg.max_steps, initial=step, disable=not main, dynamic_ncols=True, desc=f"train {cfg.variant}")
 
     def save(tag: str) -> Path | None:
@@ -203,7 +204,9 @@ def train(cfg: TrainConfig, run_dir: str | Path, resume: bool = False, log=print
             write_validation_row(run_dir, cfg, step, epoch, m, ck.sha256_file(ckpt / ck.PRETRAINED / ck.WEIGHTS_NAME),
                                  None if sel is None else sel.step)
             tp = time.monotonic()
-            runlog.plot(run_dir / "curves.png")
+            if tp - last_plot[0] >= cfg.plot_every_s:
+                runlog.plot(run_dir / "curves.png")
+                last_plot[0] = time.monotonic()
             # where a validation's wall time goes (bench/train_wall.py reads these)
             last_val.update(validate_s=round(tc - tv, 3), checkpoint_s=round(tp - tc, 3),
                             plot_s=round(time.monotonic() - tp, 3))
