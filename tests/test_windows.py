@@ -305,3 +305,14 @@ def test_a_short_deviation_window_borrows_its_rollouts_frames(tmp_path):
     np.testing.assert_array_equal(a["span"][exp][1][:4], [0, 0, 1, 2])
     assert (a["pre_start"][~exp] == 0).all()  # windows inside the rollout never pad
     np.testing.assert_array_equal(a["positive"][exp], a["source_frame"][exp] + 8 <= 20)  # no deviation step in a positive
+
+
+def test_first_demos_keeps_n_expert_episodes_per_task_and_every_other_pool():
+    from srwm.datasets.windows import first_demos
+
+    recs = {e: {"pool": "expert", "task_index": e % 2, "placement_seed": 10 - e} for e in range(8)}
+    recs[8] = {"pool": "deviation", "task_index": 0, "placement_seed": 200}
+    recs[9] = {"pool": "repair", "task_index": 1, "placement_seed": 200}
+    # task 0: episodes 0, 2, 4, 6 with seeds 10, 8, 6, 4 -> the two lowest seeds are episodes 6 and 4
+    assert first_demos(list(range(10)), recs, 2) == [4, 5, 6, 7, 8, 9]
+    assert first_demos(list(range(10)), recs, 9) == list(range(10))

@@ -95,6 +95,9 @@ class WindowConfig:
     state_dim: int = 8
     num_negatives: int = 4  # Nn slots per item, padded with mask 0
     cache_dir: str | None = None  # frame caches (default: beside each dataset)
+    # the train split's first N expert demonstrations of every task (by placement seed); other pools kept:
+    # one build serves the learning curve over demonstrations per task (None = all)
+    demos_per_task: int | None = None
     progress: bool = True
 
     def __post_init__(self):
@@ -208,6 +211,20 @@ def anchors(root: Path, cfg: WindowConfig, part, ep_rows: dict) -> dict[str, np.
     return out
 
 
+def first_demos(episodes: list[int], records: dict, n: int) -> list[int]:
+    """`episodes` with only the first `n` expert episodes of each task (by placement seed, then index)."""
+    expert = sorted((e for e in episodes if records[e].get("pool") == "expert"),
+                    key=lambda e: (records[e].get("task_index"), records[e].get("placement_seed") or 0, e))
+    seen: dict = {}
+    keep = set()
+    for e in expert:
+        t = records[e].get("task_index")
+        if seen.get(t, 0) < n:
+            keep.add(e)
+            seen[t] = seen.get(t, 0) + 1
+    return [e for e in episodes if records[e].get("pool") != "expert" or e in keep]
+
+
 # ------------------------------------------------------------------------------------------------ dataset
 class _Part:
     """One dataset: its arrays, frame cache, episode records, negatives and anchors of one split."""
@@ -240,6 +257,8 @@ class _Part:
                 log.warning("%s: instruction %r has %d words + CLS > max_tokens %d: truncated", root, s,
                             len(split_words(s)), cfg.max_tokens)
         self.records = {r["dataset_episode"]: r for r in meta["episodes"]}
+        if cfg.demos_per_task is not None and split == "train":
+            self.episodes = first_demos(self.episodes, self.records, cfg.demos_per_task)
         ep_rows = {int(e["episode_index"]): (int(e["dataset_from_index"]), int(e["dataset_to_index"]))
                    for e in ds.meta.episodes}
         self.negatives = read_negatives(root, cfg, self.episodes)

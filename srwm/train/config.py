@@ -96,6 +96,7 @@ class TrainConfig:
     # also keep every checkpoint whose step is a multiple of this (0 = none): the registered subset that
     # `srwm-eval select` ranks by closed-loop validation success after training
     keep_every: int = 0
+    demos_per_task: int | None = None  # train on the first N expert demonstrations per task (None = all)
     # redraw curves.png at a validation only when this many seconds have passed since the last drawing
     # (and always at the end): matplotlib took ~1.5 s a drawing, more than the validation itself
     plot_every_s: float = 300.0

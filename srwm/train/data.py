@@ -7,6 +7,7 @@ not on the number of processes, and resuming at a (epoch, position) reproduces i
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 from dataclasses import dataclass
@@ -102,7 +103,7 @@ def load_data(cfg: TrainConfig, model_cfg, world: int = 1, progress: bool = True
         if not Path(r).is_dir():
             raise FileNotFoundError(f"{r}: no such dataset directory")
     wcfg = WindowConfig.from_model_config(model_cfg, progress=progress)
-    train = TrainingWindows(cfg.data, wcfg, "train")
+    train = TrainingWindows(cfg.data, dataclasses.replace(wcfg, demos_per_task=cfg.demos_per_task), "train")
     try:
         val = TrainingWindows(cfg.data, wcfg, cfg.val_split, vocabulary=train.vocabulary)
     except WindowError as e:
