@@ -77,3 +77,27 @@ def test_select_refuses_anything_but_validation_placements(train_run, tmp_path, 
     (tmp_path / "sel.toml").write_text(text)
     with pytest.raises(RunConfigError, match="validation placements"):
         select(load_run_config(tmp_path / "sel.toml"), tmp_path / "out")
+
+
+def test_learning_curve_reads_the_closed_loop_selection(train_run, tmp_path):
+    import importlib.util
+    import shutil
+    from pathlib import Path
+
+    from srwm.eval.select import select
+
+    path = Path(__file__).resolve().parents[1] / "scripts" / "learning_curve.py"
+    spec = importlib.util.spec_from_file_location("learning_curve", path)
+    lc = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(lc)
+    run = tmp_path / "train"
+    shutil.copytree(train_run, run)
+    (run / "selection.json").write_text(json.dumps({"step": 4, "selected_by": "rank_acc"}))
+    with pytest.raises(SystemExit, match="closed-loop validation"):  # an acceptance-only selection is refused
+        lc.read_run(run)
+    (tmp_path / "sel.toml").write_text(SELECT.format(placement="sampled", split="val", run=run))
+    select(load_run_config(tmp_path / "sel.toml"), tmp_path / "out")
+    rows = lc.read_run(run)
+    assert [r["step"] for r in rows] == [2, 4] and all(r["demos_per_task"] == 1 for r in rows)  # smoke: 1 demo
+    assert lc.main([str(run), "--out", str(tmp_path / "curve")]) == 0
+    assert (tmp_path / "curve.png").stat().st_size > 0 and "step 4" in (tmp_path / "curve.md").read_text()

@@ -1,0 +1,112 @@
+"""Learning curves from closed-loop validation: success against training steps and demonstrations per task.
+
+    python scripts/learning_curve.py outputs/train/libero_object50_srwm_cpu_d5 \\
+        outputs/train/libero_object50_srwm_cpu_d20 outputs/train/libero_object50_srwm_cpu --out outputs/curves/libero_object50
+
+Each run directory must hold a `selection.json` written by `srwm-eval select` (every kept eligible
+checkpoint's success on the registered sampled validation placements); its `train_config.json`
+gives the demonstrations per task (`demos_per_task`, None = every one of the build's, read from the
+build's records). Writes OUT.md and OUT.csv (one row per run and step: demonstrations per task, step,
+success, rollouts, the validation run config) and OUT.png (success against steps, one line per run;
+success against demonstrations per task at each step all runs share). Refuses a run whose selection
+was not made by closed-loop validation.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import sys
+from pathlib import Path
+
+
+def _demos(run: Path, cfg: dict) -> int:
+    n = cfg.get("demos_per_task")
+    if n is not None:
+        return int(n)
+    counts: dict = {}
+    for root in cfg.get("data", []):
+        path = Path(root) / "meta" / "srwm_episodes.jsonl"
+        if not path.is_absolute():
+            path = Path.cwd() / path
+        for line in path.read_text().splitlines():
+            r = json.loads(line)
+            if line.strip() and r.get("pool") == "expert" and r.get("split") == "train":
+                counts[r["task_index"]] = counts.get(r["task_index"], 0) + 1
+    if not counts:
+        raise SystemExit(f"{run}: no train expert episodes found in {cfg.get('data')}")
+    return min(counts.values())
+
+
+def read_run(run: Path) -> list[dict]:
+    try:
+        sel = json.loads((run / "selection.json").read_text())
+        cfg = json.loads((run / "train_config.json").read_text())["config"]
+    except FileNotFoundError as e:
+        raise SystemExit(f"{run}: {e.filename} missing (train with srwm-train, then run srwm-eval select)") from None
+    if sel.get("selected_by") != "closed_loop_validation":
+        raise SystemExit(f"{run}/selection.json: selected by {sel.get('selected_by')!r}, not by "
+                         "closed-loop validation (run srwm-eval select first)")
+    demos = _demos(run, cfg)
+    return [dict(run=run.name, variant=cfg.get("variant"), demos_per_task=demos, step=int(s),
+                 success=float(c["success"]), n=int(c["n"]), validation=sel["validation"]["run_config"])
+            for s, c in sorted(sel["candidates"].items(), key=lambda kv: int(kv[0]))]
+
+
+def write(rows: list[dict], out: Path) -> None:
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with open(out.with_suffix(".csv"), "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    steps = sorted({r["step"] for r in rows})
+    runs = sorted({(r["demos_per_task"], r["run"]) for r in rows})
+    cell = {(r["run"], r["step"]): r for r in rows}
+    lines = ["| run | demos / task | " + " | ".join(f"step {s}" for s in steps) + " |",
+             "|---|---|" + "---|" * len(steps)]
+    for d, name in runs:
+        vals = [f"{100 * cell[(name, s)]['success']:.0f}% ({cell[(name, s)]['n']})" if (name, s) in cell else ""
+                for s in steps]
+        lines.append(f"| {name} | {d} | " + " | ".join(vals) + " |")
+    out.with_suffix(".md").write_text("Closed-loop validation success (rollouts)\n\n" + "\n".join(lines) + "\n")
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4))
+    for d, name in runs:
+        mine = [r for r in rows if r["run"] == name]
+        a.plot([r["step"] for r in mine], [100 * r["success"] for r in mine], marker="o", label=f"{d} demos/task")
+    a.set_xlabel("training step")
+    a.set_ylabel("validation success (%)")
+    a.legend()
+    shared = [s for s in steps if all((name, s) in cell for _, name in runs)]
+    for s in shared:
+        b.plot([d for d, _ in runs], [100 * cell[(name, s)]["success"] for _, name in runs], marker="o", label=f"step {s}")
+    b.set_xscale("log")
+    b.set_xlabel("demonstrations per task")
+    b.set_ylabel("validation success (%)")
+    if shared:
+        b.legend()
+    fig.tight_layout()
+    fig.savefig(out.with_suffix(".png"), dpi=110)
+    plt.close(fig)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("runs", nargs="+", help="srwm-train run directories after srwm-eval select")
+    p.add_argument("--out", required=True, help="output path without suffix (.md, .csv, .png are written)")
+    args = p.parse_args(argv)
+    rows = [r for run in args.runs for r in read_run(Path(run))]
+    write(rows, Path(args.out))
+    print(Path(args.out).with_suffix(".md").read_text())
+    print(f"wrote {Path(args.out).with_suffix('.csv')}, .md, .png")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
