@@ -48,15 +48,8 @@ repair_calls = 2
 
 
 @pytest.fixture(scope="module")
-def checkpoint(smoke_dataset, tmp_path_factory):
-    from srwm.train.config import TrainConfig
-    from srwm.train.loop import train
-
-    run = tmp_path_factory.mktemp("eval_ckpt") / "train"
-    cfg = TrainConfig(data=[str(smoke_dataset)], max_steps=2, batch_size=2, device="cpu", precision="fp32",
-                      sigreg_projections=32, warmup_steps=1, log_every=1, val_max_windows=4)
-    train(cfg, run, log=lambda *a: None)
-    return run
+def checkpoint(train_smoke, tmp_path_factory):
+    return train_smoke(tmp_path_factory.mktemp("eval_ckpt") / "train")
 
 
 @pytest.fixture(scope="module")

@@ -35,18 +35,13 @@ render_size = 64
 
 
 @pytest.fixture(scope="module")
-def train_run(smoke_dataset, tmp_path_factory):
-    from srwm.train.config import AcceptanceConfig, TrainConfig
-    from srwm.train.loop import train
+def train_run(train_smoke, tmp_path_factory):
+    from srwm.train.config import AcceptanceConfig
 
-    run = tmp_path_factory.mktemp("select") / "train"
-    cfg = TrainConfig(data=[str(smoke_dataset)], max_steps=4, batch_size=2, device="cpu", precision="fp32",
-                      sigreg_projections=32, warmup_steps=1, log_every=1, val_max_windows=4, val_every_steps=2, val_split="train",  # smoke has no val episode
-                      keep_last=1, keep_every=2,
-                      acceptance=AcceptanceConfig(min_shuffle_gap=-1.0, min_rank_acc=0.0, floor={},
-                                                 max_relative_drop=1.0))
-    train(cfg, run, log=lambda *a: None)
-    return run
+    # smoke has no val episode: validation reads train windows; every checkpoint is eligible
+    return train_smoke(tmp_path_factory.mktemp("select") / "train", max_steps=4, val_every_steps=2, val_split="train",
+                       keep_last=1, keep_every=2,
+                       acceptance=AcceptanceConfig(min_shuffle_gap=-1.0, min_rank_acc=0.0, floor={}, max_relative_drop=1.0))
 
 
 def test_select_ranks_every_kept_eligible_checkpoint_by_validation_success(train_run, tmp_path):
