@@ -44,10 +44,10 @@ def run_training(args, out: Path) -> dict:
         raise SystemExit(2)
     train = _rows(out / "logs" / "train.jsonl")
     val = _rows(out / "logs" / "val.jsonl")
-    last = train[-1]
-    steps, wall = last["step"], last["seconds"]
-    rows = [r for r in train if "compute_s" in r and r["step"] > 5]  # past the first steps' warm-up
-    per = {k: statistics.median(r[k] for r in rows) for k in ("data_s", "compute_s")}
+    # the loop's wall clock at its last row (a validation ends the run, after the last training row)
+    steps, wall = train[-1]["step"], max([train[-1]["seconds"]] + [v["seconds"] for v in val if "seconds" in v])
+    rows = [r for r in train if "compute_s" in r and r["step"] > 1]  # logged steps, the first one's warm-up left out
+    per = {k: statistics.fmean(r[k] for r in rows) for k in ("data_s", "compute_s")}
     vals = {k: sum(v.get(k, 0.0) for v in val) for k in ("validate_s", "checkpoint_s", "plot_s")}
     return dict(steps=steps, wall=wall, per_step=wall / steps, validations=len(val), **per, **vals)
 
@@ -82,11 +82,11 @@ def main(argv=None) -> int:
     print(f"srwm-train {args.variant}, batch {args.batch}, {args.threads} thread(s), {run['steps']} steps, "
           f"{run['validations']} validations")
     print(f"  wall per step      {run['per_step'] * 1e3:8.1f} ms   (whole run {run['wall']:.1f} s)")
-    print(f"  loader wait        {run['data_s'] * 1e3:8.1f} ms / step (median)")
-    print(f"  step compute       {run['compute_s'] * 1e3:8.1f} ms / step (median)")
+    print(f"  loader wait        {run['data_s'] * 1e3:8.1f} ms / step (mean of the logged steps)")
+    print(f"  step compute       {run['compute_s'] * 1e3:8.1f} ms / step (mean of the logged steps)")
     for k in ("validate_s", "checkpoint_s", "plot_s"):
         print(f"  {k[:-2]:<18} {run[k]:8.1f} s in all ({run[k] / run['wall'] * 100:.0f}% of the run)")
-    print(f"  other              {other:8.1f} s in all (logging, progress, epoch starts)")
+    print(f"  other              {other:8.1f} s in all (logging, progress, epoch starts; estimated from the means)")
     print(f"bench/train_step.py step: {base * 1e3:.1f} ms (same batch, threads)")
     ok = ratio <= TARGET
     print(f"ratio run wall per step / bench step: {ratio:.2f}  target <= {TARGET}  {'ok' if ok else 'MISSED'}")

@@ -209,7 +209,7 @@ def train(cfg: TrainConfig, run_dir: str | Path, resume: bool = False, log=print
                 last_plot[0] = time.monotonic()
             # where a validation's wall time goes (bench/train_wall.py reads these)
             last_val.update(validate_s=round(tc - tv, 3), checkpoint_s=round(tp - tc, 3),
-                            plot_s=round(time.monotonic() - tp, 3))
+                            plot_s=round(time.monotonic() - tp, 3), seconds=round(time.monotonic() - t0, 3))
             runlog.log_val(last_val)
             bar.write(_val_line(last_val))
         else:
