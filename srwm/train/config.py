@@ -100,6 +100,9 @@ class TrainConfig:
     # redraw curves.png at a validation only when this many seconds have passed since the last drawing
     # (and always at the end): matplotlib took ~1.5 s a drawing, more than the validation itself
     plot_every_s: float = 300.0
+    # intra-op threads on CPU (0 = torch's default, one per core). Two jobs on 2 cores: 1 each. With the
+    # default, a step shared with a build took 1.0 s, with 1 thread 0.4 s (the memorisation runs' logs)
+    num_threads: int = 0
     loss_weights: dict = field(default_factory=dict)  # LossWeights overrides
     acceptance: AcceptanceConfig = field(default_factory=AcceptanceConfig)
 

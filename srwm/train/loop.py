@@ -37,7 +37,7 @@ from .validate import apply_action_mask, batch_inputs, float_outputs, validate
 
 #: config fields that may change when a run is resumed (stopping criteria and where it runs)
 RESUMABLE_CHANGES = ("max_steps", "max_minutes", "epochs", "device", "num_workers", "precision", "keep_every",
-                     "keep_last", "plot_every_s")
+                     "keep_last", "plot_every_s", "num_threads")
 
 
 class NonFiniteLoss(RuntimeError):
@@ -131,6 +131,8 @@ def _check_config(run_dir: Path, cfg: TrainConfig, resume: bool) -> None:
 
 def train(cfg: TrainConfig, run_dir: str | Path, resume: bool = False, log=print) -> TrainResult:
     acc = make_accelerator(cfg)
+    if cfg.num_threads > 0 and acc.device.type == "cpu":
+        torch.set_num_threads(cfg.num_threads)
     run_dir = Path(run_dir)
     main = acc.is_main_process
     if main:
