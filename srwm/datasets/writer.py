@@ -33,6 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
+from srwm.atomic import atomic_path, atomic_write_text
 from srwm.confio import sha256_file
 from srwm.datasets import schema
 from srwm.datasets.manifest import Manifest
@@ -288,9 +289,8 @@ def generate_episode(env, reader, renderer, spec, source_ep, m: Manifest) -> dic
 
 
 def _atomic_savez(path: Path, arrays: dict) -> None:
-    tmp = path.with_name(path.name + ".tmp.npz")
-    np.savez(tmp, **arrays)
-    os.replace(tmp, path)
+    with atomic_path(path, suffix=".npz") as tmp:
+        np.savez(tmp, **arrays)
 
 
 def episode_windows(sep, stride: int) -> list[dict]:
@@ -602,9 +602,7 @@ def _stats_kept(key: str, feat: dict) -> bool:
 
 
 def _json_write(path: Path, obj) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=4))
-    os.replace(tmp, path)
+    atomic_write_text(path, json.dumps(obj, indent=4))
 
 
 def _fix_info_and_stats(root: Path, records: list[dict]) -> dict:

@@ -23,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
+from srwm.atomic import atomic_write_text
 from srwm.vocab import MAX_LEAVES, PHASES
 
 BIG = 20.0  # logit of a certain true label
@@ -198,10 +199,8 @@ def plot_timeline(path: Path, labels, replans: list[dict], truths: list[ReplanTr
 def _write_truth(run_dir: Path, per_rollout: dict, all_truths: list, n_logs: int, drawn: int) -> dict:
     summary = precision_recall(all_truths) | {"rollouts": n_logs, "timelines": drawn}
     graded = graded_summary(per_rollout)
-    out = run_dir / "ground_truth.json"
-    tmp = out.with_name(out.name + ".tmp")
-    tmp.write_text(json.dumps({"summary": summary, "graded": graded, "rollouts": per_rollout}, indent=1))
-    tmp.replace(out)
+    atomic_write_text(run_dir / "ground_truth.json",
+                      json.dumps({"summary": summary, "graded": graded, "rollouts": per_rollout}, indent=1))
     return summary | {"graded": graded}
 
 
@@ -231,7 +230,7 @@ def label_run(run_dir: Path, plots: int = 4, resume: bool = False) -> dict:
     from srwm.labeling.sim.scene import body_poses, set_model_scene
 
     run_dir = Path(run_dir)
-    # a log being written is "<key>.npz.tmp.npz" until its atomic rename: never read one
+    # a log being written is ".<key>.npz.<random>.tmp.npz" until its atomic rename (srwm.atomic): never read one
     logs = sorted(f for f in (run_dir / "logs").glob("*.npz") if not f.name.endswith(".tmp.npz"))
     if not logs:
         raise FileNotFoundError(f"{run_dir}: no rollout logs under logs/")

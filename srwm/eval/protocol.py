@@ -22,6 +22,7 @@ import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from srwm.atomic import atomic_write_text
 from srwm.confio import build_dataclass, read_toml
 from srwm.eval.records import MASK_CONDITIONS, RULES  # the record schema names the rules
 
@@ -278,15 +279,9 @@ def load_calibration(path: str | Path, run: RunConfig | None = None) -> Calibrat
 
 
 def write_calibration(cal: Calibration, path: str | Path) -> None:
-    import os
-
     d = dataclasses.asdict(cal)
     d.pop("path")
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(d, indent=1, sort_keys=True))
-    os.replace(tmp, path)
+    atomic_write_text(path, json.dumps(d, indent=1, sort_keys=True))
 
 
 __all__ = ["STEP_LIMITS", "STEP_LIMIT_SOURCE", "WAIT_STEPS", "RULES", "MASK_CONDITIONS", "FALLBACKS",

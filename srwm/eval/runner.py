@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
+from srwm.atomic import atomic_path
 from srwm.eval import records as R
 from srwm.eval.protocol import RunConfig, load_calibration
 from srwm.eval.rules import REPLAN_RULES, Rule, expand_rules
@@ -101,10 +102,8 @@ def rollout_record(cfg: RunConfig, job: Job, gen, te, res, st, s: dict, mask: st
 
 
 def _atomic_npz(path: Path, **arrays) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp.npz")
-    np.savez_compressed(tmp, **arrays)
-    os.replace(tmp, path)
+    with atomic_path(path, suffix=".npz") as tmp:
+        np.savez_compressed(tmp, **arrays)
 
 
 def write_log(path: Path, job: Job, res, te, timings: dict, segment_len: int) -> None:

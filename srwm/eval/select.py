@@ -23,9 +23,9 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import os
 from pathlib import Path
 
+from srwm.atomic import atomic_write_text
 from srwm.eval import records as R
 from srwm.eval.protocol import CheckpointEntry, RunConfig, RunConfigError
 
@@ -97,9 +97,7 @@ def select(cfg: RunConfig, out: Path, workers: int = 1, resume: bool = False) ->
                                    seeds=list(cfg.seeds), rules=list(cfg.decision.rules),
                                    rollout_keys=sorted(p.name[:-len(R.ROLLOUTS_SUFFIX)]
                                                        for p in (out / "rollouts").glob(f"{name}@*{R.ROLLOUTS_SUFFIX}"))))
-        tmp = run / ".selection.json.tmp"
-        tmp.write_text(json.dumps(sel, indent=2) + "\n")
-        os.replace(tmp, run / "selection.json")
+        atomic_write_text(run / "selection.json", json.dumps(sel, indent=2) + "\n")
         result[name] = sel
     return result
 

@@ -7,11 +7,11 @@ side, 10 fps (every second 20 Hz control step), in the dataset's orientation.
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import numpy as np
 
+from srwm.atomic import atomic_path
 from srwm.labeling.sim.env import set_state
 
 
@@ -26,12 +26,11 @@ def write_video(path: Path, te, states: np.ndarray, stride: int = 2, fps: int = 
         set_state(te.env, s)
         frames.append(np.concatenate([r.render(c) for c in r.cameras], axis=1))
     h, w = frames[0].shape[:2]
-    tmp = path.with_name(path.name + ".tmp.mp4")
-    vw = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h))
-    for f in frames:
-        vw.write(cv2.cvtColor(f, cv2.COLOR_RGB2BGR))
-    vw.release()
-    os.replace(tmp, path)
+    with atomic_path(path, suffix=".mp4") as tmp:
+        vw = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h))
+        for f in frames:
+            vw.write(cv2.cvtColor(f, cv2.COLOR_RGB2BGR))
+        vw.release()
     return path
 
 

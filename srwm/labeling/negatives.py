@@ -48,6 +48,7 @@ from pathlib import Path
 
 import numpy as np
 
+from srwm.atomic import atomic_path
 from srwm.labeling.sim.env import unwrap_env
 from srwm.labeling.events import EpisodeSignals, label_episode
 from srwm.labeling.sim.scene import REPLAY_TOL, restore_state, set_model_scene
@@ -344,12 +345,10 @@ def write_table(rows: list[dict], path: Path) -> None:
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
     table = pa.Table.from_pylist(rows) if rows else pa.table({"episode": pa.array([], pa.int64()),
                                                               "type": pa.array([], pa.string())})
-    pq.write_table(table, tmp)
-    tmp.replace(path)
+    with atomic_path(path) as tmp:
+        pq.write_table(table, tmp)
 
 
 def merge_tables(paths, episode_map: dict, out: Path) -> dict:

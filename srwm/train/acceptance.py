@@ -16,12 +16,14 @@ from __future__ import annotations
 import importlib
 import json
 import math
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from .checkpoint import SELECTION_NAME
 from .config import AcceptanceConfig, with_defaults
+
+from srwm.atomic import atomic_write_text
+
 
 SEMANTIC = ("binding_acc", "relation_auroc", "phase_macro_f1")
 
@@ -154,6 +156,4 @@ class Acceptance:
 
 
 def _atomic_json(path: Path, obj) -> None:
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(json.dumps(obj, indent=2, sort_keys=True) + "\n")
-    os.replace(tmp, path)
+    atomic_write_text(path, json.dumps(obj, indent=2, sort_keys=True) + "\n")

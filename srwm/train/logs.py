@@ -14,8 +14,10 @@ from __future__ import annotations
 
 import csv
 import json
-import os
 from pathlib import Path
+
+from srwm.atomic import atomic_path, atomic_write_text
+
 
 
 class RunLog:
@@ -42,9 +44,7 @@ class RunLog:
             return
         rows = [line for line in path.read_text().splitlines() if line.strip()]
         kept = [r for r in rows if json.loads(r).get("step", 0) <= step]
-        tmp = path.with_name(f".{path.name}.tmp")
-        tmp.write_text("".join(r + "\n" for r in kept))
-        os.replace(tmp, path)
+        atomic_write_text(path, "".join(r + "\n" for r in kept))
 
     def _rewrite_csv(self) -> None:
         for src, dst in ((self.train, self.csv), (self.val, self.val_csv)):
@@ -139,8 +139,7 @@ def plot_curves(train: list, val: list, out: Path) -> Path | None:
             ax.legend(fontsize=7)
         ax.grid(alpha=0.3)
     fig.tight_layout()
-    tmp = out.with_name(f".{out.stem}.tmp.png")
-    fig.savefig(tmp, dpi=90)
+    with atomic_path(out, suffix=".png") as tmp:
+        fig.savefig(tmp, dpi=90)
     plt.close(fig)
-    os.replace(tmp, out)
     return out

@@ -22,6 +22,7 @@ from pathlib import Path
 import torch
 from tqdm import tqdm
 
+from srwm.atomic import atomic_write_text
 from srwm.model.config import get_config
 from srwm.model.factory import build_model
 from srwm.model.losses import srwm_objective
@@ -123,10 +124,8 @@ def _check_config(run_dir: Path, cfg: TrainConfig, resume: bool) -> None:
         diff = {k: (old.get(k), v) for k, v in new.items() if k not in RESUMABLE_CHANGES and old.get(k) != v}
         if diff:
             raise ValueError(f"{path}: --resume with a different train config (saved, now): {diff}")
-    tmp = path.with_name(".train_config.json.tmp")
-    tmp.write_text(json.dumps({"config": cfg.to_dict(), "sha256": cfg.sha256(),
-                               "acceptance_sha256": cfg.acceptance.sha256()}, indent=2) + "\n")
-    tmp.replace(path)
+    atomic_write_text(path, json.dumps({"config": cfg.to_dict(), "sha256": cfg.sha256(),
+                                        "acceptance_sha256": cfg.acceptance.sha256()}, indent=2) + "\n")
 
 
 def train(cfg: TrainConfig, run_dir: str | Path, resume: bool = False, log=print) -> TrainResult:

@@ -10,6 +10,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Iterable
 
+from srwm.atomic import atomic_write_text
 from srwm.eval.tables.auto import table1_spec_from_manifests
 from srwm.eval.tables.build import Table, build_table
 from srwm.eval.tables.cells import Problem
@@ -59,10 +60,7 @@ def write_outputs(table: Table, out_dir: Path | str, formats: Iterable[str] = FO
 
 
 def _write_text(path: Path, text: str) -> Path:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(text)
-    tmp.replace(path)
-    return path
+    return atomic_write_text(path, text)
 
 
 def table1_for_runs(run_dirs: Iterable[Path | str], spec: Path | str | TableSpec | None = None,

@@ -13,6 +13,7 @@ matplotlib.use("Agg")  # files only, never a window
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from srwm.atomic import atomic_path
 from srwm.eval.tables.build import AVERAGE, Table  # noqa: E402
 
 
@@ -26,11 +27,9 @@ def _err(cells) -> np.ndarray:
 def _save(fig, path: Path, missing: list[str]) -> Path:
     if missing:
         fig.text(0.01, 0.01, "missing: " + "; ".join(missing)[:300], fontsize=6, color="crimson")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    fig.savefig(tmp, dpi=120, bbox_inches="tight")
+    with atomic_path(path, suffix=".png") as tmp:
+        fig.savefig(tmp, dpi=120, bbox_inches="tight")
     plt.close(fig)
-    tmp.replace(path)
     return path
 
 

@@ -39,12 +39,12 @@ from __future__ import annotations
 
 import gzip
 import json
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from srwm.atomic import atomic_path
 from srwm.labeling.sim.env import unwrap_env
 REPLAY_TOL = 1e-6
 SCENE_DIR = "srwm_scenes"
@@ -194,9 +194,8 @@ def save_scene(path: Path, model: dict, states: np.ndarray, ctrl, warmstart, inf
         arrays["ctrl"] = np.asarray(ctrl, np.float64)
     if warmstart is not None:
         arrays["warmstart"] = np.asarray(warmstart, np.float64)
-    tmp = path.with_name(path.name + ".tmp.npz")
-    np.savez_compressed(tmp, **arrays)
-    os.replace(tmp, path)
+    with atomic_path(path, suffix=".npz") as tmp:
+        np.savez_compressed(tmp, **arrays)
 
 
 def read_scene(path: str | Path, episode_index: int = -1) -> Scene:
