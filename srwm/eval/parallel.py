@@ -94,13 +94,13 @@ def write_mcap_manifest(path: Path, cfg: RunConfig, manifest: R.RunManifest, row
     """MCAP copy of the run manifest: run config TOML + manifest JSON attached, flat metadata, one
     message per finished rollout (its record as JSON)."""
     import dataclasses
-    import os
 
     from mcap.writer import Writer
 
+    from srwm.atomic import atomic_path
+
     now = time.time_ns()
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
+    with atomic_path(path) as tmp, open(tmp, "wb") as f:
         w = Writer(f)
         w.start(profile="srwm", library="srwm-eval")
         w.add_attachment(now, now, "run_manifest.json", "application/json",
@@ -123,7 +123,6 @@ def write_mcap_manifest(path: Path, cfg: RunConfig, manifest: R.RunManifest, row
             w.add_message(ch, log_time=i, publish_time=i, sequence=i,
                           data=json.dumps(dataclasses.asdict(r), default=str).encode())
         w.finish()
-    os.replace(tmp, path)
 
 
 def _generator_ids(cfg: RunConfig) -> tuple[dict[str, str], dict[str, str]]:
