@@ -120,7 +120,7 @@ def test_inspect_and_plot(smoke, tmp_path, capsys):
 
     assert main(["inspect", str(smoke), "--episode", "0", "--plot", str(tmp_path / "ep.png")]) == 0
     out = capsys.readouterr().out
-    assert "episodes  1" in out and "coverage" in out and "segment_shuffle" in out
+    assert "episodes  1" in out and "coverage" in out and "segment_shuffle" in out and "kinematic RankAcc" in out
     assert "(libero_spatial 0)" in out  # the benchmark task beside the dataset's own task index
     assert (tmp_path / "ep.png").stat().st_size > 10_000
 

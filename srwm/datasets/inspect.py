@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from srwm.datasets import schema
+from srwm.labeling.kinematic import rank_acc_by_type
 
 
 def _load(root: Path):
@@ -91,12 +92,17 @@ def summary(root: str | Path) -> str:
         lines.append(f"negatives {len(rows)}   (H {meta.get('chunk')}, J {meta.get('segments')} control steps; "
                      f"dropped for replay error > {meta.get('replay_tol')}: {sum(dropped.values())})")
         by = Counter(r["type"] for r in rows)
+        # the kinematic shortcut baseline (labeling.kinematic): near 0.5 = kinematics alone cannot tell the pair apart
+        sub = np.asarray(hf["action.substeps"], np.float64)
+        kin = rank_acc_by_type(rows, {e: sub[ep_idx == e].reshape(-1, sub.shape[-1]) for e in set(ep_idx.tolist())})
         for k in schema.NEGATIVE_TYPES:
             ex = [r for r in rows if r["type"] == k and r.get("executed")]
             diff = sum(1 for r in ex if r.get("same_outcome") is False)
             frac = f"{diff / len(ex):.2f}" if ex else "-"
+            ka = f"{kin[k][0]:.2f}" if k in kin else "-"
             lines.append(f"  {k:<24} {by.get(k, 0):5d}   outcome differs {diff}/{len(ex)} = {frac}   "
-                         f"same outcome as positive: {len(ex) - diff}   dropped {dropped.get(k, 0)}")
+                         f"same outcome as positive: {len(ex) - diff}   dropped {dropped.get(k, 0)}   "
+                         f"kinematic RankAcc {ka}")
     return "\n".join(lines)
 
 
