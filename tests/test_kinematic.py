@@ -23,3 +23,17 @@ def test_rank_acc_separates_a_seamed_shuffle_and_ties_a_same_motion_pair():
     out = rank_acc_by_type(rows, executed)
     assert out == {"segment_shuffle": (1.0, 1), "release_timing": (0.5, 1)}
     assert prefers_positive(shuffled, pos, np.zeros(7)) == 0.0
+
+
+def test_the_batched_scorer_agrees_with_the_pairwise_one():
+    import torch
+
+    from srwm.labeling.kinematic import prefers_positive_batch
+
+    rng = np.random.default_rng(0)
+    pos, negs, prev = rng.normal(size=(3, 16, 7)), rng.normal(size=(3, 4, 16, 7)), rng.normal(size=(3, 7))
+    negs[1, 2] = pos[1]  # a tie
+    got = prefers_positive_batch(torch.tensor(pos), torch.tensor(negs), torch.tensor(prev)).numpy()
+    want = [[prefers_positive(pos[b], negs[b, k], prev[b]) for k in range(4)] for b in range(3)]
+    np.testing.assert_array_equal(got, want)
+    assert got[1, 2] == 0.5

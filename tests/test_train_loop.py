@@ -69,6 +69,10 @@ def test_training_reduces_the_loss_and_writes_logs_curves_records(smoke_dataset,
     assert {"lewm", "role", "dyn", "contact", "predicate", "preserve", "phase", "fixture", "act", "shuf", "suffix"} <= set(rows[0])
     assert (run / "logs" / "train.csv").read_text().splitlines()[0].startswith("step,epoch,lr,total")
     assert "rank_acc" in (run / "logs" / "val.csv").read_text().splitlines()[0]
+    val = RunLog.rows(run / "logs" / "val.jsonl")[-1]  # per negative type: the model and the kinematic shortcut
+    assert val["n_pairs"] > 0 and val["rank_acc_by_type"]
+    assert set(val["rank_acc_by_type"]) == set(val["kinematic_rank_acc_by_type"])
+    assert all(0.0 <= x <= 1.0 for x in val["kinematic_rank_acc_by_type"].values())
     b = RunLog.rows(run / "logs" / "batches.jsonl")[0]
     assert len(b["pool"]) == 4 and set(b["pool"]) <= {"expert", "deviation", "repair"} and "source_episode" in b
     assert (run / "curves.png").stat().st_size > 1000

@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from srwm.datasets.schema import NEGATIVE_TYPES
 from srwm.datasets.window_meta import WindowError
 
 #: counterfactual outcome keys of every negative slot, (J,) or (J, L) each
@@ -88,7 +89,9 @@ def negative_slots(negs: dict, episode: int, frame: int, positive: bool, c: dict
     """
     n, J, L = cfg.num_negatives, cfg.num_segments, cfg.max_leaves
     acts = np.zeros((n, cfg.chunk_len, cfg.action_dim), np.float32)
-    lab = {"mask.negative": np.zeros(n, np.float32), "negative_executed": np.zeros(n, np.float32)}
+    # negative_type: index into schema.NEGATIVE_TYPES (-1: an empty slot or a type this schema does not name)
+    lab = {"mask.negative": np.zeros(n, np.float32), "negative_executed": np.zeros(n, np.float32),
+           "negative_type": np.full(n, -1, np.int64)}
     for k in NEG_SCALAR + NEG_LEAF:
         shape = (n, J, L) if k in NEG_LEAF else (n, J)
         lab[f"negative.{k}"] = np.zeros(shape, np.int64 if k == "phase" else np.float32)
@@ -98,6 +101,7 @@ def negative_slots(negs: dict, episode: int, frame: int, positive: bool, c: dict
         acts[s] = neg["actions"]
         lab["mask.negative"][s] = float(neg["rank"])
         lab["negative_executed"][s] = float(neg["executed"])
+        lab["negative_type"][s] = NEGATIVE_TYPES.index(neg["type"]) if neg.get("type") in NEGATIVE_TYPES else -1
         o = dict(neg["outcome"])
         for k, (v, m) in o.items():
             lab[f"negative.{k}"][s] = v

@@ -33,6 +33,17 @@ def prefers_positive(pos: np.ndarray, neg: np.ndarray, prev: np.ndarray, tol: fl
     return 1.0 if d > tol else 0.0 if d < -tol else 0.5
 
 
+def prefers_positive_batch(pos, negs, prev):
+    """Torch, batched: pos (B, H, A), negs (B, Nn, H, A), prev (B, A) -> (B, Nn) preferences 1 / 0.5 / 0."""
+    import torch
+
+    def tv(x, p):  # x (..., H, A), p (..., A)
+        return torch.cat([p[..., None, :], x], dim=-2).diff(dim=-2).abs().sum(dim=(-1, -2))
+
+    d = tv(negs, prev[:, None].expand(-1, negs.shape[1], -1)) - tv(pos, prev)[:, None]
+    return torch.where(d > 1e-6, 1.0, torch.where(d < -1e-6, 0.0, 0.5))
+
+
 def rank_acc_by_type(rows: list[dict], substeps_of: dict[int, np.ndarray], action_dim: int = 7) -> dict[str, tuple]:
     """negatives.parquet rows (type, episode_index, anchor_step, actions, positive_actions) and each
     dataset episode's executed actions (N, A) -> {type: (kinematic RankAcc, pairs)}; rows of a type
@@ -48,4 +59,4 @@ def rank_acc_by_type(rows: list[dict], substeps_of: dict[int, np.ndarray], actio
     return {k: (float(np.mean(v)), len(v)) for k, v in acc.items()}
 
 
-__all__ = ["total_variation", "prefers_positive", "rank_acc_by_type"]
+__all__ = ["total_variation", "prefers_positive", "prefers_positive_batch", "rank_acc_by_type"]

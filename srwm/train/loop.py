@@ -299,7 +299,8 @@ def train(cfg: TrainConfig, run_dir: str | Path, resume: bool = False, log=print
 
 def _val_line(v: dict) -> str:
     f = lambda x: "n/a" if x is None else f"{x:.3f}"  # noqa: E731
-    return (f"val step {v['step']}: rank_acc {f(v.get('rank_acc'))} shuffle_gap {f(v.get('shuffle_gap'))} "
+    return (f"val step {v['step']}: rank_acc {f(v.get('rank_acc'))} (kinematic {f(v.get('kinematic_rank_acc'))}) "
+            f"shuffle_gap {f(v.get('shuffle_gap'))} "
             f"binding {f(v.get('binding_acc'))} role_err {f(v.get('role_error'))} "
             f"rel_auroc {f(v.get('relation_auroc'))} phase_f1 {f(v.get('phase_macro_f1'))} "
             f"fm_err {f(v.get('fm_action_error'))} pairs {v.get('n_pairs')} "

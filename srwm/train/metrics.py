@@ -1,7 +1,9 @@
 """Validation metrics (appendix "Primary Metrics"), masked labels excluded before aggregation.
 
 * RankAcc = mean 1[S(A+) > S(A-)], ShuffleGap = mean S(A+) - S(A-) over registered pairs
-  (``mask.negative`` = 1: real negatives whose executed outcome differs from the positive);
+  (``mask.negative`` = 1: real negatives whose executed outcome differs from the positive); per
+  negative type too, beside the model-free kinematic scorer's RankAcc on the same pairs
+  (``labeling.kinematic``: 1 / 0.5 / 0 per pair; near 0.5 = the type needs more than kinematics);
 * binding accuracy: the role's most-attended patch (at t) lies inside the task-defined
   target / goal footprint (``target_patch`` / ``goal_patch`` > 0), over defined labels;
 * role error: mean Euclidean distance (normalised image coordinates) between the role's
@@ -28,6 +30,7 @@ import torch
 from einops import rearrange
 from scipy.stats import rankdata
 
+from srwm.datasets.schema import NEGATIVE_TYPES
 from srwm.model.config import PHASES
 
 
@@ -65,6 +68,8 @@ class MetricAccumulator:
     num_phases: int = len(PHASES)
     pos: list = field(default_factory=list)
     neg: list = field(default_factory=list)
+    pair_type: list = field(default_factory=list)  # per pair: index into schema.NEGATIVE_TYPES (-1 unknown)
+    pair_kin: list = field(default_factory=list)  # per pair: the kinematic scorer's 1 / 0.5 / 0
     bind_hits: list = field(default_factory=list)
     role_err: list = field(default_factory=list)
     rel_p: dict = field(default_factory=dict)
@@ -78,7 +83,8 @@ class MetricAccumulator:
 
     @torch.no_grad()
     def add(self, out: dict, labels: dict, fm_sample: torch.Tensor | None, fm_target: torch.Tensor | None,
-            episodes=(), terms: dict | None = None) -> None:
+            episodes=(), terms: dict | None = None, kinematic: torch.Tensor | None = None) -> None:
+        """kinematic: (B, Nn) the kinematic scorer's preference for the positive over each negative slot."""
         b = out["score_pos"].shape[0]
         self.n_windows += b
         self.episodes.update(episodes)
@@ -88,6 +94,9 @@ class MetricAccumulator:
             sp = out["score_pos"][:, None].expand_as(out["score_neg"])
             self.pos.append(sp[m].float().cpu())
             self.neg.append(out["score_neg"][m].float().cpu())
+            types = labels.get("negative_type")
+            self.pair_type.append((types[m] if types is not None else torch.full((int(m.sum()),), -1)).long().cpu())
+            self.pair_kin.append((kinematic[m] if kinematic is not None else torch.full((int(m.sum()),), float("nan"))).float().cpu())
         # binding and role error at t
         if self.role_names is not None and "role_patch_attention" in out:
             for r in ("target", "goal"):
@@ -131,8 +140,19 @@ class MetricAccumulator:
         per_head = {k: auroc(cat(self.rel_p[k]), cat(self.rel_y[k])) for k in self.rel_p}
         defined = [v for v in per_head.values() if v is not None]
         fm = cat(self.fm_err)
+        types, kin = cat(self.pair_type), cat(self.pair_kin)
+        by_type, kin_by_type = {}, {}
+        for i, name in enumerate(NEGATIVE_TYPES):
+            sel = types == i
+            if sel.any():
+                by_type[name] = float((pos[sel] > neg[sel]).mean())
+                k = kin[sel]
+                kin_by_type[name] = float(np.nanmean(k)) if np.isfinite(k).any() else None
         return {
             "rank_acc": float((pos > neg).mean()) if pos.size else None,
+            "rank_acc_by_type": by_type,
+            "kinematic_rank_acc": float(np.nanmean(kin)) if kin.size and np.isfinite(kin).any() else None,
+            "kinematic_rank_acc_by_type": kin_by_type,
             "shuffle_gap": float((pos - neg).mean()) if pos.size else None,
             "binding_acc": float(bind.mean()) if bind.size else None,
             "role_error": float(rerr.mean()) if rerr.size else None,

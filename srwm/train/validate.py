@@ -10,6 +10,7 @@ import dataclasses
 
 import torch
 
+from srwm.labeling.kinematic import prefers_positive_batch
 from srwm.model.flow_matching import default_seeds
 from srwm.model.losses import srwm_objective
 
@@ -65,8 +66,13 @@ def validate(model, loader, weights, device, autocast, seed: int = 0, max_window
             _, terms = srwm_objective(out, batch.labels, weights, getattr(model, "role_names", None))
             norm = model.normalize_actions
             eps = [f"{d}/{e}" for d, e in zip(batch.meta["dataset"], batch.meta["episode_index"])]
+            kin = None
+            if inputs.negative_actions is not None and inputs.past_actions is not None:
+                # the kinematic shortcut on the same pairs, in raw action units after the last executed action
+                kin = prefers_positive_batch(inputs.actions.float(), inputs.negative_actions.float(),
+                                             inputs.past_actions[:, -1, -1].float())
             acc.add(out, batch.labels, norm(sample.float()), norm(inputs.actions.float()), eps,
-                    {k: float(v) for k, v in terms.items()})
+                    {k: float(v) for k, v in terms.items()}, kinematic=kin)
             seen += b
     model.train(was_training)
     return acc.result()
