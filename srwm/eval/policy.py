@@ -73,11 +73,13 @@ def load_generator(path: str, device: str = "cpu") -> Generator:
     model = lp.model.to(device).eval()
     info = dict(lp.info or {})
     if not (info.get("checkpoint_sha256") or info.get("sha256")):
-        info["checkpoint_sha256"] = _file_sha256_of(path)
+        info["checkpoint_sha256"] = weights_sha256(path)
     return Generator(model, lp.config, lp.variant, lp.vocabulary, lp.norm_stats, info)
 
 
-def _file_sha256_of(path: str) -> str:
+def weights_sha256(path: str) -> str:
+    """sha256 of a checkpoint's weights: a `model.safetensors` file, or every one under a folder (one in a
+    `pretrained_model` dir: then the same hash the checkpoint's records carry)."""
     from pathlib import Path
 
     p = Path(path)
@@ -88,4 +90,4 @@ def _file_sha256_of(path: str) -> str:
     return h.hexdigest()
 
 
-__all__ = ["Generator", "random_generator", "load_generator"]
+__all__ = ["Generator", "random_generator", "load_generator", "weights_sha256"]

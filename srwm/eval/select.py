@@ -73,13 +73,13 @@ def select(cfg: RunConfig, out: Path, workers: int = 1, resume: bool = False) ->
     by_sha: dict[str, list] = {}
     for r in rows:
         by_sha.setdefault(r.checkpoint_sha256, []).append(r)
-    from srwm.train.checkpoint import sha256_file  # records name checkpoints by their weights' hash
+    from srwm.eval.policy import weights_sha256  # records name checkpoints by their weights' hash
 
     result = {}
     for name, (run, steps) in runs.items():
         cands = {}
         for s, verdict in steps.items():
-            sha = sha256_file(run / "checkpoints" / f"{s:06d}" / "pretrained_model" / "model.safetensors")
+            sha = weights_sha256(str(run / "checkpoints" / f"{s:06d}" / "pretrained_model"))
             mine = by_sha.get(sha, [])
             if not mine:
                 raise RunConfigError(f"{out}: no validation rollout of {name} step {s}")
