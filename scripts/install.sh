@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
-# Install srwm into .venv (Python 3.12) with its test extras. Safe to re-run: an
-# install whose inputs (pyproject.toml) have not changed is reused.
+# Install srwm into .venv (Python 3.12) with its test extras, and its LeRobot policy plugin
+# (lerobot_policy_srwm/). Safe to re-run: an install whose inputs (the two pyproject.toml files)
+# have not changed is reused.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -29,8 +30,8 @@ if ! ldconfig -p 2>/dev/null | grep -q libavcodec; then
 fi
 
 stamp=.venv/.srwm-install-stamp
-want=$(sha256sum pyproject.toml | cut -c1-16)
-if [ -f "$stamp" ] && [ "$(cat "$stamp")" = "$want" ] && .venv/bin/python -c 'import srwm, lerobot, libero, torch' 2>/dev/null; then
+want=$(cat pyproject.toml lerobot_policy_srwm/pyproject.toml | sha256sum | cut -c1-16)
+if [ -f "$stamp" ] && [ "$(cat "$stamp")" = "$want" ] && .venv/bin/python -c 'import srwm, lerobot, libero, torch, lerobot_policy_srwm' 2>/dev/null; then
   echo "install.sh: .venv is complete (pyproject unchanged)"
   exit 0
 fi
@@ -42,5 +43,7 @@ fi
 .venv/bin/python -m pip install -q --upgrade pip
 echo "install.sh: installing srwm and its dependencies into .venv (a few minutes on a fresh machine)"
 .venv/bin/python -m pip install -q -e '.[test]'
+# the LeRobot policy plugin (lerobot-eval / lerobot-train find it by its name, lerobot_policy_*)
+.venv/bin/python -m pip install -q -e ./lerobot_policy_srwm
 echo "$want" > "$stamp"
 echo "install.sh: done"
