@@ -127,6 +127,16 @@ def test_processors_use_the_checkpoint_stats(ckpt):
     assert np.allclose(post(pol._normalise_actions(raw)).numpy(), raw, atol=1e-6)
 
 
+def test_export_writes_the_processor_files(ckpt, capsys):
+    from lerobot_policy_srwm.export import main
+    from lerobot_policy_srwm.processor_srwm import processor_files
+
+    assert main([str(ckpt)]) == 0
+    assert all(f.is_file() for f in processor_files(ckpt))
+    assert json.loads(processor_files(ckpt)[0].read_text())["steps"][-1]["registry_name"] == "normalizer_processor"
+    assert main([str(ckpt.parent / "nowhere")]) == 2
+
+
 def evaluator_chunk(pol, obs, rule_name, K):
     """The chunk srwm-eval's rollout would execute at replan 0 of init 0, env seed 0: the same History,
     model_inputs, ReplanModel, rules.decide and safety layer, on the same frame."""

@@ -14,7 +14,8 @@ from pathlib import Path
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="srwm-lerobot-export", description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(prog="srwm-lerobot-export",
+                                 description="Write LeRobot's processor files beside srwm checkpoints (pretrained_model folders).")
     ap.add_argument("paths", nargs="+", help="pretrained_model folders (config.json + model.safetensors)")
     args = ap.parse_args(argv)
     from .processor_srwm import write_processors
