@@ -137,9 +137,9 @@ def test_export_writes_the_processor_files(ckpt, capsys):
     assert main([str(ckpt.parent / "nowhere")]) == 2
 
 
-def evaluator_chunk(pol, obs, rule_name, K):
+def evaluator_chunk(pol, obs, rule_name, K, eta=float("-inf"), max_calls=0, calls=None, fallback="safe_stop"):
     """The chunk srwm-eval's rollout would execute at replan 0 of init 0, env seed 0: the same History,
-    model_inputs, ReplanModel, rules.decide and safety layer, on the same frame."""
+    model_inputs, ReplanModel (first pass, resample / repair calls), rules.decide and safety layer, on the same frame."""
     from srwm.eval.observe import History, Observation, model_inputs
     from srwm.eval.rollout import ReplanModel, RolloutSettings
     from srwm.eval.rules import Candidate, Rule, decide, first_pass, noise_seed, rule_rng
@@ -153,12 +153,25 @@ def evaluator_chunk(pol, obs, rule_name, K):
     h.add_obs(Observation(0, img, obs["observation.state"][0].numpy()))
     window, past = h.window(0)
     inputs = model_inputs(window, past, obs["task"][0], gen.vocabulary, cfg, 1)
-    st = RolloutSettings(K=K, prefix_steps=8, step_limit=280)
+    rm = ReplanModel(gen, RolloutSettings(K=K, prefix_steps=8, step_limit=280))
     ks = first_pass(rule, K, rule_rng(0, 0, 0, 0, rule.name if rule.stream is None else f"fixed{rule.stream}"))
-    enc, cands, sel, _ = ReplanModel(gen, st).first(inputs, [noise_seed(0, 0, 0, 0, 0, k) for k in ks])
-    first = [Candidate(i, float(sel.scores[0, i]), int(sel.violation_segment[0, i]), f"k{k}") for i, k in enumerate(ks)]
-    dec = decide(rule, first, cfg.num_segments, float("-inf"), K)
-    return SafetyLayer(-np.ones(7), np.ones(7)).filter(cands[0, dec.chosen.handle].numpy()[:8], 0)
+    enc, cands, sel, _ = rm.first(inputs, [noise_seed(0, 0, 0, 0, 0, k) for k in ks])
+    first = [Candidate(("first", i), float(sel.scores[0, i]), int(sel.violation_segment[0, i]), f"k{k}")
+             for i, k in enumerate(ks)]
+    store = {("first", i): cands[0, i] for i in range(len(ks))}
+
+    def regen(kind, anchor, jstar, i):
+        chunk, s2, _ = rm.regenerate(enc, kind, store[anchor.handle], jstar, noise_seed(0, 0, 0, 0, 0, K + i))
+        store[(kind, i)] = chunk
+        return Candidate((kind, i), float(s2.scores[0, 0]), int(s2.violation_segment[0, 0]), f"{kind}{i}")
+
+    dec = decide(rule, first, cfg.num_segments, eta, max(max_calls or K, len(ks)), regen)
+    if calls is not None:
+        calls += [dec.calls, None if dec.chosen is None else dec.chosen.origin]
+    safety = SafetyLayer(-np.ones(7), np.ones(7), fallback)
+    if dec.chosen is None:
+        return safety.on_rejected(0, 8, cands[0, 0].numpy())
+    return safety.filter(store[dec.chosen.handle].numpy()[:8], 0)
 
 
 @pytest.mark.parametrize("rule,K", [("candidate0", 1), ("selector", 4)])
@@ -181,6 +194,25 @@ def test_chunk_equals_the_evaluators(ckpt, rule, K):
     pol.reset()
     pol.select_action(pre(obs))
     assert pol._envs[0].init_index == 1 and pol._envs[0].replan == 1
+
+
+@pytest.mark.parametrize("rule,fallback,origin", [("full_resampling", "safe_stop", "full0"),
+                                                   ("suffix_repair", "prior", None)])
+def test_repair_rules_equal_the_evaluators(ckpt, rule, fallback, origin):
+    """Resampling / suffix repair with a budget of K + 2 calls: on this frame both first-pass candidates predict a
+    violation, full resampling accepts its first fresh chunk, suffix repair spends the budget and falls back to
+    the prior (candidate 0); the plugin executes what srwm-eval's decide and safety layer give."""
+    cfg, pol = load(ckpt)
+    obs = fake_obs(1)
+    calls = []
+    want = evaluator_chunk(pol, obs, rule, 2, max_calls=4, calls=calls, fallback=fallback)
+    assert calls == [1 + 2 if origin else 4, origin]
+    assert np.abs(want[:, :6]).max() > 1e-3  # a real chunk, not the safe stop
+    cfg, pol = load(ckpt, rule=rule, K=2, max_calls=4, fallback=fallback)
+    pre, post = processors(cfg, ckpt)
+    pol.reset()
+    got = np.concatenate([post(pol.select_action(pre(obs))).numpy() for _ in range(8)])
+    assert np.abs(got - want).max() < 1e-4
 
 
 def test_predict_action_chunk_and_forward(ckpt):
