@@ -180,9 +180,9 @@ class SrwmPolicy(PreTrainedPolicy):
     # ------------------------------------------------------------------------------------ loading
     @classmethod
     def from_pretrained(cls, pretrained_name_or_path, *, config: SrwmConfig | None = None, **kwargs) -> "SrwmPolicy":
-        """A local srwm ``pretrained_model`` folder (or a run dir: its selected / last checkpoint) through
-        ``srwm.eval.policy.load_generator``; writes LeRobot's processor files beside ``config.json`` when
-        they are missing (``processor_srwm.write_processors``)."""
+        """A local srwm ``pretrained_model`` folder (what ``--policy.path`` names) through
+        ``srwm.eval.policy.load_generator``; writes LeRobot's processor files beside its ``config.json`` when
+        they are missing (``processor_srwm.write_processors``), as ``make_pre_post_processors`` reads them next."""
         from lerobot.configs.policies import PreTrainedConfig
 
         from srwm.eval.policy import load_generator
@@ -232,7 +232,6 @@ class SrwmPolicy(PreTrainedPolicy):
     @torch.no_grad()
     def select_action(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
         """(B, 7) normalised actions: the queued prefix of each env's last decision, replanning when it is spent."""
-        self.eval()
         envs = self._observe(batch)
         if not envs[0].queue:
             self._decide(envs)
