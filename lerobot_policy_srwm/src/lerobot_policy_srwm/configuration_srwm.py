@@ -76,11 +76,11 @@ class SrwmConfig(PreTrainedConfig):
             raise ValueError(f"policy.rule {self.rule!r} is not one of {list(RULES)}")
         if self.format != "srwm-checkpoint-1":
             raise ValueError(f"config.json format {self.format!r}: this plugin reads 'srwm-checkpoint-1'")
-        if not self.input_features:
+        if not self.input_features and self.model_config:  # a checkpoint's; a fresh policy takes the dataset's / env's
             size = int((self.model_config.get("backbone") or {}).get("image_size", 128))
             self.input_features = {k: PolicyFeature(FeatureType.VISUAL, (3, size, size)) for k in CAMERA_KEYS}
             self.input_features[STATE_KEY] = PolicyFeature(FeatureType.STATE, (int(self.model_config.get("state_dim", 8)),))
-        if not self.output_features:
+        if not self.output_features and self.model_config:
             self.output_features = {ACTION_KEY: PolicyFeature(FeatureType.ACTION, (int(self.model_config.get("action_dim", 7)),))}
 
     # ---- time layout (the model config's; srwm.model.config) ----
