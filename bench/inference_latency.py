@@ -27,7 +27,7 @@ import torch
 
 from srwm.model.config import get_config
 from srwm.model.factory import build_model
-from srwm.model.inputs import random_inputs
+from srwm.inputs import random_inputs
 
 TARGETS = MappingProxyType({"generate": 1.1, "score": 1.6})
 CPU_TOTAL_MS = 50.0

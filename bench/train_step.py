@@ -6,7 +6,7 @@
     python bench/train_step.py --config paper --device cuda   # where a GPU is present
     python bench/train_step.py --batch 32 --repeats 5 --record outputs/costs/train.cost.parquet
 
-``--record PATH`` (a ``*.cost.parquet``) writes one ``srwm.eval.records.TrainCostRecord`` per variant
+``--record PATH`` (a ``*.cost.parquet``) writes one ``srwm.records.outcomes.TrainCostRecord`` per variant
 and repeat, run id ``cost-<variant>`` as Table 7's spec (``data_manifests/tables/table7.toml``)
 names them: params, peak training memory (GB), step time (ms: this thread's CPU time on a 1-thread
 CPU run, else wall), batch, hardware, precision. An existing file at PATH is merged into, not
@@ -87,7 +87,7 @@ def child(args) -> dict:
     torch.set_num_threads(args.threads)
     from srwm.model.config import get_config
     from srwm.model.factory import build_model
-    from srwm.model.inputs import random_inputs
+    from srwm.inputs import random_inputs
     from srwm.model.losses import srwm_objective
     from srwm.train.config import TrainConfig
     from srwm.train.loop import make_optimizer
@@ -154,7 +154,7 @@ def write_record(path: str, runs: dict, args, clock: str) -> None:
     import dataclasses
     from pathlib import Path
 
-    from srwm.eval.records import TrainCostRecord, read_costs, write_costs
+    from srwm.records.outcomes import TrainCostRecord, read_costs, write_costs
 
     hw = hardware(args.device, args.threads)
     precision = "bf16" if args.device.startswith("cuda") else "fp32"

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from srwm.eval import records as R
+from srwm.records import outcomes as R
 from srwm.eval.parallel import MCAP_NAME, RunDirError, calibrate, evaluate
 from srwm.eval.protocol import load_calibration, load_run_config
 from srwm.eval.rules import Rule, oracle_at_k
@@ -145,7 +145,7 @@ def _rule_of(p: Path):
 
 
 def load_policy_sha(path):
-    from srwm.train.checkpoint import load_policy
+    from srwm.model.pretrained import load_policy
 
     return load_policy(path).info["checkpoint_sha256"]
 
@@ -155,7 +155,7 @@ def test_only_cameras_state_and_instruction_reach_the_model(checkpoint, envs):
     from srwm.eval.policy import load_generator
     from srwm.eval.rollout import RolloutSettings, TaskEnv, run_rollout
     from srwm.labeling.sim.env import set_state
-    from srwm.model.inputs import prepare_images
+    from srwm.inputs import prepare_images
 
     gen = load_generator(str(checkpoint))
     key = ("libero_spatial", 0, 64, ("agentview", "robot0_eye_in_hand"), True, "none", 0.3)

@@ -6,7 +6,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from srwm.eval import records as R
+from srwm.records import outcomes as R
 from srwm.eval.diagnostics import effective_count
 from srwm.eval.protocol import RunConfigError, load_calibration, load_run_config
 from srwm.eval.rules import (Candidate, Rule, best_fixed_from_validation, decide, eta_from_validation,

@@ -46,7 +46,7 @@ def train_run(train_smoke, tmp_path_factory):
 
 def test_select_ranks_every_kept_eligible_checkpoint_by_validation_success(train_run, tmp_path):
     from srwm.cli.eval import main
-    from srwm.train.checkpoint import load_policy
+    from srwm.model.pretrained import load_policy
 
     kept = sorted(p.name for p in (train_run / "checkpoints").iterdir() if p.name.isdigit())
     assert kept == ["000002", "000004"]  # keep_every kept step 2 although keep_last is 1

@@ -111,7 +111,7 @@ def test_the_evaluators_first_chunk_is_the_checkpoints_chunk_on_that_window(smok
 
 
 def test_replay_of_the_smoke_episode_succeeds_through_srwm_eval(smoke_dataset, episode0, tmp_path):
-    from srwm.eval import records as R
+    from srwm.records import outcomes as R
     from srwm.eval.parallel import evaluate
     from srwm.eval.protocol import load_run_config
 

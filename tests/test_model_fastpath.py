@@ -23,7 +23,7 @@ from srwm.model.config import cpu_config, paper_config
 from srwm.model.dynamics import GatedStateDynamics
 from srwm.model.entities import GEOM_PER_VIEW, EntityIteration, SoftEntities
 from srwm.model.factory import build_model
-from srwm.model.inputs import random_inputs
+from srwm.inputs import random_inputs
 from srwm.model.losses import srwm_objective
 from srwm.model.roles import RoleBinder
 from srwm.train.config import TrainConfig

@@ -8,8 +8,8 @@ import torch
 
 from srwm.model.config import cpu_config
 from srwm.model.factory import build_model
-from srwm.model.inputs import random_inputs
-from srwm.model.instruction import InstructionVocabulary
+from srwm.inputs import random_inputs
+from srwm.inputs import InstructionVocabulary
 from srwm.model.selector import StageAwareSelector, predictive_uncertainty
 
 torch.set_num_threads(1)

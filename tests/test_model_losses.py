@@ -147,18 +147,6 @@ def test_lewm_loss():
     torch.testing.assert_close(v, F.mse_loss(pred[:, :2], lat[:, 1:3]))
 
 
-def test_boxes_to_patch_distribution():
-    boxes = torch.tensor([[[0.0, 0.0, 0.5, 0.5], [0.4, 0.4, 0.41, 0.41]]])
-    d = L.boxes_to_patch_distribution(boxes, torch.tensor([[True, True]]), grid=4)
-    assert d.shape == (1, 32)
-    torch.testing.assert_close(d.sum(-1), torch.ones(1))
-    view0 = d[0, :16].view(4, 4)
-    assert torch.all(view0[:2, :2] > 0) and view0[2:].sum() == 0
-    assert (d[0, 16:] > 0).sum() == 1  # tiny box -> its centre patch
-    none = L.boxes_to_patch_distribution(boxes, torch.tensor([[False, False]]), grid=4)
-    assert none.sum() == 0
-
-
 def test_table4_weight_switches():
     w = L.table4_weights("no_semantic_heads")
     assert w.contact == w.predicate == w.preserve == w.phase == w.fixture == 0 and w.act == 1

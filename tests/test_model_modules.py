@@ -12,7 +12,8 @@ from srwm.model.dynamics import ActionEncoder, GatedStateDynamics
 from srwm.model.entities import GEOM_PER_VIEW, PatchTokenAugmenter, SoftEntities, SoftEntityEncoder
 from srwm.model.flow_matching import FlowMatchingHead, candidate_noise
 from srwm.model.heads import SemanticHeads
-from srwm.model.instruction import InstructionEncoder, InstructionVocabulary
+from srwm.inputs import InstructionVocabulary
+from srwm.model.instruction import InstructionEncoder
 from srwm.model.roles import RoleBinder
 from srwm.model.selector import StageAwareSelector, earliest_violation, predictive_uncertainty
 

@@ -8,7 +8,7 @@ import torch
 from srwm.model.config import ModelConfig, cpu_config, get_config
 from srwm.model.factory import VARIANTS, build_model
 from srwm.model.flow_matching import default_seeds
-from srwm.model.inputs import ModelInputs, random_inputs
+from srwm.inputs import ModelInputs, random_inputs
 from srwm.model.losses import TERMS, LossWeights, srwm_objective
 
 torch.set_num_threads(1)

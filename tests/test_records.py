@@ -1,4 +1,4 @@
-"""The shared record schema (srwm/eval/records.py): round trips, atomic writes, validation errors naming file/field."""
+"""The shared record schema (srwm/records/outcomes.py): round trips, atomic writes, validation errors naming file/field."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from srwm.eval import records as R
+from srwm.records import outcomes as R
 
 
 def _rollout(**kw) -> R.RolloutRecord:

@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 
 from srwm.cli.tables import main as tables_main
-from srwm.eval import records as R
+from srwm.records import outcomes as R
 from srwm.eval.tables import build_table, check, load_store, table1_for_runs, to_markdown, write_outputs
 from srwm.eval.tables.specs import default_spec_dir, load_table_spec, table_spec_from_dict
 

@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 from srwm.cli.tables import main as tables_main
-from srwm.eval import records as R
+from srwm.records import outcomes as R
 from srwm.eval.tables import TableRefused, build_table, check, load_store, table1_for_runs, to_markdown
 from srwm.eval.tables.specs import SpecError, table_spec_from_dict
 from test_tables import LEWM, SHORT, SRWM, SUITES, UNITS, _costs, _table7, _validation, table1_dict, write_run

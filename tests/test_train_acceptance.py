@@ -10,8 +10,9 @@ import torch
 
 from srwm.model.config import cpu_config
 from srwm.model.factory import build_model
-from srwm.model.instruction import InstructionVocabulary
-from srwm.train import checkpoint as ck
+from srwm.inputs import InstructionVocabulary
+from srwm.model.pretrained import load_policy
+from srwm.records import checkpoint as ck
 from srwm.train.acceptance import Acceptance
 from srwm.train.config import AcceptanceConfig
 from srwm.train.metrics import MetricAccumulator, auroc, macro_f1
@@ -63,7 +64,7 @@ def test_selection_is_what_load_policy_loads_and_thresholds_cannot_change(tmp_pa
     acc.judge(1, _m(0.1, 0.7))
     acc.judge(2, _m(0.0, 0.9))
     acc.write(tmp_path)
-    pol = ck.load_policy(tmp_path)
+    pol = load_policy(tmp_path)
     assert pol.info["selection"]["how"] == "selected" and pol.info["selection"]["step"] == 1
     assert pol.info["selection"]["split"] == "val" and pol.info["step"] == 1
     assert json.loads((tmp_path / "acceptance.json").read_text())["verdicts"][1]["eligible"] is False

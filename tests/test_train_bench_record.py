@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from srwm.eval.records import TrainCostRecord, read_costs, write_costs
+from srwm.records.outcomes import TrainCostRecord, read_costs, write_costs
 
 spec = importlib.util.spec_from_file_location("train_step_bench", Path(__file__).parents[1] / "bench" / "train_step.py")
 bench = importlib.util.module_from_spec(spec)

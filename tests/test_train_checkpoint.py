@@ -9,9 +9,11 @@ import torch
 
 from srwm.model.config import cpu_config
 from srwm.model.factory import build_model
-from srwm.model.inputs import random_inputs
-from srwm.model.instruction import InstructionVocabulary
-from srwm.train import checkpoint as ck
+from srwm.inputs import random_inputs
+from srwm.inputs import InstructionVocabulary
+from srwm.confio import sha256_file
+from srwm.model.pretrained import load_policy
+from srwm.records import checkpoint as ck
 
 torch.set_num_threads(1)
 
@@ -22,8 +24,9 @@ VOCAB = InstructionVocabulary.from_instructions(["put the bowl on the plate", "o
 PREDICT = """
 import sys, torch
 torch.set_num_threads(1)
-from srwm.train.checkpoint import load_policy
-from srwm.model.inputs import random_inputs
+from srwm.confio import sha256_file
+from srwm.model.pretrained import load_policy
+from srwm.inputs import random_inputs
 pol = load_policy(sys.argv[1])
 inp = random_inputs(pol.config, 2, seed=4, training=False)
 out = pol.model.decide(inp, 3, seeds=torch.tensor([[1, 2, 3], [4, 5, 6]]))
@@ -84,7 +87,7 @@ def test_checkpoint_layout_no_pickles_and_exact_training_state(tmp_path):
 def test_a_checkpoint_loads_and_predicts_identically_in_a_fresh_process(tmp_path):
     model, opt, sched = _trained_model()
     ck.save_checkpoint(tmp_path / "run", 3, model, "srwm", VOCAB, STATS, {}, opt, sched)
-    pol = ck.load_policy(tmp_path / "run")  # run dir without a selection: the last checkpoint
+    pol = load_policy(tmp_path / "run")  # run dir without a selection: the last checkpoint
     assert pol.info["selection"]["how"] == "last" and pol.norm_stats == STATS
     torch.testing.assert_close(pol.model.action_std, torch.full((7,), 0.5))
     model.eval()
@@ -96,7 +99,7 @@ def test_a_checkpoint_loads_and_predicts_identically_in_a_fresh_process(tmp_path
                         str(out_file)], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
     variant, sha, how = r.stdout.split()
-    assert variant == "srwm" and how == "given" and sha == ck.sha256_file(
+    assert variant == "srwm" and how == "given" and sha == sha256_file(
         tmp_path / "run" / "checkpoints" / "000003" / "pretrained_model" / "model.safetensors")
     got = torch.load(out_file)
     assert torch.equal(got["chunk"], ref["chunk"]) and torch.equal(got["scores"], ref["selection"].scores)
@@ -106,7 +109,7 @@ def test_load_policy_errors_name_the_file(tmp_path):
     import pytest
 
     with pytest.raises(ck.CheckpointError, match=str(tmp_path)):
-        ck.load_policy(tmp_path)
+        load_policy(tmp_path)
     model, _, _ = _trained_model()
     pm = tmp_path / "pm"
     ck.save_pretrained(pm, model, "srwm", VOCAB, STATS)
@@ -114,4 +117,4 @@ def test_load_policy_errors_name_the_file(tmp_path):
     cfg["variant"] = "lewm_fm"
     (pm / "config.json").write_text(json.dumps(cfg))
     with pytest.raises(ck.CheckpointError, match="model.safetensors"):
-        ck.load_policy(pm)
+        load_policy(pm)

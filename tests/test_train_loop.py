@@ -14,7 +14,7 @@ from srwm.datasets.windows import TrainingWindows, WindowConfig, collate_windows
 from srwm.model.config import get_config
 from srwm.model.factory import build_model
 from srwm.model.losses import srwm_objective
-from srwm.train.checkpoint import load_policy
+from srwm.model.pretrained import load_policy
 from srwm.train.config import TrainConfig
 from srwm.train.logs import RunLog
 from srwm.train.loop import train
@@ -76,7 +76,7 @@ def test_training_reduces_the_loss_and_writes_logs_curves_records(smoke_dataset,
     b = RunLog.rows(run / "logs" / "batches.jsonl")[0]
     assert len(b["pool"]) == 4 and set(b["pool"]) <= {"expert", "deviation", "repair"} and "source_episode" in b
     assert (run / "curves.png").stat().st_size > 1000
-    from srwm.eval.records import read_validation
+    from srwm.records.outcomes import read_validation
 
     val = read_validation(run / "validation.validation.parquet")
     assert val[-1].step == STEPS and val[-1].split == "train" and val[-1].n_windows == 8

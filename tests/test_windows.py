@@ -15,7 +15,7 @@ from srwm.datasets.windows import (
     TrainingWindows, WindowConfig, WindowError, collate_windows, split_episodes,
 )
 from srwm.model.config import cpu_config, paper_config
-from srwm.model.inputs import CAMERA_KEYS, prepare_images
+from srwm.inputs import CAMERA_KEYS, prepare_images
 
 
 # ------------------------------------------------------------------------------------------ pure logic

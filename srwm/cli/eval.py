@@ -50,7 +50,7 @@ def main(argv=None) -> int:
         argv.insert(0, "run")  # `srwm-eval RUN.toml`: the run command, as before subcommands
     args = _parser().parse_args(argv)
     from srwm.eval.protocol import RunConfigError, load_run_config
-    from srwm.eval.records import RecordError
+    from srwm.records.outcomes import RecordError
 
     try:
         if args.command == "label":
@@ -88,7 +88,7 @@ def main(argv=None) -> int:
 
 
 def _success_table(out: Path) -> str:
-    from srwm.eval.records import read_rollouts, ROLLOUTS_SUFFIX
+    from srwm.records.outcomes import read_rollouts, ROLLOUTS_SUFFIX
     from srwm.eval.rules import oracle_at_k
 
     rows = read_rollouts(sorted((out / "rollouts").glob(f"*{ROLLOUTS_SUFFIX}")))

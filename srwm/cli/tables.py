@@ -12,7 +12,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from srwm.eval.records import RecordError
+from srwm.records.outcomes import RecordError
 from srwm.eval.tables import (FORMATS, SpecError, TableRefused, build_table, check, default_spec_dir, load_store,
                               load_table_spec, table1_spec_from_manifests, to_markdown, write_outputs)
 

@@ -66,7 +66,7 @@ def main(argv=None) -> int:
         print(f"srwm-train: {e}", file=sys.stderr)
         return 1
     from srwm.datasets.windows import WindowError
-    from srwm.train.checkpoint import CheckpointError
+    from srwm.records.checkpoint import CheckpointError
     from srwm.train.loop import NonFiniteLoss, train
 
     try:

@@ -3,7 +3,7 @@
     frames = open_frame_cache(ds, camera_keys, size, cache_dir)   # (N, V, 3, size, size) uint8
 
 Videos are decoded once per episode and camera (LeRobot's own decoder), resized with
-`srwm.model.inputs.prepare_images` -- the one resize the closed-loop evaluator uses too --
+`srwm.inputs.prepare_images` -- the one resize the closed-loop evaluator uses too --
 and written to `<cache_dir>/frames_<size>px_<key>.npy`, where the key fingerprints the
 dataset files the frames come from. Rows follow the dataset's global frame `index`.
 A training window then reads its frames with plain array indexing: no decode, no resize.
@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from srwm.model.inputs import prepare_images
+from srwm.inputs import prepare_images
 
 
 class FrameCacheError(RuntimeError):

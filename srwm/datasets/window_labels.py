@@ -22,6 +22,28 @@ NEG_SCALAR = ("contact", "grasp", "conjunction", "phase", "phase_valid")
 NEG_LEAF = ("predicate", "establish", "preserve", "fixture_state", "fixture_joint")
 
 
+def boxes_to_patch_distribution(boxes: torch.Tensor, valid: torch.Tensor, grid: int) -> torch.Tensor:
+    """Image-space boxes per view -> a footprint distribution over all views' patches.
+
+    boxes: (B, V, 4) normalised (x0, y0, x1, y1); valid: (B, V) bool -> (B, V*P), rows sum
+    to 1 over valid views (all zero when no view is valid). A box smaller than a patch
+    falls back to the patch containing its centre.
+    """
+    c = (torch.arange(grid, device=boxes.device, dtype=boxes.dtype) + 0.5) / grid
+    yy, xx = torch.meshgrid(c, c, indexing="ij")
+    xx, yy = xx.flatten(), yy.flatten()
+    x0, y0, x1, y1 = (boxes[..., i : i + 1] for i in range(4))
+    inside = (xx >= x0) & (xx <= x1) & (yy >= y0) & (yy <= y1)  # (B, V, P)
+    cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
+    ix = (cx * grid).long().clamp(0, grid - 1)
+    iy = (cy * grid).long().clamp(0, grid - 1)
+    centre = torch.zeros_like(inside).scatter_(-1, iy * grid + ix, True)
+    inside = torch.where(inside.any(-1, keepdim=True), inside, centre) & valid[..., None].bool()
+    w = inside.float()
+    w = w.flatten(-2)  # (B, V*P)
+    return w / w.sum(-1, keepdim=True).clamp_min(1.0)
+
+
 def aggregate_segments(v: np.ndarray, m: np.ndarray, rule: str) -> tuple[np.ndarray, np.ndarray]:
     """Frame labels (J, sf, ...) of each segment's frames -> segment labels (J, ...) and masks (rules: `srwm.datasets.windows`).
 

@@ -45,16 +45,15 @@ from srwm.datasets.frame_cache import open_frame_cache
 # boundary labels and negatives, metadata / splits / statistics: their own modules, re-exported
 # here (every importer reads them from `srwm.datasets.windows`)
 from srwm.datasets.window_labels import (  # noqa: F401
-    NEG_LEAF, NEG_SCALAR, _positive_frames, aggregate_segments, boundary_labels, negative_slots, read_negatives,
+    NEG_LEAF, NEG_SCALAR, _positive_frames, aggregate_segments, boundary_labels, boxes_to_patch_distribution,
+    negative_slots, read_negatives,
 )
 from srwm.datasets.window_meta import (  # noqa: F401
     LEAF_LABELS, SCALAR_LABELS, WindowError, _ranges, aggregate_norm_stats, check_time_base, episode_stats,
     read_columns, read_meta, recorded_time_base, split_episodes,
 )
 from srwm.labeling.sim.env import NOOP_ACTION
-from srwm.model.inputs import CAMERA_KEYS, ModelInputs
-from srwm.model.instruction import InstructionVocabulary, split_words
-from srwm.model.losses import boxes_to_patch_distribution
+from srwm.inputs import CAMERA_KEYS, InstructionVocabulary, ModelInputs, split_words
 
 log = logging.getLogger(__name__)
 

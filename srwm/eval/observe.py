@@ -142,7 +142,7 @@ def model_inputs(obs: list[Observation], past_actions: np.ndarray, instruction: 
     BDDL goal, like the instruction (the training windows pass the same), not simulator state."""
     import torch
 
-    from srwm.model.inputs import ModelInputs, prepare_images
+    from srwm.inputs import ModelInputs, prepare_images
 
     size = config.backbone.image_size
     images = prepare_images(np.stack([o.images for o in obs]), size)[None]

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from srwm.eval import records as R
+from srwm.records import outcomes as R
 from srwm.eval.protocol import Calibration, GeneratorCalibration, RunConfig, load_calibration, write_calibration
 from srwm.eval.rules import Rule, best_fixed_from_validation, eta_from_validation
 from srwm.eval.runner import (LOGS_SUBDIR, RUNS_SUBDIR, Job, derived_records, plan_jobs, run_group,

@@ -58,16 +58,20 @@ def random_generator(variant: str = "srwm", config: str = "cpu", seed: int = 0) 
 def load_generator(path: str, device: str = "cpu") -> Generator:
     """A run config's checkpoint path -> Generator (see module docstring)."""
     if path.startswith("replay:"):
-        from srwm.eval.replay import replay_generator
+        from srwm.datasets.windows import libero_vocabulary
+        from srwm.eval.replay import open_replay
 
-        return replay_generator(path.split(":", 1)[1])
+        model, cfg, size, tag = open_replay(path.split(":", 1)[1])
+        return Generator(model, cfg, "replay", libero_vocabulary(), None,
+                         {"checkpoint_sha256": tag, "selection": {"split": None}, "source": tag, "image_size": size},
+                         replay=model)
     if path.startswith("random:"):
         parts = path.split(":")[1:]
         variant = parts[0] if parts and parts[0] else "srwm"
         config = parts[1] if len(parts) > 1 else "cpu"
         seed = int(parts[2]) if len(parts) > 2 else 0
         return random_generator(variant, config, seed)
-    from srwm.train.checkpoint import load_policy  # contract 3
+    from srwm.model.pretrained import load_policy  # contract 3
 
     lp = load_policy(path)
     model = lp.model.to(device).eval()

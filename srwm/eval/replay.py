@@ -129,11 +129,10 @@ class ReplayModel:
         return sel, heads, None
 
 
-def replay_generator(root: str):
-    """`replay:<dataset dir>` -> a Generator whose model replays the dataset (see module docstring)."""
+def open_replay(root: str) -> tuple[ReplayModel, object, int, str]:
+    """`replay:<dataset dir>` -> (the model that replays it, a `cpu` config carrying the dataset's H and J,
+    the stored image size to render at, the records' tag); ``eval.policy`` wraps them in a Generator."""
     from srwm.datasets.window_meta import read_meta, recorded_time_base
-    from srwm.datasets.windows import libero_vocabulary
-    from srwm.eval.policy import Generator
     from srwm.model.config import cpu_config
 
     path = Path(root)
@@ -141,14 +140,10 @@ def replay_generator(root: str):
         raise ReplayError(f"replay:{root}: not a built dataset (no meta/)")
     meta = read_meta(path)
     H, J, _ = recorded_time_base(path, meta["srwm"])
-    size = int(meta["info"]["features"]["observation.images.image"]["shape"][1])  # render as it was stored
     cfg = cpu_config()  # only its observation settings are read (image size, history, tokens)
     cfg.chunk_len, cfg.num_segments = H, J
-    model = ReplayModel(path, H, J)
-    tag = f"replay:{path.resolve()}"
-    return Generator(model, cfg, "replay", libero_vocabulary(), None,
-                     {"checkpoint_sha256": tag, "selection": {"split": None}, "source": tag, "image_size": size},
-                     replay=model)
+    size = int(meta["info"]["features"]["observation.images.image"]["shape"][1])  # render as it was stored
+    return ReplayModel(path, H, J), cfg, size, f"replay:{path.resolve()}"
 
 
-__all__ = ["ReplayModel", "ReplayEpisode", "ReplayError", "read_episodes", "replay_generator"]
+__all__ = ["ReplayModel", "ReplayEpisode", "ReplayError", "read_episodes", "open_replay"]

@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from srwm.atomic import atomic_path
-from srwm.eval import records as R
+from srwm.records import outcomes as R
 from srwm.eval.protocol import RunConfig, load_calibration
 from srwm.eval.rules import REPLAN_RULES, Rule, expand_rules
 

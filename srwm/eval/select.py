@@ -26,7 +26,7 @@ import math
 from pathlib import Path
 
 from srwm.atomic import atomic_write_text
-from srwm.eval import records as R
+from srwm.records import outcomes as R
 from srwm.eval.protocol import CheckpointEntry, RunConfig, RunConfigError
 
 SELECTED_BY = "closed_loop_validation"

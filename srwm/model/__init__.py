@@ -7,7 +7,7 @@ flow-matching action head, stage-aware selector, and the baselines (paper §4, a
 
 from .config import PHASES, ROLES, ModelConfig, cpu_config, get_config, paper_config
 from .factory import VARIANTS, build_model
-from .inputs import ModelInputs, random_inputs
+from srwm.inputs import ModelInputs, random_inputs
 from .world_model import Encoding, WorldModel
 
 __all__ = [

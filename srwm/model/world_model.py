@@ -35,7 +35,7 @@ from .config import ModelConfig
 from .entities import PatchTokenAugmenter, SoftEntityEncoder
 from .flow_matching import FlowMatchingHead, default_seeds
 from .heads import SemanticHeads
-from .inputs import ModelInputs
+from srwm.inputs import ModelInputs
 from .instruction import InstructionEncoder
 from .selector import StageAwareSelector
 

@@ -1,5 +1,4 @@
-"""srwm-train: the training loop (Accelerate), checkpoints (LeRobot layout), validation metrics, acceptance.
+"""srwm-train: the training loop (Accelerate), validation metrics, acceptance (checkpoint files: srwm.records).
 
-    from srwm.train.checkpoint import load_policy     # what srwm-eval loads
     from srwm.train.loop import train                 # what srwm-train runs
 """

@@ -19,7 +19,7 @@ import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from .checkpoint import SELECTION_NAME
+from srwm.records.checkpoint import SELECTION_NAME
 from .config import AcceptanceConfig, with_defaults
 
 from srwm.atomic import atomic_write_text

@@ -3,7 +3,7 @@
     RUN/logs/train.jsonl        one row per logged step: step, epoch, lr, total, every loss term, seconds
     RUN/logs/train.csv          the same rows, fixed columns (the first row's)
     RUN/logs/batches.jsonl      per optimiser step: pools, dataset, episode, frame, source episode of every row
-    RUN/logs/val.jsonl          validation metrics (also RUN/validation.validation.parquet via srwm.eval.records)
+    RUN/logs/val.jsonl          validation metrics (also RUN/validation.validation.parquet via srwm.records.outcomes)
     RUN/logs/val.csv            their scalar fields, fixed columns
     RUN/curves.png              training terms and validation metrics against the step
 

@@ -20,14 +20,16 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import torch
+from safetensors.torch import load_file
 from tqdm import tqdm
 
 from srwm.atomic import atomic_write_text
+from srwm.confio import sha256_file
 from srwm.model.config import get_config
 from srwm.model.factory import build_model
 from srwm.model.losses import srwm_objective
+from srwm.records import checkpoint as ck
 
-from . import checkpoint as ck
 from .acceptance import Acceptance
 from .config import TrainConfig, with_defaults
 from .data import RunData, data_manifest_hashes, load_data
@@ -156,7 +158,7 @@ def train(cfg: TrainConfig, run_dir: str | Path, resume: bool = False, log=print
     last = run_dir / ck.CHECKPOINTS / "last"
     if resume and last.exists():
         last_ckpt = last.resolve()
-        sd = ck.load_file(str(last_ckpt / ck.PRETRAINED / ck.WEIGHTS_NAME))
+        sd = load_file(str(last_ckpt / ck.PRETRAINED / ck.WEIGHTS_NAME))
         model.load_state_dict(sd)
         st = ck.load_training_state(last_ckpt, opt, sched)
         data.sampler.load_state_dict(st["sampler"])
@@ -202,7 +204,7 @@ def train(cfg: TrainConfig, run_dir: str | Path, resume: bool = False, log=print
             accept.write(run_dir)
             last_val.update(eligible=verdict.eligible, reasons=verdict.reasons)
             sel = accept.selected()
-            write_validation_row(run_dir, cfg, step, epoch, m, ck.sha256_file(ckpt / ck.PRETRAINED / ck.WEIGHTS_NAME),
+            write_validation_row(run_dir, cfg, step, epoch, m, sha256_file(ckpt / ck.PRETRAINED / ck.WEIGHTS_NAME),
                                  None if sel is None else sel.step)
             tp = time.monotonic()
             if tp - last_plot[0] >= cfg.plot_every_s:

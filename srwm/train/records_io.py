@@ -1,4 +1,4 @@
-"""Validation rows through the shared record schema (``srwm.eval.records``, contract 4).
+"""Validation rows through the shared record schema (``srwm.records.outcomes``, contract 4).
 
 ``RUN/validation.validation.parquet`` holds one row per validated checkpoint; the
 ``selected`` flag marks the row of the checkpoint acceptance currently selects, so
@@ -10,7 +10,7 @@ from __future__ import annotations
 import dataclasses
 from pathlib import Path
 
-from srwm.eval.records import ValidationRecord, read_validation, write_validation
+from srwm.records.outcomes import ValidationRecord, read_validation, write_validation
 
 from .config import TrainConfig
 

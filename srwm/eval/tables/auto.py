@@ -10,7 +10,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Iterable
 
-from srwm.eval import records as R
+from srwm.records import outcomes as R
 from srwm.eval.tables.specs import ORACLE, TableSpec, table_spec_from_dict
 
 GENERATORS = {"srwm": "SR-WM role-conditioned FM", "lewm_fm": "LeWM latent + FM",

@@ -7,7 +7,7 @@ from itertools import combinations
 
 import numpy as np
 
-from srwm.eval import records as R
+from srwm.records import outcomes as R
 from srwm.eval.tables.cells import PARTIAL_OK, Cell, Problem, check_runs, rollout_cell, select_rows
 from srwm.eval.tables.specs import ColumnSpec, RowSpec, TableSpec
 from srwm.eval.tables.stats import Paired, mean_std, paired_comparison, wilson

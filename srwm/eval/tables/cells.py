@@ -23,7 +23,7 @@ from typing import Any
 
 import pandas as pd
 
-from srwm.eval import records as R
+from srwm.records import outcomes as R
 from srwm.eval.tables.specs import ORACLE, Selection
 from srwm.eval.tables.store import RecordStore
 

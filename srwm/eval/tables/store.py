@@ -10,7 +10,7 @@ from typing import Iterable
 
 import pandas as pd
 
-from srwm.eval import records as R
+from srwm.records import outcomes as R
 
 
 @dataclass

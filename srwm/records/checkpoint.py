@@ -20,18 +20,13 @@ import json
 import os
 import random
 import shutil
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import torch
 from safetensors.torch import load_file, save_file
 
-from srwm.confio import sha256_file
-from srwm.model.config import ModelConfig
-from srwm.model.factory import build_model
-from srwm.model.instruction import InstructionVocabulary
-from srwm.model.world_model import WorldModel
+from srwm.inputs import InstructionVocabulary
 
 CHECKPOINTS = "checkpoints"
 PRETRAINED = "pretrained_model"
@@ -44,16 +39,6 @@ FORMAT = "srwm-checkpoint-1"
 
 class CheckpointError(ValueError):
     pass
-
-
-@dataclass
-class LoadedPolicy:
-    model: WorldModel  # eval mode, on the requested device, norm stats loaded
-    config: ModelConfig
-    variant: str
-    vocabulary: InstructionVocabulary
-    norm_stats: dict
-    info: dict = field(default_factory=dict)  # sha256, data_manifest_hashes, selection, step, path
 
 
 def step_dir(run_dir: Path, step: int) -> Path:
@@ -119,9 +104,10 @@ def set_rng_state(tensors: dict[str, torch.Tensor], meta: dict) -> None:
 
 
 # ------------------------------------------------------------------------------------ save
-def save_pretrained(out_dir: Path, model: WorldModel, variant: str, vocabulary: InstructionVocabulary,
+def save_pretrained(out_dir: Path, model, variant: str, vocabulary: InstructionVocabulary,
                     norm_stats: dict, extra: dict | None = None) -> None:
-    """``config.json`` + ``model.safetensors`` (float32 tensors, buffers included) into ``out_dir``."""
+    """``config.json`` + ``model.safetensors`` of ``model`` (a ``model.world_model.WorldModel``; float32
+    tensors, buffers included) into ``out_dir``."""
     out_dir.mkdir(parents=True, exist_ok=True)
     vocabulary.check_fits(model.config.instruction)
     sd = {k: v.detach().float().cpu().contiguous() if v.is_floating_point() else v.detach().cpu().contiguous()
@@ -139,7 +125,7 @@ def save_pretrained(out_dir: Path, model: WorldModel, variant: str, vocabulary: 
     _write_json(out_dir / CONFIG_NAME, cfg)
 
 
-def save_checkpoint(run_dir: Path, step: int, model: WorldModel, variant: str, vocabulary: InstructionVocabulary,
+def save_checkpoint(run_dir: Path, step: int, model, variant: str, vocabulary: InstructionVocabulary,
                     norm_stats: dict, extra: dict, optimizer=None, scheduler=None, sampler_state: dict | None = None,
                     training: dict | None = None) -> Path:
     """Write checkpoint ``step`` atomically, point ``last`` at it; returns its directory."""
@@ -224,8 +210,9 @@ def resolve_pretrained(path: str | Path) -> tuple[Path, dict]:
     raise CheckpointError(f"{path}: neither a run dir with checkpoints nor a pretrained_model dir")
 
 
-def load_policy(path: str | Path, device: str | torch.device = "cpu") -> LoadedPolicy:
-    """Load a policy for evaluation: model (eval mode) + config, variant, vocabulary, norm stats, info."""
+def read_pretrained(path: str | Path) -> tuple[Path, dict, dict]:
+    """A checkpoint path (as ``resolve_pretrained`` takes) -> (pretrained_model dir, its validated
+    ``config.json``, selection info). Building the model from it is ``model.pretrained.load_policy``."""
     pdir, selection = resolve_pretrained(path)
     cfg_path = pdir / CONFIG_NAME
     try:
@@ -237,31 +224,4 @@ def load_policy(path: str | Path, device: str | torch.device = "cpu") -> LoadedP
     for key in ("model_config", "variant", "vocabulary", "norm_stats"):
         if key not in meta:
             raise CheckpointError(f"{cfg_path}: missing {key!r}")
-    config = ModelConfig.from_dict(meta["model_config"])
-    model = build_model(config, meta["variant"])
-    weights = pdir / WEIGHTS_NAME
-    sd = load_file(str(weights))
-    try:
-        missing, unexpected = model.load_state_dict(sd, strict=False)
-    except RuntimeError as e:
-        raise CheckpointError(f"{weights}: does not match the {meta['variant']} model of {cfg_path}: {e}") from None
-    if missing or unexpected:
-        raise CheckpointError(f"{weights}: does not match the {meta['variant']} model "
-                              f"(missing {missing[:5]}, unexpected {unexpected[:5]})")
-    vocab = InstructionVocabulary(tuple(meta["vocabulary"]))
-    try:
-        vocab.check_fits(config.instruction)
-    except ValueError as e:
-        raise CheckpointError(f"{cfg_path}: {e}") from None
-    model.to(device).eval()
-    info = {
-        "path": str(pdir),
-        "checkpoint_sha256": sha256_file(weights),
-        "data_manifest_hashes": meta.get("data_manifest_hashes", {}),
-        "selection": selection,
-        "step": meta.get("step"),
-        "train_config_sha256": meta.get("train_config_sha256"),
-    }
-    return LoadedPolicy(model, config, meta["variant"], vocab, meta["norm_stats"], info)
-
-
+    return pdir, meta, selection

@@ -1,12 +1,18 @@
-"""The model's input batch: a dataclass of tensors, built from LeRobot-style feature dicts.
+"""The model's input contract, below both `datasets` (which builds it from stored frames) and `model`
+(which reads it): the camera keys, the one image resize, instruction words -> ids, the ``ModelInputs`` batch.
 
-Time layout (see ``config``): T history frames ending at the current frame t,
+Time layout (see ``model.config``): T history frames ending at the current frame t,
 spaced one action segment apart; the chunk A_t = (a_t .. a_{t+H-1}); J future
 frames at the segment boundaries t + segment_len * j, j = 1..J.
+
+Instructions: no hub download. The vocabulary is built from the instruction strings of the
+tasks being trained on (e.g. every LIBERO task's ``language``) and saved with the checkpoint
+as a plain word list (why no bundled sentence encoder: ``model/instruction.py``).
 """
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass, fields, replace
 
 import cv2
@@ -14,6 +20,48 @@ import numpy as np
 import torch
 
 CAMERA_KEYS = ("observation.images.image", "observation.images.image2")
+
+PAD, UNK, CLS = "<pad>", "<unk>", "<cls>"
+SPECIALS = (PAD, UNK, CLS)
+_WORD = re.compile(r"[a-z0-9]+")
+
+
+def split_words(text: str) -> list[str]:
+    """Lower-case alphanumeric words: 'Put the bowl on the plate.' -> ['put', 'the', 'bowl', 'on', 'the', 'plate']."""
+    return _WORD.findall(text.lower().replace("_", " "))
+
+
+@dataclass(frozen=True)
+class InstructionVocabulary:
+    """Word list; id 0 = pad, 1 = unknown, 2 = CLS (always first token, so no sequence is empty)."""
+
+    words: tuple[str, ...]
+
+    @classmethod
+    def from_instructions(cls, instructions) -> "InstructionVocabulary":
+        seen = sorted({w for text in instructions for w in split_words(text)})
+        return cls(SPECIALS + tuple(seen))
+
+    def __len__(self) -> int:
+        return len(self.words)
+
+    def check_fits(self, cfg) -> None:
+        """Raise when this vocabulary has more words than the model's embedding table
+        (``cfg``: a ``model.config.InstructionConfig``)."""
+        if len(self.words) > cfg.vocab_size:
+            raise ValueError(
+                f"instruction vocabulary has {len(self.words)} words > config.instruction.vocab_size={cfg.vocab_size}"
+            )
+
+    def encode(self, texts, max_tokens: int, device=None) -> tuple[torch.Tensor, torch.Tensor]:
+        """list[str] -> ids (B, L) int64 and mask (B, L) bool (True = real token)."""
+        index = {w: i for i, w in enumerate(self.words)}
+        ids = torch.zeros(len(texts), max_tokens, dtype=torch.long)
+        for b, text in enumerate(texts):
+            toks = [2] + [index.get(w, 1) for w in split_words(text)]
+            toks = toks[:max_tokens]
+            ids[b, : len(toks)] = torch.tensor(toks)
+        return ids.to(device), (ids != 0).to(device)
 
 
 def prepare_images(frames: np.ndarray, size: int) -> torch.Tensor:
