@@ -2,13 +2,15 @@
 
 Data manifests (`datasets.manifest`), eval run configs (`eval.protocol`), table specs and train
 configs all read a TOML file whose errors must name the file, the table and the key, and all hash
-input files for provenance. Like `vocab`, this module sits below every stage and imports none.
+input files and their own config (``config_hash``) for provenance. Like `vocab`, this module sits
+below every stage and imports none.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import hashlib
+import json
 import tomllib
 import types
 import typing
@@ -32,19 +34,33 @@ def build_dataclass(cls, data, where: str, file: str, error: type[Exception],
     optionals, bool/int/float/str checked). Unknown, missing or mistyped keys raise `error` naming
     `file`, the table `[where]` and the key. `internal` fields are never read from the file; keys
     of the `top` table are named bare (`seed`), nested ones dotted (`episodes.max_steps`)."""
-    if not isinstance(data, dict):
-        raise error(f"{file}: [{where}] must be a table, got {type(data).__name__}")
     hints = typing.get_type_hints(cls)
-    names = {f.name for f in dataclasses.fields(cls) if f.name not in internal}
-    unknown = sorted(set(data) - names)
-    if unknown:
-        raise error(f"{file}: unknown key {unknown[0]!r} in [{where}] (allowed: {', '.join(sorted(names))})")
+    check_keys(data, {f.name for f in dataclasses.fields(cls) if f.name not in internal}, where, file, error)
     kw = {k: _convert(hints[k], v, k if where == top else f"{where}.{k}", file, error) for k, v in data.items()}
     missing = [f.name for f in dataclasses.fields(cls) if f.name not in kw and f.name not in internal
                and f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING]
     if missing:
         raise error(f"{file}: missing required key {missing[0]!r} in [{where}]")
     return cls(**kw)
+
+
+def check_keys(data, allowed, where: str, file: str, error: type[Exception] = ValueError) -> None:
+    """Raise `error` naming `file`, the table `[where]` and the key when `data` is not a table or holds a
+    key outside `allowed`: the one unknown-key message of every config (manifests, run, train, model,
+    table specs)."""
+    if not isinstance(data, dict):
+        raise error(f"{file}: [{where}] must be a table, got {type(data).__name__}")
+    unknown = sorted(set(data) - set(allowed))
+    if unknown:
+        raise error(f"{file}: unknown key {unknown[0]!r} in [{where}] (allowed: {', '.join(sorted(allowed))})")
+
+
+def config_hash(d: dict, compact: bool = False) -> str:
+    """Hex sha256 of a config's JSON with sorted keys: the one config hash. ``compact`` (no spaces after
+    separators) is the encoding data manifests and expert configs were registered with, the default the
+    one of run and train configs; each keeps its own so that every registered hash stays valid."""
+    sep = (",", ":") if compact else (", ", ": ")
+    return hashlib.sha256(json.dumps(d, sort_keys=True, separators=sep).encode()).hexdigest()
 
 
 def _convert(tp, v, where: str, file: str, error):
@@ -78,4 +94,4 @@ def sha256_file(path: str | Path) -> str:
     return h.hexdigest()
 
 
-__all__ = ["read_toml", "build_dataclass", "sha256_file"]
+__all__ = ["read_toml", "build_dataclass", "check_keys", "config_hash", "sha256_file"]

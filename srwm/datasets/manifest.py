@@ -9,12 +9,10 @@ default. `Manifest.hash()` is the sha256 of the canonical JSON of the parsed val
 from __future__ import annotations
 
 import dataclasses
-import hashlib
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from srwm.confio import build_dataclass, read_toml
+from srwm.confio import build_dataclass, config_hash, read_toml
 from srwm.datasets.schema import CAMERA_KEYS, CONTROL_HZ, NEGATIVE_TYPES, SCHEMA_VERSION, SOURCES
 
 
@@ -139,11 +137,8 @@ class Manifest:
             return p
         return str(Path(self.root) / p)
 
-    def canonical_json(self) -> str:
-        return json.dumps(self.to_dict(), sort_keys=True, separators=(",", ":"))
-
     def hash(self) -> str:
-        return hashlib.sha256(self.canonical_json().encode()).hexdigest()
+        return config_hash(self.to_dict(), compact=True)
 
     @property
     def require_success(self) -> bool:

@@ -17,14 +17,13 @@ LIBERO env uses 280 for libero_spatial. Which one a run used is in every record.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from srwm.atomic import atomic_write_text
-from srwm.confio import build_dataclass, read_toml
-from srwm.eval.records import MASK_CONDITIONS, RULES  # the record schema names the rules
+from srwm.confio import build_dataclass, config_hash, read_toml
+from srwm.records.outcomes import MASK_CONDITIONS, RULES  # the record schema names the rules
 
 #: control steps after the wait steps (OpenVLA / openpi LIBERO evaluation)
 STEP_LIMITS = {"libero_spatial": 220, "libero_object": 280, "libero_goal": 300, "libero_10": 520, "libero_90": 400}
@@ -145,7 +144,7 @@ class RunConfig:
         return d
 
     def hash(self) -> str:
-        return hashlib.sha256(json.dumps(self.to_dict(), sort_keys=True).encode()).hexdigest()
+        return config_hash(self.to_dict())
 
     def protocol_note(self) -> str:
         return (f"{self.suite}: step limit {self.step_limit} control steps at 20 Hz after "

@@ -17,6 +17,7 @@ import dataclasses
 from types import MappingProxyType
 from dataclasses import dataclass, field
 
+from srwm.confio import check_keys
 from srwm.vocab import PHASES, ROLES  # noqa: F401  (re-exported: the head sizes read them)
 
 
@@ -156,7 +157,10 @@ class ModelConfig:
         return dataclasses.asdict(self)
 
     @classmethod
-    def from_dict(cls, d: dict) -> "ModelConfig":
+    def from_dict(cls, d: dict, file: str = "<model config>") -> "ModelConfig":
+        """A saved ``to_dict()`` (a checkpoint's ``model_config``) -> ModelConfig; an unknown key raises
+        ValueError naming ``file`` and the table (keys a config lacks take today's defaults)."""
+        check_keys(d, {f.name for f in dataclasses.fields(cls)}, "model_config", file)
         d = dict(d)
         subs = {
             "backbone": BackboneConfig,
@@ -168,6 +172,7 @@ class ModelConfig:
         }
         for k, c in subs.items():
             if k in d and isinstance(d[k], dict):
+                check_keys(d[k], {f.name for f in dataclasses.fields(c)}, f"model_config.{k}", file)
                 d[k] = c(**d[k])
         return cls(**d)
 

@@ -9,13 +9,11 @@ resumed run refuses a config whose acceptance block differs.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
-import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from srwm.confio import read_toml
+from srwm.confio import check_keys, config_hash, read_toml
 from srwm.model.factory import VARIANTS
 from srwm.model.losses import TABLE4_VARIANTS, LossWeights
 
@@ -52,7 +50,7 @@ class AcceptanceConfig:
         return dataclasses.asdict(self)
 
     def sha256(self) -> str:
-        return hashlib.sha256(json.dumps(self.to_dict(), sort_keys=True).encode()).hexdigest()
+        return config_hash(self.to_dict())
 
 
 @dataclass
@@ -152,15 +150,15 @@ class TrainConfig:
         return self.lr_floor + (1.0 - self.lr_floor) * 0.5 * (1.0 + math.cos(math.pi * p))
 
     @classmethod
-    def from_dict(cls, d: dict) -> "TrainConfig":
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = set(d) - known
-        if unknown:
-            raise ValueError(f"unknown train config field(s) {sorted(unknown)}; known: {sorted(known)}")
+    def from_dict(cls, d: dict, file: str = "<train config>") -> "TrainConfig":
+        check_keys(d, {f.name for f in dataclasses.fields(cls)}, "train", file)
+        for key, sub in (("acceptance", AcceptanceConfig), ("loss_weights", LossWeights)):
+            if isinstance(d.get(key), dict):
+                check_keys(d[key], {f.name for f in dataclasses.fields(sub)}, key, file)
         return cls(**d)
 
     def sha256(self) -> str:
-        return hashlib.sha256(json.dumps(self.to_dict(), sort_keys=True).encode()).hexdigest()
+        return config_hash(self.to_dict())
 
 
 def with_defaults(saved: dict, defaults: dict) -> dict:
@@ -181,6 +179,6 @@ def load_train_config(path: str | Path, **overrides) -> TrainConfig:
     d = read_toml(path, "train config")
     d.update({k: v for k, v in overrides.items() if v is not None})
     try:
-        return TrainConfig.from_dict(d)
+        return TrainConfig.from_dict(d, str(path))
     except (TypeError, ValueError) as e:
-        raise ValueError(f"{path}: {e}") from None
+        raise ValueError(e if str(e).startswith(str(path)) else f"{path}: {e}") from None

@@ -18,8 +18,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from srwm.confio import read_toml
-from srwm.eval.records import MASK_CONDITIONS, RULES
+from srwm.confio import check_keys, read_toml
+from srwm.records.outcomes import MASK_CONDITIONS, RULES
 
 ORACLE = "oracle"  # derived rule: max over fixed streams k < K per unit
 KINDS = ("success", "metrics", "cost", "ksweep")
@@ -30,6 +30,13 @@ COST_METRICS = ("params_total", "params_trainable", "peak_train_memory_gb", "tra
 KSWEEP_METRICS = ("selected", "oracle", "regret", "effective")
 _SELECT_FIELDS = ("variant", "rule", "candidate_id", "mask_condition", "K", "suite", "tasks", "inits", "seeds",
                   "split", "pick", "oracle_K")
+
+
+_TABLE_KEYS = ("kind", "table", "title", "caption", "label_headers", "columns", "rows", "comparisons", "compare",
+               "average", "ladder", "repeats", "bootstrap_resamples", "random_seed", *_SELECT_FIELDS)
+_COLUMN_KEYS = ("id", "label", "source", "metric", "fmt", "scale", "lower_is_better", *_SELECT_FIELDS)
+_ROW_KEYS = ("id", "label", "group", "run", "runs", *_SELECT_FIELDS)
+_COMPARISON_KEYS = ("a", "b", "axis")
 
 
 class SpecError(ValueError):
@@ -186,6 +193,10 @@ def table_spec_from_dict(data: dict, path: Path | str = "<dict>") -> TableSpec:
             raise SpecError(f"{path}: {where}{key}: missing")
         return d[key]
 
+    check_keys(data, _TABLE_KEYS, "table", str(path), SpecError)
+    for key, allowed in (("columns", _COLUMN_KEYS), ("rows", _ROW_KEYS), ("comparisons", _COMPARISON_KEYS)):
+        for i, entry in enumerate(data.get(key, [])):
+            check_keys(entry, allowed, f"{key}[{i}]", str(path), SpecError)
     kind = need("kind")
     if kind not in KINDS:
         raise SpecError(f"{path}: kind: {kind!r} is not one of {', '.join(KINDS)}")

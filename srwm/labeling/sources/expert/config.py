@@ -6,9 +6,9 @@ dataset build records it so that two builds with different experts are told apar
 
 from __future__ import annotations
 
-import hashlib
-import json
 from dataclasses import asdict, dataclass, fields
+
+from srwm.confio import config_hash
 
 POS_SCALE = 0.05  # metres per unit action (OSC_POSE output_max)
 ROT_SCALE = 0.5  # radians per unit action
@@ -125,9 +125,6 @@ class ExpertConfig:
             out[k] = int(v) if typ == "int" else float(v)
         return cls(**out)
 
-    def canonical_json(self) -> str:
-        return json.dumps(self.to_dict(), sort_keys=True, separators=(",", ":"))
-
     def hash(self) -> str:
         """sha256 (hex) of the canonical JSON: the expert's provenance."""
-        return hashlib.sha256(self.canonical_json().encode()).hexdigest()
+        return config_hash(self.to_dict(), compact=True)
