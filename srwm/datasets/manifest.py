@@ -73,6 +73,9 @@ class NegativeConfig:
     segments: int = 4  # J: segment boundaries at which outcomes are recorded
     types: tuple[str, ...] = NEGATIVE_TYPES
     execute: bool = True  # simulate each negative from the stored state
+    #: no kinematic seam (labeling/negatives.py): steps no larger than the positive's, total variation
+    #: matched to the positive's; False in builds registered before it (left out of their hash)
+    match_kinematics: bool = False
 
 
 @dataclass(frozen=True)
@@ -129,6 +132,8 @@ class Manifest:
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
         d.pop("path"), d.pop("root")
+        if not d["negatives"]["match_kinematics"]:  # manifests from before the option hash as they did
+            d["negatives"].pop("match_kinematics")
         return d
 
     def resolve(self, p: str | None) -> str | None:

@@ -10,6 +10,15 @@ kinematics alone, and a ranking figure on that type says nothing about a world m
 
 A pair counts 1 when the positive scores higher, 0.5 on a tie, 0 when the negative does;
 RankAcc is the mean over pairs, the same convention as the model's validation RankAcc.
+
+``match_kinematics`` takes that cue away from a constructed negative before it is executed: it follows
+the negative from the executed past with no step larger than the positive's largest (so the first
+action is continuous and a seam becomes a short ramp), then brings its total variation to the positive's
+(times a small random factor, so that neither is systematically the smoother) along a one-parameter
+path: toward the straight ramp between its ends to smooth it, or adding the positive's own step-to-step
+jitter to roughen it. Only the arm dimensions move; the gripper command is kept as constructed (its
+timing is what some types change). The negative is executed after this, so its stored outcome is the
+outcome of the chunk the model is trained on.
 """
 
 from __future__ import annotations
@@ -44,6 +53,84 @@ def prefers_positive_batch(pos, negs, prev):
     return torch.where(d > 1e-6, 1.0, torch.where(d < -1e-6, 0.0, 0.5))
 
 
+ARM = slice(0, 6)  # the OSC pose deltas; index 6 is the gripper
+
+
+def _ramp(start: np.ndarray, end: np.ndarray, n: int) -> np.ndarray:
+    """n steps from just after ``start`` to ``end``: (n, D), linear."""
+    w = (np.arange(1, n + 1) / n)[:, None]
+    return start[None] * (1 - w) + end[None] * w
+
+
+def _rate_limit(x: np.ndarray, prev: np.ndarray, limit: np.ndarray) -> np.ndarray:
+    """Arm chunk x (H, D) followed from ``prev`` (D,) with no step larger than ``limit`` (D,): a seam
+    becomes a ramp that catches up with x over as many steps as it needs."""
+    y = np.empty_like(x)
+    last = prev
+    for i in range(len(x)):
+        last = last + np.clip(x[i] - last, -limit, limit)
+        y[i] = last
+    return y
+
+
+def match_kinematics(neg: np.ndarray, pos: np.ndarray, prev: np.ndarray, rng: np.random.Generator,
+                     spread: float = 0.1, iters: int = 40) -> tuple[np.ndarray, dict]:
+    """A constructed negative chunk (H, A) made kinematically like its positive (H, A), both following the
+    last executed action ``prev`` (A,) -> (the negative, {tv_pos, tv_before, tv_after, target, how, t}).
+
+    Target: total_variation(out, prev) = total_variation(pos, prev) * exp(spread * N(0, 1)). ``how`` is
+    "smooth" (t in [0, 1] toward the ramp), "roughen" (t >= 0 times the positive's jitter), or
+    "unreachable" (the gripper's own changes already exceed the target: the negative is left smoothest).
+    """
+    neg = np.asarray(neg, np.float64).copy()
+    pos = np.asarray(pos, np.float64)
+    prev = np.asarray(prev, np.float64)
+    tv_pos, tv_before = total_variation(pos, prev), total_variation(neg, prev)
+    target = tv_pos * float(np.exp(spread * rng.standard_normal()))
+    arm_pos = np.concatenate([prev[None, ARM], pos[:, ARM]])
+    limit = np.abs(np.diff(arm_pos, axis=0)).max(axis=0)
+    arm = _rate_limit(neg[:, ARM], prev[ARM], limit)
+    ramp = _ramp(prev[ARM], arm[-1], len(arm))
+    # the positive's own step-to-step jitter: its deviation from a 3-step moving average (edges kept)
+    kernel = np.ones(3) / 3
+    smooth_pos = np.stack([np.convolve(np.pad(pos[:, d], 1, mode="edge"), kernel, "valid") for d in range(6)], 1)
+    jitter = pos[:, ARM] - smooth_pos
+    if not np.abs(jitter).sum() > 1e-9:  # a perfectly smooth positive: alternate by its largest step instead
+        jitter = np.outer((-1.0) ** np.arange(len(pos)), limit / 2)
+    jitter[0] = 0.0  # the first action stays continuous with the executed past
+
+    def with_arm(a):
+        out = neg.copy()
+        out[:, ARM] = a
+        return out
+
+    def tv(a):
+        return total_variation(with_arm(a), prev)
+
+    if tv(arm) >= target:
+        how, lo, hi = "smooth", 0.0, 1.0  # tv(ramp + t (arm - ramp)) rises with t
+        if tv(ramp) > target:
+            out, how, t = with_arm(ramp), "unreachable", 0.0
+        else:
+            for _ in range(iters):
+                t = (lo + hi) / 2
+                lo, hi = (t, hi) if tv(ramp + t * (arm - ramp)) < target else (lo, t)
+            t = (lo + hi) / 2
+            out = with_arm(ramp + t * (arm - ramp))
+    else:
+        how, lo, hi = "roughen", 0.0, 1.0
+        while tv(arm + hi * jitter) < target and hi < 1e3:
+            hi *= 2
+        for _ in range(iters):
+            t = (lo + hi) / 2
+            lo, hi = (t, hi) if tv(arm + t * jitter) < target else (lo, t)
+        t = (lo + hi) / 2
+        out = with_arm(arm + t * jitter)
+    info = {"tv_pos": tv_pos, "tv_before": tv_before, "tv_after": total_variation(out, prev),
+            "target": target, "how": how, "t": float(t)}
+    return out, info
+
+
 def rank_acc_by_type(rows: list[dict], substeps_of: dict[int, np.ndarray], action_dim: int = 7) -> dict[str, tuple]:
     """negatives.parquet rows (type, episode_index, anchor_step, actions, positive_actions) and each
     dataset episode's executed actions (N, A) -> {type: (kinematic RankAcc, pairs)}; rows of a type
@@ -59,4 +146,4 @@ def rank_acc_by_type(rows: list[dict], substeps_of: dict[int, np.ndarray], actio
     return {k: (float(np.mean(v)), len(v)) for k, v in acc.items()}
 
 
-__all__ = ["total_variation", "prefers_positive", "prefers_positive_batch", "rank_acc_by_type"]
+__all__ = ["total_variation", "prefers_positive", "prefers_positive_batch", "match_kinematics", "rank_acc_by_type"]

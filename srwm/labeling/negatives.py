@@ -16,6 +16,13 @@ chunk / segments`; anchors are frame-aligned):
     release_timing           the gripper-open onset inside the chunk moved by delta steps,
                              |delta| >= one segment so a boundary sees the change
 
+With ``[negatives] match_kinematics`` (off in builds registered before it), no type keeps the kinematic
+seam a model-free scorer reads (``srwm.labeling.kinematic``): segment_shuffle reorders the arm's
+segments and keeps the gripper command at its own time (a shuffled gripper adds switches no expert
+makes); cross_trajectory takes the most different candidate whose ends can be joined; every negative
+then follows the executed past with no step larger than the positive's largest (a seam becomes a
+short ramp), and has its total variation brought to the positive's (``match_kinematics``, its figures in params["kinematics"]).
+
 Negatives keep the positive's units (raw LIBERO OSC deltas). Each negative and its
 positive are *executed* from the stored state at the anchor in the episode's own scene
 and controller state (`srwm.labeling.sim.scene`); a positive whose re-execution misses
@@ -49,8 +56,9 @@ from pathlib import Path
 import numpy as np
 
 from srwm.atomic import atomic_path
-from srwm.labeling.sim.env import unwrap_env
 from srwm.labeling.events import EpisodeSignals, label_episode
+from srwm.labeling.kinematic import match_kinematics
+from srwm.labeling.sim.env import NOOP_ACTION, unwrap_env
 from srwm.labeling.sim.scene import REPLAY_TOL, restore_state, set_model_scene
 from srwm.labeling.sim.signals import SignalReader
 from srwm.labeling.taskspec import TaskSpec
@@ -113,9 +121,23 @@ def _onset_anchor(acts, closing: bool, H: int, stride: int, rng, offset: int | N
     return _event_anchor(_onsets(acts, closing=closing), len(acts), H, stride, rng, offset)
 
 
-def _perturb(kind: str, ep: dict, others: list[dict], a: int, H: int, J: int, stride: int, rng):
+def _perturb(kind: str, ep: dict, others: list[dict], a: int, H: int, J: int, stride: int, rng, fit=None):
     """-> (anchor, negative actions (H, 7), params) or None when this episode admits none.
-    `a` is the fallback anchor of types that do not need their event."""
+    `a` is the fallback anchor of types that do not need their event. ``fit(anchor, chunk) -> (chunk,
+    info)`` (``[negatives] match_kinematics``) makes each negative kinematically like its positive; its
+    info goes into params["kinematics"]."""
+    got = _construct(kind, ep, others, a, H, J, stride, rng, fit)
+    if got is None or fit is None:
+        return got
+    a, neg, params = got
+    if kind == "segment_shuffle":  # the arm's segments reordered, the gripper at its own time
+        neg[:, GRIP] = ep["actions"][a:a + H, GRIP]
+    neg, info = fit(a, neg)
+    return a, neg, {**params, "kinematics": info}
+
+
+def _construct(kind: str, ep: dict, others: list[dict], a: int, H: int, J: int, stride: int, rng, fit=None):
+    """The raw negative of ``_perturb``; ``fit`` only steers which cross-trajectory candidate is taken."""
     acts = ep["actions"]
     T = len(acts)
     seg = max(1, H // J)
@@ -177,7 +199,11 @@ def _perturb(kind: str, ep: dict, others: list[dict], a: int, H: int, J: int, st
                 ao = int(rng.choice(far))
             cands.append((o, ao))
         net = acts[a:a + H, :3].sum(0)
-        o, ao = max(cands, key=lambda c: float(np.linalg.norm(c[0]["actions"][c[1]:c[1] + H, :3].sum(0) - net)))
+        cands.sort(key=lambda c: -float(np.linalg.norm(c[0]["actions"][c[1]:c[1] + H, :3].sum(0) - net)))
+        o, ao = cands[0]
+        if fit is not None:  # the most different candidate whose ends a matched chunk can join
+            o, ao = next((c for c in cands if fit(a, c[0]["actions"][c[1]:c[1] + H].copy())[1]["how"] != "unreachable"),
+                         cands[0])
         return a, o["actions"][ao:ao + H].copy(), {"source_episode": o["index"], "source_step": ao,
                                                     "event_step": event}
     raise ValueError(f"unknown negative type {kind!r}")
@@ -282,9 +308,13 @@ def make_task_negatives(env, spec: TaskSpec, episodes: list[dict], cfg, stride: 
         for ti, kind in enumerate(cfg.types):
             rng = np.random.default_rng([seed, ep["index"], ti])
             seen = set()
+            fit = None
+            if cfg.match_kinematics:
+                def fit(a, neg, acts=ep["actions"], rng=rng):
+                    return match_kinematics(neg, acts[a:a + H], acts[a - 1] if a > 0 else NOOP_ACTION, rng)
             for n in range(cfg.anchors_per_episode):
                 a0 = int(rng.choice(frames_ok))
-                got = _perturb(kind, ep, others, a0, H, J, stride, rng)
+                got = _perturb(kind, ep, others, a0, H, J, stride, rng, fit)
                 if got is None:
                     break
                 a, neg, params = got
