@@ -96,7 +96,8 @@ def main(argv=None) -> int:
     import libero.libero.envs  # noqa: F401
 
     from srwm.datasets.manifest import load_manifest
-    from srwm.datasets.writer import _load_init_states, build_dataset, plan_build
+    from srwm.datasets.build_plan import _load_init_states, plan_build
+    from srwm.datasets.writer import build_dataset
 
     m = load_manifest(args.manifest)
     with tempfile.TemporaryDirectory() as tmp:

@@ -5,7 +5,8 @@ from pathlib import Path
 
 from srwm.datasets.manifest import RETRY_SEED_STRIDE, load_manifest
 from srwm.datasets.sources import SourceEpisode
-from srwm.datasets.writer import EpisodeJob, _run_source
+from srwm.datasets.build_generate import _run_source
+from srwm.datasets.build_plan import EpisodeJob
 
 SMOKE = Path(__file__).resolve().parents[1] / "data_manifests" / "smoke.toml"
 

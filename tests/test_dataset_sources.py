@@ -118,7 +118,8 @@ def test_hdf5_source_replays_stored_states(tmp_path, expert_demo):
 
 
 def test_hdf5_of_another_task_fails_before_writing(tmp_path, expert_demo):
-    from srwm.datasets.writer import BuildError, build_dataset, staging_dir
+    from srwm.datasets.build_plan import BuildError
+    from srwm.datasets.writer import build_dataset, staging_dir
 
     path, _, _ = expert_demo
     m = _manifest(tmp_path, f'\n[hdf5]\npaths = ["{path}"]\n', name="h5bad", source="hdf5", indices=(1,))

@@ -96,7 +96,7 @@ def test_official_test_init_in_training_is_refused_and_nothing_written(tmp_path,
 
 
 def test_sampled_placements_plan_seeds_and_keep_test_inits_apart(tmp_path):
-    from srwm.datasets.writer import plan_build
+    from srwm.datasets.build_plan import plan_build
 
     m = load_manifest(_write(tmp_path, SMOKE.replace("val = []", "val = [7]")))
     assert m.require_success  # on by default for the expert
@@ -107,7 +107,7 @@ def test_sampled_placements_plan_seeds_and_keep_test_inits_apart(tmp_path):
 
 
 def test_deviation_pool_beside_expert_episodes(tmp_path):
-    from srwm.datasets.writer import plan_build
+    from srwm.datasets.build_plan import plan_build
 
     text = SMOKE + '\n[deviation]\nseeds = [200, 201]\nkinds = ["early_release", "pause"]\n'
     eps = plan_build(load_manifest(_write(tmp_path, text)))[0].episodes

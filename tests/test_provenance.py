@@ -42,7 +42,7 @@ def test_mcap_round_trip(tmp_path):
 
 def test_build_summary_and_retries_round_trip(tmp_path):
     """Failed source episodes and retries are counted in the provenance (metadata `srwm.build`)."""
-    from srwm.datasets.writer import build_summary
+    from srwm.datasets.build_summary import build_summary
 
     m = load_manifest(ROOT / "data_manifests" / "smoke.toml")
     recs = _records(3)

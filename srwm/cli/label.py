@@ -144,7 +144,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     except Exception as e:
         from srwm.datasets.manifest import ManifestError
-        from srwm.datasets.writer import BuildError
+        from srwm.datasets.build_plan import BuildError
         from srwm.labeling.sources.hdf5 import DemoFormatError
 
         if isinstance(e, (ManifestError, BuildError, DemoFormatError)):

@@ -187,7 +187,7 @@ def save_scene(path: Path, model: dict, states: np.ndarray, ctrl, warmstart, inf
     """Atomic write of one episode's scene file."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    arrays = dict(model_xml_gz=np.frombuffer(gzip.compress(model["model_xml"].encode(), 6), np.uint8),
+    arrays = dict(model_xml_gz=np.frombuffer(gzip.compress(model["model_xml"].encode(), 6, mtime=0), np.uint8),
                   body_pos=model["body_pos"], body_quat=model["body_quat"],
                   states=np.asarray(states, np.float64), info=np.array(json.dumps(info)))
     if ctrl is not None:
