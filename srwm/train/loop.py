@@ -130,173 +130,209 @@ def _check_config(run_dir: Path, cfg: TrainConfig, resume: bool) -> None:
                                         "acceptance_sha256": cfg.acceptance.sha256()}, indent=2) + "\n")
 
 
-def train(cfg: TrainConfig, run_dir: str | Path, resume: bool = False, log=print) -> TrainResult:
-    acc = make_accelerator(cfg)
-    if cfg.num_threads > 0 and acc.device.type == "cpu":
-        torch.set_num_threads(cfg.num_threads)
-    run_dir = Path(run_dir)
-    main = acc.is_main_process
-    if main:
-        run_dir.mkdir(parents=True, exist_ok=True)
-        _check_config(run_dir, cfg, resume)
-    acc.wait_for_everyone()
-    device, rank, world = acc.device, acc.process_index, acc.num_processes
+class Trainer:
+    """One training run: set up (or resumed) in ``__init__``, driven by ``run()``. Each part is a method
+    (``resume``, ``step``, ``validate_and_select``, ``save``, ``should_stop``); the run's state is
+    ``step``, ``consumed`` (draws of the current epoch, None at an epoch's end), ``last_ckpt``, ``last_val``."""
 
-    model_cfg = get_config(cfg.model)
-    data: RunData = load_data(cfg, model_cfg, world, progress=main)
-    torch.manual_seed(cfg.seed)  # identical initial weights on every rank
-    model = build_model(model_cfg, cfg.variant)
-    model.set_norm_stats(data.norm_stats)
-    model.to(device)
-    opt = make_optimizer(model, cfg)
-    sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_lambda(cfg))
-    weights = cfg.weights()
-    sig = GlobalSigReg(cfg.sigreg_projections, cfg.seed)
-    accept = Acceptance(cfg.acceptance, split=cfg.val_split)
-
-    step, consumed, last_ckpt = 0, None, None
-    last = run_dir / ck.CHECKPOINTS / "last"
-    if resume and last.exists():
-        last_ckpt = last.resolve()
-        sd = load_file(str(last_ckpt / ck.PRETRAINED / ck.WEIGHTS_NAME))
-        model.load_state_dict(sd)
-        st = ck.load_training_state(last_ckpt, opt, sched)
-        data.sampler.load_state_dict(st["sampler"])
-        step = int(st["training"]["step"])
-        accept = Acceptance.read(run_dir, cfg.acceptance)
-        accept.split = cfg.val_split
-        accept.verdicts = [v for v in accept.verdicts if v.step <= step]
-        if main:
-            log(f"resumed from {last_ckpt} at step {step} (epoch {data.sampler.epoch}, position {data.sampler.position})")
-    elif resume and main:
-        log(f"--resume: no checkpoint under {run_dir}; starting fresh")
-    runlog = RunLog(run_dir, step if (resume and last_ckpt) else None) if main else None
-
-    model, opt = acc.prepare(model, opt)
-    raw = acc.unwrap_model(model)
-    role_names = getattr(raw, "role_names", None)
-    extra = {"data_manifest_hashes": data_manifest_hashes(cfg.data), "train_config_sha256": cfg.sha256(),
-             "train_config": cfg.to_dict(), "table4": cfg.table4}
-    t0, status, last_val = time.monotonic(), "finished", None
-    last_plot = [float("-inf")]  # when curves.png was last drawn (the first validation draws it)
-    bar = tqdm(total=cfg.max_steps, initial=step, disable=not main, dynamic_ncols=True, desc=f"train {cfg.variant}")
-
-    def save(tag: str) -> Path | None:
-        nonlocal last_ckpt
-        if main:
-            last_ckpt = ck.save_checkpoint(
-                run_dir, step, raw, cfg.variant, data.vocabulary, data.norm_stats, {**extra, "step": step, "tag": tag},
-                opt, sched, data.sampler_state(consumed), {"epoch": data.sampler.epoch})
-            _prune(run_dir, cfg.keep_last, accept, cfg.keep_every)
+    def __init__(self, cfg: TrainConfig, run_dir: str | Path, resume: bool = False, log=print):
+        self.cfg, self.log = cfg, log
+        self.acc = acc = make_accelerator(cfg)
+        if cfg.num_threads > 0 and acc.device.type == "cpu":
+            torch.set_num_threads(cfg.num_threads)
+        self.run_dir = run_dir = Path(run_dir)
+        self.main = acc.is_main_process
+        if self.main:
+            run_dir.mkdir(parents=True, exist_ok=True)
+            _check_config(run_dir, cfg, resume)
         acc.wait_for_everyone()
-        return last_ckpt
+        self.device, self.rank, self.world = acc.device, acc.process_index, acc.num_processes
 
-    def evaluate(epoch: int) -> None:
-        nonlocal last_val
-        if main and data.val is not None:
-            tv = time.monotonic()
-            m = validate(raw, data.val_loader(), weights, device, acc.autocast, cfg.seed, cfg.val_max_windows)
-            last_val = {"step": step, "epoch": epoch, **{k: v for k, v in m.items() if k != "losses"},
-                        "val_losses": m["losses"]}
-            tc = time.monotonic()
-            ckpt = save("validation")
-            verdict = accept.judge(step, last_val, ckpt / ck.PRETRAINED)
-            accept.write(run_dir)
-            last_val.update(eligible=verdict.eligible, reasons=verdict.reasons)
-            sel = accept.selected()
-            write_validation_row(run_dir, cfg, step, epoch, m, sha256_file(ckpt / ck.PRETRAINED / ck.WEIGHTS_NAME),
-                                 None if sel is None else sel.step)
-            tp = time.monotonic()
-            if tp - last_plot[0] >= cfg.plot_every_s:
-                runlog.plot(run_dir / "curves.png")
-                last_plot[0] = time.monotonic()
-            # where a validation's wall time goes (bench/train_wall.py reads these)
-            last_val.update(validate_s=round(tc - tv, 3), checkpoint_s=round(tp - tc, 3),
-                            plot_s=round(time.monotonic() - tp, 3), seconds=round(time.monotonic() - t0, 3))
-            runlog.log_val(last_val)
-            bar.write(_val_line(last_val))
-        else:
-            save("epoch")
+        model_cfg = get_config(cfg.model)
+        self.data: RunData = load_data(cfg, model_cfg, self.world, progress=self.main)
+        torch.manual_seed(cfg.seed)  # identical initial weights on every rank
+        model = build_model(model_cfg, cfg.variant)
+        model.set_norm_stats(self.data.norm_stats)
+        model.to(self.device)
+        opt = make_optimizer(model, cfg)
+        self.sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_lambda(cfg))
+        self.weights = cfg.weights()
+        self.sig = GlobalSigReg(cfg.sigreg_projections, cfg.seed)
+        self.accept = Acceptance(cfg.acceptance, split=cfg.val_split)
+        self.step, self.consumed, self.last_ckpt, self.last_val = 0, None, None, None
+        if resume:
+            self.resume(model, opt)
+        self.runlog = RunLog(run_dir, self.step if (resume and self.last_ckpt) else None) if self.main else None
 
-    with _Stop() as stop:
-        done = step >= cfg.max_steps
-        while not done:
-            epoch = data.sampler.epoch
-            if cfg.epochs is not None and epoch >= cfg.epochs:
-                break
-            batches, consumed = data.epoch_batches(rank)
+        self.model, self.opt = acc.prepare(model, opt)
+        self.raw = acc.unwrap_model(self.model)
+        self.role_names = getattr(self.raw, "role_names", None)
+        self.extra = {"data_manifest_hashes": data_manifest_hashes(cfg.data), "train_config_sha256": cfg.sha256(),
+                      "train_config": cfg.to_dict(), "table4": cfg.table4}
+        self.t0, self.status = time.monotonic(), "finished"
+        self.last_plot = float("-inf")  # when curves.png was last drawn (the first validation draws it)
+        self.bar = tqdm(total=cfg.max_steps, initial=self.step, disable=not self.main, dynamic_ncols=True,
+                        desc=f"train {cfg.variant}")
+
+    def resume(self, model, opt) -> None:
+        """Weights, optimiser, scheduler, sampler position and acceptance verdicts of ``checkpoints/last``."""
+        last = self.run_dir / ck.CHECKPOINTS / "last"
+        if not last.exists():
+            if self.main:
+                self.log(f"--resume: no checkpoint under {self.run_dir}; starting fresh")
+            return
+        self.last_ckpt = last.resolve()
+        model.load_state_dict(load_file(str(self.last_ckpt / ck.PRETRAINED / ck.WEIGHTS_NAME)))
+        st = ck.load_training_state(self.last_ckpt, opt, self.sched)
+        self.data.sampler.load_state_dict(st["sampler"])
+        self.step = int(st["training"]["step"])
+        self.accept = Acceptance.read(self.run_dir, self.cfg.acceptance)
+        self.accept.split = self.cfg.val_split
+        self.accept.verdicts = [v for v in self.accept.verdicts if v.step <= self.step]
+        if self.main:
+            s = self.data.sampler
+            self.log(f"resumed from {self.last_ckpt} at step {self.step} (epoch {s.epoch}, position {s.position})")
+
+    def save(self, tag: str) -> Path | None:
+        """A resumable checkpoint of the current step (the main process writes; every rank waits)."""
+        if self.main:
+            d, cfg = self.data, self.cfg
+            self.last_ckpt = ck.save_checkpoint(
+                self.run_dir, self.step, self.raw, cfg.variant, d.vocabulary, d.norm_stats,
+                {**self.extra, "step": self.step, "tag": tag}, self.opt, self.sched, d.sampler_state(self.consumed),
+                {"epoch": d.sampler.epoch})
+            _prune(self.run_dir, cfg.keep_last, self.accept, cfg.keep_every)
+        self.acc.wait_for_everyone()
+        return self.last_ckpt
+
+    def validate_and_select(self, epoch: int) -> None:
+        """Validation metrics, a checkpoint, its acceptance verdict and validation record (without val
+        data: a checkpoint only)."""
+        cfg = self.cfg
+        if not (self.main and self.data.val is not None):
+            self.save("epoch")
+            return
+        tv = time.monotonic()
+        m = validate(self.raw, self.data.val_loader(), self.weights, self.device, self.acc.autocast, cfg.seed,
+                     cfg.val_max_windows)
+        val = {"step": self.step, "epoch": epoch, **{k: v for k, v in m.items() if k != "losses"},
+               "val_losses": m["losses"]}
+        self.last_val = val
+        tc = time.monotonic()
+        ckpt = self.save("validation")
+        verdict = self.accept.judge(self.step, val, ckpt / ck.PRETRAINED)
+        self.accept.write(self.run_dir)
+        val.update(eligible=verdict.eligible, reasons=verdict.reasons)
+        sel = self.accept.selected()
+        write_validation_row(self.run_dir, cfg, self.step, epoch, m, sha256_file(ckpt / ck.PRETRAINED / ck.WEIGHTS_NAME),
+                             None if sel is None else sel.step)
+        tp = time.monotonic()
+        if tp - self.last_plot >= cfg.plot_every_s:
+            self.runlog.plot(self.run_dir / "curves.png")
+            self.last_plot = time.monotonic()
+        # where a validation's wall time goes (bench/train_wall.py reads these)
+        val.update(validate_s=round(tc - tv, 3), checkpoint_s=round(tp - tc, 3),
+                   plot_s=round(time.monotonic() - tp, 3), seconds=round(time.monotonic() - self.t0, 3))
+        self.runlog.log_val(val)
+        self.bar.write(_val_line(val))
+
+    def train_step(self, batch, n_drawn: int, epoch: int, t_wait: float) -> None:
+        """One optimiser step on ``batch`` (``n_drawn`` draws of this rank), logged."""
+        cfg, t_batch = self.cfg, time.monotonic()
+        torch.manual_seed(cfg.seed * 1_000_003 + self.step * 7919 + self.rank)
+        batch = batch.to(self.device)
+        self.sig.step = self.step
+        self.model.train()
+        with self.acc.autocast():
+            out = self.model(batch_inputs(batch), repair_prob=cfg.repair_prob)
+        out = apply_action_mask(float_outputs(out), batch.labels)
+        total, terms = srwm_objective(out, batch.labels, self.weights, self.role_names, sigreg_fn=self.sig)
+        bad = [k for k, v in terms.items() if not bool(torch.isfinite(v.detach()))]
+        if bad or not bool(torch.isfinite(total.detach())):
+            named = [k for k in bad if "." not in k] or bad or ["total"]  # the terms, not their group sums
+            self.save("non_finite")
+            raise NonFiniteLoss(f"step {self.step}: non-finite loss term(s) {named} "
+                                f"({', '.join(f'{k}={float(terms[k].detach())}' for k in named if k in terms)}); "
+                                f"the weights that produced it are saved in {self.last_ckpt}")
+        self.opt.zero_grad(set_to_none=True)
+        self.acc.backward(total)
+        if cfg.grad_clip:
+            self.acc.clip_grad_norm_(self.model.parameters(), cfg.grad_clip)
+        self.opt.step()
+        self.sched.step()
+        self.step += 1
+        self.consumed += n_drawn * self.world
+        if not self.main:
+            return
+        # data_s: waiting for the loader's batch; compute_s: forward, losses, backward, step
+        row = {"step": self.step, "epoch": epoch, "lr": self.sched.get_last_lr()[0], "total": float(total.detach()),
+               **{k: float(v.detach()) for k, v in terms.items()}, "seconds": round(time.monotonic() - self.t0, 3),
+               "data_s": round(t_batch - t_wait, 4), "compute_s": round(time.monotonic() - t_batch, 4)}
+        if self.step % cfg.log_every == 0 or self.step == 1:
+            self.runlog.log_train(row)
+        self.runlog.log_batch({"step": self.step, **{k: batch.meta[k] for k in (
+            "pool", "dataset", "episode_index", "frame_index", "source_episode") if k in batch.meta}})
+        self.bar.set_postfix(loss=f"{row['total']:.3f}", act=f"{row['act']:.3f}",
+                             sem=f"{row['group.sem']:.3f}", shuf=f"{row['shuf']:.3f}")
+        self.bar.update(1)
+
+    def should_stop(self, stop: _Stop) -> bool:
+        """After a step: a signal, the time limit or max_steps (sets ``status``). Every rank must stop at
+        the same step (a signal may reach one rank, clocks differ), so the flags are summed over ranks."""
+        cfg = self.cfg
+        flags = torch.tensor([stop.signal is not None,
+                              cfg.max_minutes is not None and time.monotonic() - self.t0 >= 60 * cfg.max_minutes],
+                             dtype=torch.float32, device=self.device)
+        if self.world > 1:
+            flags = self.acc.reduce(flags, reduction="sum")
+        if flags[0] > 0:
+            self.status = "interrupted"
+            stop.signal = stop.signal or "a signal on another rank"
+        elif flags[1] > 0:
+            self.status = "time_limit"
+        return self.status != "finished" or self.step >= cfg.max_steps
+
+    def run_epoch(self, epoch: int, stop: _Stop) -> bool:
+        """The current epoch's remaining batches; True when the run stops inside it."""
+        batches, self.consumed = self.data.epoch_batches(self.rank)
+        t_wait = time.monotonic()
+        for idx_batch, batch in batches:
+            self.train_step(batch, len(idx_batch), epoch, t_wait)
+            if self.should_stop(stop):
+                return True
+            if self.cfg.val_every_steps and self.step % self.cfg.val_every_steps == 0:
+                self.validate_and_select(epoch)
             t_wait = time.monotonic()
-            for idx_batch, batch in batches:
-                t_batch = time.monotonic()
-                torch.manual_seed(cfg.seed * 1_000_003 + step * 7919 + rank)
-                batch = batch.to(device)
-                sig.step = step
-                model.train()
-                with acc.autocast():
-                    out = model(batch_inputs(batch), repair_prob=cfg.repair_prob)
-                out = apply_action_mask(float_outputs(out), batch.labels)
-                total, terms = srwm_objective(out, batch.labels, weights, role_names, sigreg_fn=sig)
-                bad = [k for k, v in terms.items() if not bool(torch.isfinite(v.detach()))]
-                if bad or not bool(torch.isfinite(total.detach())):
-                    named = [k for k in bad if "." not in k] or bad or ["total"]  # the terms, not their group sums
-                    save("non_finite")
-                    raise NonFiniteLoss(f"step {step}: non-finite loss term(s) {named} "
-                                        f"({', '.join(f'{k}={float(terms[k].detach())}' for k in named if k in terms)}); "
-                                        f"the weights that produced it are saved in {last_ckpt}")
-                opt.zero_grad(set_to_none=True)
-                acc.backward(total)
-                if cfg.grad_clip:
-                    acc.clip_grad_norm_(model.parameters(), cfg.grad_clip)
-                opt.step()
-                sched.step()
-                step += 1
-                consumed += len(idx_batch) * world
-                if main:
-                    # data_s: waiting for the loader's batch; compute_s: forward, losses, backward, step
-                    row = {"step": step, "epoch": epoch, "lr": sched.get_last_lr()[0], "total": float(total.detach()),
-                           **{k: float(v.detach()) for k, v in terms.items()}, "seconds": round(time.monotonic() - t0, 3),
-                           "data_s": round(t_batch - t_wait, 4), "compute_s": round(time.monotonic() - t_batch, 4)}
-                    if step % cfg.log_every == 0 or step == 1:
-                        runlog.log_train(row)
-                    runlog.log_batch({"step": step, **{k: batch.meta[k] for k in ("pool", "dataset", "episode_index",
-                                                                               "frame_index", "source_episode")
-                                                      if k in batch.meta}})
-                    bar.set_postfix(loss=f"{row['total']:.3f}", act=f"{row['act']:.3f}",
-                                    sem=f"{row['group.sem']:.3f}", shuf=f"{row['shuf']:.3f}")
-                    bar.update(1)
-                # every rank must stop at the same step (a signal may reach one rank, clocks differ)
-                flags = torch.tensor([stop.signal is not None,
-                                      cfg.max_minutes is not None and time.monotonic() - t0 >= 60 * cfg.max_minutes],
-                                     dtype=torch.float32, device=device)
-                if world > 1:
-                    flags = acc.reduce(flags, reduction="sum")
-                if flags[0] > 0:
-                    status = "interrupted"
-                    stop.signal = stop.signal or "a signal on another rank"
-                elif flags[1] > 0:
-                    status = "time_limit"
-                if status != "finished" or step >= cfg.max_steps:
-                    done = True
+        return False
+
+    def run(self) -> TrainResult:
+        cfg = self.cfg
+        with _Stop() as stop:
+            while self.step < cfg.max_steps:
+                epoch = self.data.sampler.epoch
+                if cfg.epochs is not None and epoch >= cfg.epochs:
                     break
-                if cfg.val_every_steps and step % cfg.val_every_steps == 0:
-                    evaluate(epoch)
-                t_wait = time.monotonic()
-            else:
-                consumed = None  # epoch finished: the sampler is at the next epoch's start
-                evaluate(epoch)
-                continue
-            break
-    # the end of a run: validated + checkpointed (an interrupt writes a resumable checkpoint only)
-    if status == "interrupted":
-        save(f"interrupted by {stop.signal}")
-        if main:
-            bar.write(f"interrupted by {stop.signal} at step {step}: resumable checkpoint {last_ckpt}")
-    elif not (last_val and last_val["step"] == step):
-        evaluate(data.sampler.epoch)
-    bar.close()
-    curves = runlog.plot(run_dir / "curves.png") if main else None
-    sel = accept.selected()
-    return TrainResult(status, step, run_dir, last_ckpt, None if sel is None else sel.step, curves, last_val)
+                if self.run_epoch(epoch, stop):
+                    break
+                self.consumed = None  # epoch finished: the sampler is at the next epoch's start
+                self.validate_and_select(epoch)
+        # the end of a run: validated + checkpointed (an interrupt writes a resumable checkpoint only)
+        if self.status == "interrupted":
+            self.save(f"interrupted by {stop.signal}")
+            if self.main:
+                self.bar.write(f"interrupted by {stop.signal} at step {self.step}: resumable checkpoint {self.last_ckpt}")
+        elif not (self.last_val and self.last_val["step"] == self.step):
+            self.validate_and_select(self.data.sampler.epoch)
+        self.bar.close()
+        curves = self.runlog.plot(self.run_dir / "curves.png") if self.main else None
+        sel = self.accept.selected()
+        return TrainResult(self.status, self.step, self.run_dir, self.last_ckpt, None if sel is None else sel.step,
+                           curves, self.last_val)
+
+
+def train(cfg: TrainConfig, run_dir: str | Path, resume: bool = False, log=print) -> TrainResult:
+    """Train ``cfg`` into ``run_dir`` (``--resume``: exactly where its last checkpoint stopped)."""
+    return Trainer(cfg, run_dir, resume, log).run()
 
 
 def _val_line(v: dict) -> str:
