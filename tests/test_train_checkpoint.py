@@ -118,3 +118,27 @@ def test_load_policy_errors_name_the_file(tmp_path):
     (pm / "config.json").write_text(json.dumps(cfg))
     with pytest.raises(ck.CheckpointError, match="model.safetensors"):
         load_policy(pm)
+
+
+SAVE = """
+import sys, torch
+from srwm.inputs import InstructionVocabulary
+from srwm.model.config import cpu_config
+from srwm.model.factory import build_model
+from srwm.records import checkpoint as ck
+torch.manual_seed(0)
+ck.save_pretrained(__import__("pathlib").Path(sys.argv[1]), build_model(cpu_config(), "srwm"), "srwm",
+                   InstructionVocabulary.from_instructions(["open the drawer"]), {})
+"""
+
+
+def test_the_same_weights_give_the_same_file_in_every_process(tmp_path):
+    # safetensors writes its metadata map in a per-process hash order: two keys made a checkpoint's
+    # bytes (and sha256, the records' identity of a checkpoint) differ between runs
+    shas = []
+    for i in range(4):
+        r = subprocess.run([sys.executable, "-c", SAVE, str(tmp_path / f"p{i}")], capture_output=True, text=True,
+                           timeout=300)
+        assert r.returncode == 0, r.stderr
+        shas.append(sha256_file(tmp_path / f"p{i}" / "model.safetensors"))
+    assert len(set(shas)) == 1

@@ -112,7 +112,9 @@ def save_pretrained(out_dir: Path, model, variant: str, vocabulary: InstructionV
     vocabulary.check_fits(model.config.instruction)
     sd = {k: v.detach().float().cpu().contiguous() if v.is_floating_point() else v.detach().cpu().contiguous()
           for k, v in model.state_dict().items()}
-    save_file(sd, str(out_dir / WEIGHTS_NAME), metadata={"format": "pt", "srwm": FORMAT})
+    # one metadata key: safetensors writes its metadata map in hash order, so two keys made the bytes (and
+    # the checkpoint's sha256) differ between processes for the same weights; the format is in config.json
+    save_file(sd, str(out_dir / WEIGHTS_NAME), metadata={"format": "pt"})
     cfg = {
         "format": FORMAT,
         "type": "srwm",
