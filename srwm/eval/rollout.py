@@ -163,27 +163,79 @@ class ReplanModel:
         return chunk[0, 0], sel, heads
 
 
-def run_rollout(te: TaskEnv, gen, rule: Rule, init_state: np.ndarray | None, init_index: int, env_seed: int,
-                st: RolloutSettings, input_hook=None, placement_seed: int | None = None) -> RolloutResult:
+@dataclass
+class _Replan:
+    """What one replan chose: the chunk to execute (through the safety layer) and its log entry."""
+
+    chunk: np.ndarray  # (n, 7) control actions
+    n_exec: int  # the registered prefix, cut at the step limit: what the next replan's frames assume
+    log: ReplanLog
+
+
+def _replan(task_env: TaskEnv, gen, rule: Rule, settings: RolloutSettings, replanner: ReplanModel,
+            safety: SafetyLayer, rng, inputs, step: int, replan_index: int, init_index: int, env_seed: int) -> _Replan:
+    """One decision (``rules.decide``, the rule's candidates and its resampling / repair calls within the
+    budget) from this replan's model inputs, and the prefix the safety layer lets through."""
+    from srwm.eval.diagnostics import effective_count
+
+    J, max_calls = gen.config.num_segments, settings.max_calls or settings.K
+
+    def seed_of(k: int) -> int:
+        return noise_seed(settings.noise_seed, task_env.task, init_index, env_seed, replan_index, k)
+
+    started = time.perf_counter()
+    if gen.replay is not None:
+        gen.replay.seek(step)
+    first_ids = first_pass(rule, settings.K, rng)
+    encoding, candidates, selection, heads = replanner.first(inputs, [seed_of(k) for k in first_ids])
+    first = [Candidate(("first", i), float(selection.scores[0, i]), int(selection.violation_segment[0, i]), f"k{k}")
+             for i, k in enumerate(first_ids)]
+    made = {("first", i): (candidates[0, i], heads, i) for i in range(len(first_ids))}  # handle -> chunk, heads, row
+
+    def regenerate(kind, anchor, jstar, i):
+        chunk, sel2, heads2 = replanner.regenerate(encoding, kind, made[anchor.handle][0], jstar,
+                                                   seed_of(settings.K + i))
+        made[(kind, i)] = (chunk, heads2, 0)
+        return Candidate((kind, i), float(sel2.scores[0, 0]), int(sel2.violation_segment[0, 0]),
+                         ("resample" if kind == "full" else "repair") + str(i))
+
+    decision = decide(rule, first, J, settings.eta, max(max_calls, len(first_ids)), regenerate)
+    elapsed = time.perf_counter() - started
+    n_exec = min(settings.prefix_steps, settings.step_limit - step)
+    best_first = max(first, key=lambda c: c.score) if len(first) > 1 else first[0]
+    if decision.chosen is None:
+        prior = candidates[0, 0].numpy() if 0 in first_ids else None
+        chunk = safety.on_rejected(step, n_exec, prior)
+        origin, summary = f"fallback:{safety.fallback if prior is not None else 'safe_stop'}", {}
+    else:
+        chosen, chosen_heads, row = made[decision.chosen.handle]
+        chunk = safety.filter(chosen.numpy()[:n_exec], step)
+        origin, summary = decision.chosen.origin, _head_summary(chosen_heads, row)
+    norm = (gen.norm_stats or {}).get("action")
+    eff = effective_count(candidates[0].numpy(), norm, settings.delta_dup) if len(first_ids) > 1 else None
+    log = ReplanLog(step, origin, decision.calls, decision.accepted, decision.repaired,
+                    None if decision.chosen is None else decision.chosen.score, decision.first_violation,
+                    best_first.violation, 0, elapsed * 1e3, eff, heads=summary)
+    return _Replan(chunk, n_exec, log)
+
+
+def run_rollout(task_env: TaskEnv, gen, rule: Rule, init_state: np.ndarray | None, init_index: int, env_seed: int,
+                settings: RolloutSettings, input_hook=None, placement_seed: int | None = None) -> RolloutResult:
     """Run one rollout of `rule` from an official `init_state` (after a reset seeded with `env_seed`),
     or, with init_state None, from LIBERO's sampler under `placement_seed` (fixture poses included,
     as the dataset builder samples them); `input_hook(ModelInputs)` sees every model input."""
-    from srwm.eval.diagnostics import effective_count
-
     t_start = time.perf_counter()
-    env, cfg = te.env, gen.config
-    seg, J, H = cfg.segment_len, cfg.num_segments, cfg.chunk_len
-    if st.prefix_steps > H:
-        raise ValueError(f"prefix_steps {st.prefix_steps} > chunk length H={H}")
-    max_calls = st.max_calls or st.K
-    rm = ReplanModel(gen, st)
-    safety = SafetyLayer.for_env(env, st.fallback, st.gripper, st.gripper_threshold)
-    rng = rule_rng(st.noise_seed, te.task, init_index, env_seed, rule.name if rule.stream is None else f"fixed{rule.stream}")
-    hist = History(cfg.history, seg)
-    obs = te.observer
-    obs.render_seconds = 0.0
+    env, cfg = task_env.env, gen.config
+    if settings.prefix_steps > cfg.chunk_len:
+        raise ValueError(f"prefix_steps {settings.prefix_steps} > chunk length H={cfg.chunk_len}")
+    replanner = ReplanModel(gen, settings)
+    safety = SafetyLayer.for_env(env, settings.fallback, settings.gripper, settings.gripper_threshold)
+    rng = rule_rng(settings.noise_seed, task_env.task, init_index, env_seed,
+                   rule.name if rule.stream is None else f"fixed{rule.stream}")
+    history = History(cfg.history, cfg.segment_len)
+    observer = task_env.observer
+    observer.render_seconds = 0.0
     physics = 0.0
-    norm = (gen.norm_stats or {}).get("action")
 
     t0 = time.perf_counter()
     if init_state is None:
@@ -195,88 +247,57 @@ def run_rollout(te: TaskEnv, gen, rule: Rule, init_state: np.ndarray | None, ini
     start_state = flat_state(env)
     physics += time.perf_counter() - t0
     if gen.replay is not None:  # a dataset replay: the episode built under this placement
-        gen.replay.begin(te.suite, te.task, placement_seed)
-    for w in range(st.wait_steps):  # the no-op wait (the dataset's episodes start after the same settle)
+        gen.replay.begin(task_env.suite, task_env.task, placement_seed)
+    for w in range(settings.wait_steps):  # the no-op wait (the dataset's episodes start after the same settle)
         tp = time.perf_counter()
         env.step(NOOP_ACTION)
         physics += time.perf_counter() - tp
-        hist.add_action(w - st.wait_steps, NOOP_ACTION)
+        history.add_action(w - settings.wait_steps, NOOP_ACTION)
     # history before step 0 repeats the step-0 frame with no-op past actions, as the training
     # windows anchored at a rollout's first frames have it (datasets.windows.anchors)
-    hist.add_obs(obs.observe(0))
+    history.add_obs(observer.observe(0))
 
     states, actions, replans = [flat_state(env)], [], []
-    seeds_first: tuple[int, ...] = tuple(noise_seed(st.noise_seed, te.task, init_index, env_seed, 0, k)
-                                         for k in range(st.K))
-    model_s, t, success, r = 0.0, 0, te.success(), 0
+    seeds_first: tuple[int, ...] = tuple(noise_seed(settings.noise_seed, task_env.task, init_index, env_seed, 0, k)
+                                         for k in range(settings.K))
+    model_s, step, success, replan_index = 0.0, 0, task_env.success(), 0
     render_mark, physics_mark = 0.0, 0.0
-    while t < st.step_limit and not success:
-        window, past = hist.window(t)
+    while step < settings.step_limit and not success:
+        window, past = history.window(step)
         if window[-1].stale:
-            safety.on_stale(t)
-        inputs = model_inputs(window, past, te.language, gen.vocabulary, cfg, te.spec.n_leaves)
+            safety.on_stale(step)
+        inputs = model_inputs(window, past, task_env.language, gen.vocabulary, cfg, task_env.spec.n_leaves)
         if input_hook is not None:
             input_hook(inputs)
-        tm = time.perf_counter()
-        if gen.replay is not None:
-            gen.replay.seek(t)
-        ks = first_pass(rule, st.K, rng)
-        seeds = [noise_seed(st.noise_seed, te.task, init_index, env_seed, r, k) for k in ks]
-        enc, cands, sel, heads = rm.first(inputs, seeds)
-        first = [Candidate(("first", i), float(sel.scores[0, i]), int(sel.violation_segment[0, i]), f"k{k}")
-                 for i, k in enumerate(ks)]
-        store = {("first", i): (cands[0, i], heads, i) for i in range(len(ks))}
-
-        def regen(kind, anchor, jstar, i):
-            chunk, s2, h2 = rm.regenerate(enc, kind, store[anchor.handle][0], jstar,
-                                          noise_seed(st.noise_seed, te.task, init_index, env_seed, r, st.K + i))
-            handle = (kind, i)
-            store[handle] = (chunk, h2, 0)
-            return Candidate(handle, float(s2.scores[0, 0]), int(s2.violation_segment[0, 0]),
-                             ("resample" if kind == "full" else "repair") + str(i))
-
-        dec = decide(rule, first, J, st.eta, max(max_calls, len(ks)), regen)
-        elapsed = time.perf_counter() - tm
-        model_s += elapsed
-        n = min(st.prefix_steps, st.step_limit - t)
-        chosen_first = max(first, key=lambda c: c.score) if len(first) > 1 else first[0]
-        if dec.chosen is None:
-            prior = cands[0, 0].numpy() if 0 in ks else None
-            chunk = safety.on_rejected(t, n, prior)
-            origin, summary = f"fallback:{safety.fallback if prior is not None else 'safe_stop'}", {}
-        else:
-            c, h, i = store[dec.chosen.handle]
-            chunk = safety.filter(c.numpy()[:n], t)
-            origin, summary = dec.chosen.origin, _head_summary(h, i)
-        eff = effective_count(cands[0].numpy(), norm, st.delta_dup) if len(ks) > 1 else None
-        replans.append(ReplanLog(t, origin, dec.calls, dec.accepted, dec.repaired,
-                                 None if dec.chosen is None else dec.chosen.score, dec.first_violation,
-                                 chosen_first.violation, 0, elapsed * 1e3, eff, heads=summary))
-        t_next = t + n
-        need = set(hist.needed_steps(t_next))
-        for a in chunk:
+        chosen = _replan(task_env, gen, rule, settings, replanner, safety, rng, inputs, step, replan_index,
+                         init_index, env_seed)
+        model_s += chosen.log.model_ms / 1e3
+        replans.append(chosen.log)
+        need = set(history.needed_steps(step + chosen.n_exec))
+        for a in chosen.chunk:
             tp = time.perf_counter()
             env.step(a)
             physics += time.perf_counter() - tp
             safety.executed(a)
-            hist.add_action(t, a)
+            history.add_action(step, a)
             actions.append(a)
-            t += 1
+            step += 1
             states.append(flat_state(env))
-            success = te.success()
+            success = task_env.success()
             if success:
                 break
-            if t in need:
-                hist.add_obs(obs.observe(t))
-        replans[-1].executed = t - replans[-1].step
+            if step in need:
+                history.add_obs(observer.observe(step))
+        chosen.log.executed = step - chosen.log.step
         # one control cycle: decide, then execute the prefix, rendering on the way the frames the next
         # replan reads (replan 0 also carries the reset, the wait and its first frames); cycles sum to the episode
-        replans[-1].render_ms = (obs.render_seconds - render_mark) * 1e3
-        replans[-1].physics_ms = (physics - physics_mark) * 1e3
-        render_mark, physics_mark = obs.render_seconds, physics
-        r += 1
-    return RolloutResult(success, t, replans, np.asarray(states), np.asarray(actions).reshape(-1, 7),
-                         seeds_first, start_state, safety, obs.render_seconds, model_s, physics, time.perf_counter() - t_start)
+        chosen.log.render_ms = (observer.render_seconds - render_mark) * 1e3
+        chosen.log.physics_ms = (physics - physics_mark) * 1e3
+        render_mark, physics_mark = observer.render_seconds, physics
+        replan_index += 1
+    return RolloutResult(success, step, replans, np.asarray(states), np.asarray(actions).reshape(-1, 7),
+                         seeds_first, start_state, safety, observer.render_seconds, model_s, physics,
+                         time.perf_counter() - t_start)
 
 
 __all__ = ["RolloutSettings", "TaskEnv", "ReplanLog", "RolloutResult", "run_rollout"]
