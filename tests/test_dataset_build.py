@@ -188,7 +188,7 @@ def test_sampled_placement_splits_and_episode_records(smoke):
     info = json.loads((smoke / "meta" / "info.json").read_text())
     meta = json.loads((smoke / "meta" / "srwm.json").read_text())
     assert info["splits"] == {"train": "0:1"} and meta["splits"] == info["splits"]
-    assert meta["chunk"] == 16 and meta["segments"] == 4 and meta["test_inits"] == list(range(10))
+    assert (meta["time_base"]["chunk"], meta["time_base"]["segments"]) == (16, 4) and meta["test_inits"] == list(range(10))
     e = json.loads((smoke / "meta" / "srwm_episodes.jsonl").read_text().splitlines()[0])
     assert (e["split"], e["placement"], e["placement_seed"], e["init_index"], e["source"]) == \
         ("train", "sampled", 0, None, "expert")

@@ -156,6 +156,6 @@ def test_negatives_run_in_their_own_scene(scn):
     rows = pq.read_table(scn / "negatives.parquet").to_pylist()
     meta = json.loads((scn / "meta" / "srwm.json").read_text())
     assert rows and all(r["replay_error"] <= REPLAY_TOL for r in rows)
-    assert meta["chunk"] == 16 and meta["segments"] == 4
+    assert (meta["time_base"]["chunk"], meta["time_base"]["segments"]) == (16, 4)
     for r in rows:
         assert len(r["neg_fixture_state"]) == r["segments"] * 4 and len(r["neg_phase_valid"]) == r["segments"]

@@ -27,6 +27,7 @@ from srwm.datasets.build_plan import BuildError, TaskJob
 from srwm.datasets.manifest import Manifest
 from srwm.labeling.sim.scene import REPLAY_TOL, save_scene, scene_path
 from srwm.labeling.sim.signals import FIXTURE_REST_TOL
+from srwm.timebase import TimeBase
 
 # LeRobot encodes videos with SVT-AV1, which prints its configuration at info level to stderr
 # for every episode; errors only (level 1), so a build's output stays readable
@@ -198,7 +199,7 @@ def _write_meta(m: Manifest, jobs, records, root: Path, repo_id: str, hashes: di
         stride=m.stride, cameras={schema.CAMERA_KEYS[c]: c for c in m.cameras}, input_hashes=hashes,
         # H and J of the negatives (and of the training chunks), in 20 Hz control steps: a
         # loader given a model config with another H / J must refuse this dataset
-        chunk=m.negatives.chunk, segments=m.negatives.segments, time_base="control steps at 20 Hz",
+        time_base=TimeBase(m.negatives.chunk, m.negatives.segments, schema.CONTROL_HZ, m.stride).to_dict(),
         splits=splits, placement=m.placement, test_inits=list(m.splits.test),
         fixture_rest_tol=FIXTURE_REST_TOL, replay_tol=REPLAY_TOL, scenes="meta/srwm_scenes",
         negatives="negatives.parquet", provenance="provenance.mcap", build=build,

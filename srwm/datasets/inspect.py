@@ -10,6 +10,7 @@ import numpy as np
 
 from srwm.datasets import schema
 from srwm.labeling.kinematic import rank_acc_by_type
+from srwm.timebase import TimeBase
 
 
 def _load(root: Path):
@@ -89,7 +90,8 @@ def summary(root: str | Path) -> str:
         t = pq.read_table(neg_p)
         rows = t.to_pylist()
         dropped = (b.get("negatives") or {}).get("dropped_replay", {})
-        lines.append(f"negatives {len(rows)}   (H {meta.get('chunk')}, J {meta.get('segments')} control steps; "
+        tb, _ = TimeBase.of_dataset(root, meta)
+        lines.append(f"negatives {len(rows)}   (H {tb.chunk}, J {tb.segments} control steps; "
                      f"dropped for replay error > {meta.get('replay_tol')}: {sum(dropped.values())})")
         by = Counter(r["type"] for r in rows)
         # the kinematic shortcut baseline (labeling.kinematic): near 0.5 = kinematics alone cannot tell the pair apart

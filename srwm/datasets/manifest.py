@@ -225,6 +225,8 @@ def _validate(m: Manifest, file: str) -> None:
             bad(f"negatives.types: unknown type {t!r} (known: {NEGATIVE_TYPES})")
     if m.negatives.segments < 1 or m.negatives.chunk < m.negatives.segments:
         bad("negatives: need 1 <= segments <= chunk")
+    if m.negatives.chunk % m.negatives.segments:
+        bad(f"negatives: chunk {m.negatives.chunk} is not a whole number of {m.negatives.segments} segments")
     if m.source == "hdf5":
         if not m.hdf5.paths:
             bad("source 'hdf5' needs [hdf5] paths")

@@ -14,6 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
+from srwm.timebase import TimeBase, TimeBaseError
+
 
 class WindowError(ValueError):
     pass
@@ -41,31 +43,15 @@ def read_meta(root: Path) -> dict:
     return out
 
 
-def recorded_time_base(root: Path, srwm: dict) -> tuple[int, int, str]:
-    """(H, J, where) as the dataset records them: meta/srwm.json, else its negatives table."""
-    for h, j in (("chunk", "segments"), ("chunk_len", "num_segments"), ("H", "J")):
-        for d in (srwm, srwm.get("negatives") if isinstance(srwm.get("negatives"), dict) else {}, srwm.get("time_base") or {}):
-            if h in d and j in d:
-                return int(d[h]), int(d[j]), "meta/srwm.json"
-    neg = root / "negatives.parquet"
-    if neg.exists():
-        import pyarrow.parquet as pq
-
-        t = pq.read_table(neg)
-        if {"chunk", "segments"} <= set(t.column_names) and t.num_rows:
-            pairs = {(int(a), int(b)) for a, b in zip(t.column("chunk").to_pylist(), t.column("segments").to_pylist())}
-            if len(pairs) > 1:
-                raise WindowError(f"{neg}: rows with different chunk/segments {sorted(pairs)}")
-            (h, j), = pairs
-            return h, j, "negatives.parquet"
-    raise WindowError(f"{root}: the dataset records no chunk length H / segment count J "
-                      "(meta/srwm.json 'chunk'/'segments', or negatives.parquet)")
-
-
-def check_time_base(root: Path, meta: dict, cfg) -> None:
-    h, j, where = recorded_time_base(root, meta["srwm"])
-    if (h, j) != (cfg.chunk_len, cfg.num_segments):
-        raise WindowError(f"{root}: dataset H={h}, J={j} control steps ({where}) != model config "
+def check_time_base(root: Path, meta: dict, cfg) -> TimeBase:
+    """The dataset's time base (``TimeBase.of_dataset``), refused unless the model config's H and J match
+    and a segment is a whole number of stored frames."""
+    try:
+        tb, where = TimeBase.of_dataset(root, meta["srwm"])
+    except TimeBaseError as e:
+        raise WindowError(str(e)) from None
+    if (tb.chunk, tb.segments) != (cfg.chunk_len, cfg.num_segments):
+        raise WindowError(f"{root}: dataset H={tb.chunk}, J={tb.segments} control steps ({where}) != model config "
                           f"H={cfg.chunk_len}, J={cfg.num_segments}; rebuild the dataset or use a matching config")
     stride = int(meta["srwm"]["stride"])
     if cfg.segment_len % stride:
@@ -73,6 +59,7 @@ def check_time_base(root: Path, meta: dict, cfg) -> None:
                           f"stored frames (stride {stride})")
     if int(meta["srwm"].get("max_leaves", cfg.max_leaves)) != cfg.max_leaves:
         raise WindowError(f"{root}: max_leaves {meta['srwm']['max_leaves']} != model config {cfg.max_leaves}")
+    return tb
 
 
 

@@ -50,7 +50,7 @@ from srwm.datasets.window_labels import (  # noqa: F401
 )
 from srwm.datasets.window_meta import (  # noqa: F401
     LEAF_LABELS, SCALAR_LABELS, WindowError, _ranges, aggregate_norm_stats, check_time_base, episode_stats,
-    read_columns, read_meta, recorded_time_base, split_episodes,
+    read_columns, read_meta, split_episodes,
 )
 from srwm.labeling.sim.env import NOOP_ACTION
 from srwm.inputs import CAMERA_KEYS, InstructionVocabulary, ModelInputs, split_words

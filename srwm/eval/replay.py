@@ -132,14 +132,16 @@ class ReplayModel:
 def open_replay(root: str) -> tuple[ReplayModel, object, int, str]:
     """`replay:<dataset dir>` -> (the model that replays it, a `cpu` config carrying the dataset's H and J,
     the stored image size to render at, the records' tag); ``eval.policy`` wraps them in a Generator."""
-    from srwm.datasets.window_meta import read_meta, recorded_time_base
+    from srwm.datasets.window_meta import read_meta
+    from srwm.timebase import TimeBase
     from srwm.model.config import cpu_config
 
     path = Path(root)
     if not (path / "meta").is_dir():
         raise ReplayError(f"replay:{root}: not a built dataset (no meta/)")
     meta = read_meta(path)
-    H, J, _ = recorded_time_base(path, meta["srwm"])
+    tb, _ = TimeBase.of_dataset(path, meta["srwm"])
+    H, J = tb.chunk, tb.segments
     cfg = cpu_config()  # only its observation settings are read (image size, history, tokens)
     cfg.chunk_len, cfg.num_segments = H, J
     size = int(meta["info"]["features"]["observation.images.image"]["shape"][1])  # render as it was stored

@@ -62,6 +62,7 @@ from srwm.labeling.sim.env import NOOP_ACTION, unwrap_env
 from srwm.labeling.sim.scene import REPLAY_TOL, restore_state, set_model_scene
 from srwm.labeling.sim.signals import SignalReader
 from srwm.labeling.taskspec import TaskSpec
+from srwm.timebase import CONTROL_HZ, TimeBase
 
 GRIP = 6
 DIST_TOL = 0.01  # m: a target displacement toward / away from its goal that counts as a change
@@ -290,7 +291,7 @@ def make_task_negatives(env, spec: TaskSpec, episodes: list[dict], cfg, stride: 
     episode, window 0); a chunk must lie inside one window. cfg: manifest NegativeConfig.
     """
     H, J = cfg.chunk, cfg.segments
-    bounds = [int(round(H * (j + 1) / J)) for j in range(J)]
+    bounds = TimeBase(H, J, CONTROL_HZ, stride).boundaries()
     reader = reader or SignalReader(env, spec)
     L = spec.n_leaves
     rows = []
