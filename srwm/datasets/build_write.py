@@ -83,12 +83,21 @@ def _save_episode_scene(root: Path, n: int, arrays: dict, meta: dict, fs: int, f
     return str(p.relative_to(root))
 
 
+def quiet_libav() -> None:
+    """Errors only from FFmpeg, on both of its logging paths: PyAV's callback (``set_level``) and FFmpeg's
+    own default callback (``set_libav_level``), which LeRobot's encoder restores after every episode
+    (``restore_default_callback``), so the mp4 muxer's "Starting second pass" info lines of each video
+    concatenation stay out of a build's output."""
+    av.logging.set_level(av.logging.ERROR)
+    av.logging.set_libav_level(av.logging.ERROR)
+
+
 def write_dataset(m: Manifest, jobs: list[TaskJob], cache: Path, root: Path, repo_id: str) -> list[dict]:
     """Cached episodes -> LeRobot v3 dataset at `root` (must not exist). Returns episode records.
 
     Episodes are written split by split (train, then val) so that `info.json` `splits`
     are two contiguous ranges; within a split in manifest order."""
-    av.logging.set_level(av.logging.ERROR)  # the mp4 muxer's info lines ("second pass") stay out of the output
+    quiet_libav()
     eps = [(job, e) for job in jobs for e in job.episodes]
     eps.sort(key=lambda je: (SPLIT_ORDER.index(je[1].split), je[1].index))
     dims = []
