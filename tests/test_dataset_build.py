@@ -143,7 +143,9 @@ def test_interrupted_build_leaves_nothing_then_resume_is_deterministic(smoke, tm
     assert list((stage / "cache").glob("episode_*.npz"))
     # resume must reuse the cached episode: the source may not run again
     monkeypatch.setattr(writer, "write_dataset", real_write)
-    monkeypatch.setattr(writer, "generate_episode", lambda *a, **k: pytest.fail("episode regenerated"))
+    from srwm.datasets import build_generate
+
+    monkeypatch.setattr(build_generate, "generate_episode", lambda *a, **k: pytest.fail("episode regenerated"))
     writer.build_dataset(m, out, resume=True)
     assert out.exists() and not stage.exists()
     a, b = _label_arrays(smoke), _label_arrays(out)
