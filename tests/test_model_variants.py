@@ -239,19 +239,21 @@ def test_summary_cli_counts_modules_and_compares_with_table7(capsys):
     assert f"{n / 1e6:8.3f}M" in text
 
 
-def test_decide_accepts_or_repairs_keeping_the_prefix():
+def test_replan_scores_its_candidates_and_repair_keeps_the_prefix():
     torch.manual_seed(0)
     model = build_model(CFG, "srwm").eval()
     inp = random_inputs(CFG, B, training=False)
-    easy = model.decide(inp, 4, eta=float("-inf"), repair=False)
-    assert easy["chunk"].shape == (B, H, A) and easy["accepted"].dtype == torch.bool
-    hard = model.decide(inp, 4, eta=float("inf"))  # nothing can pass: every row is repaired, none accepted
-    assert bool(hard["repaired"].all()) and not bool(hard["accepted"].any())
-    first = hard["candidates"][torch.arange(B), hard["selection"].best]
+    out = model.replan(inp, 4)
+    assert out["chunk"].shape == (B, H, A)
+    assert torch.equal(out["chunk"], out["candidates"][torch.arange(B), out["selection"].best])
+    enc = model.encode(inp)
+    jstar = torch.tensor([1, 2])  # one row per batch element (B = 2)
+    with torch.no_grad():
+        rep = model.repair(enc, out["chunk"], jstar, 1)[:, 0]
     for b in range(B):
-        keep = int(hard["repair_segment"][b]) * CFG.segment_len
-        assert torch.equal(hard["chunk"][b, :keep], first[b, :keep])
-        assert not torch.allclose(hard["chunk"][b, keep:], first[b, keep:])
+        keep = int(jstar[b]) * CFG.segment_len
+        assert torch.equal(rep[b, :keep], out["chunk"][b, :keep])  # the prefix before j* stays pinned
+        assert not torch.allclose(rep[b, keep:], out["chunk"][b, keep:])
 
 
 def test_a_few_optimizer_steps_reduce_the_objective():

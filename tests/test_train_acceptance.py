@@ -82,7 +82,7 @@ def test_auroc_and_macro_f1_known_values():
 
 
 def test_metric_accumulator_masks_undefined_labels():
-    b, j, L, vp = 2, 2, 2, 4
+    b, j, L = 2, 2, 2
     heads = {"establish": torch.zeros(b, j + 1, L), "preserve": torch.zeros(b, j + 1, L), "phase": torch.zeros(b, j + 1, 3)}
     heads["establish"][0, 1:, 0] = 5.0  # confident true where the label is 1
     heads["phase"][:, 1:, 1] = 5.0  # predicts phase 1 everywhere

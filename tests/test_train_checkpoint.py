@@ -29,7 +29,7 @@ from srwm.model.pretrained import load_policy
 from srwm.inputs import random_inputs
 pol = load_policy(sys.argv[1])
 inp = random_inputs(pol.config, 2, seed=4, training=False)
-out = pol.model.decide(inp, 3, seeds=torch.tensor([[1, 2, 3], [4, 5, 6]]))
+out = pol.model.replan(inp, 3, seeds=torch.tensor([[1, 2, 3], [4, 5, 6]]))
 torch.save({"chunk": out["chunk"], "scores": out["selection"].scores}, sys.argv[2])
 print(pol.variant, pol.info["checkpoint_sha256"], pol.info["selection"]["how"])
 """
@@ -93,7 +93,7 @@ def test_a_checkpoint_loads_and_predicts_identically_in_a_fresh_process(tmp_path
     model.eval()
     inp = random_inputs(model.config, 2, seed=4, training=False)
     seeds = torch.tensor([[1, 2, 3], [4, 5, 6]])
-    ref = model.decide(inp, 3, seeds=seeds)
+    ref = model.replan(inp, 3, seeds=seeds)
     out_file = tmp_path / "pred.pt"
     r = subprocess.run([sys.executable, "-c", PREDICT, str(tmp_path / "run" / "checkpoints" / "000003" / "pretrained_model"),
                         str(out_file)], capture_output=True, text=True, timeout=120)

@@ -54,6 +54,7 @@ from srwm.datasets.window_meta import (  # noqa: F401
 )
 from srwm.labeling.sim.env import NOOP_ACTION
 from srwm.inputs import CAMERA_KEYS, InstructionVocabulary, ModelInputs, split_words
+from srwm.vocab import MAX_LEAVES
 
 log = logging.getLogger(__name__)
 
@@ -89,7 +90,7 @@ class WindowConfig:
     patch_size: int = 14
     max_tokens: int = 24
     vocab_size: int = 512
-    max_leaves: int = 4
+    max_leaves: int = MAX_LEAVES
     action_dim: int = 7
     state_dim: int = 8
     num_negatives: int = 4  # Nn slots per item, padded with mask 0

@@ -63,6 +63,7 @@ from srwm.labeling.sim.scene import REPLAY_TOL, restore_state, set_model_scene
 from srwm.labeling.sim.signals import SignalReader
 from srwm.labeling.taskspec import TaskSpec
 from srwm.timebase import CONTROL_HZ, TimeBase
+from srwm.vocab import MAX_LEAVES
 
 GRIP = 6
 DIST_TOL = 0.01  # m: a target displacement toward / away from its goal that counts as a change
@@ -280,7 +281,7 @@ def _window_of(windows, a: int, H: int):
 
 
 def make_task_negatives(env, spec: TaskSpec, episodes: list[dict], cfg, stride: int, seed: int,
-                        max_leaves: int = 4, reader: SignalReader | None = None) -> list[dict]:
+                        max_leaves: int = MAX_LEAVES, reader: SignalReader | None = None) -> list[dict]:
     """Negatives of every episode of one task.
 
     episodes: dicts with index, seed, states (T+1, S), actions (T, 7), signals (the

@@ -217,7 +217,7 @@ def phase_fsm(sig, spec: TaskSpec, sat, conj, grasp, grasp_m, cfg):
     Without `gripper_qpos` the end of a grasp near the goal is the release, and frames where
     the leaf holds while grasped read align but are masked (release cannot be told apart).
     """
-    T, L = sig.T, sig.L
+    T = sig.T
     touch = sig.contact & sig.contact_valid
     c_touch, c_move, own = container_signals(spec, sig, sat, touch, cfg)
     work = (touch & own) | c_touch

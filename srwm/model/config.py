@@ -18,7 +18,7 @@ from types import MappingProxyType
 from dataclasses import dataclass, field
 
 from srwm.confio import check_keys
-from srwm.vocab import PHASES, ROLES  # noqa: F401  (re-exported: the head sizes read them)
+from srwm.vocab import MAX_LEAVES, PHASES, ROLES  # noqa: F401  (PHASES, ROLES re-exported: the head sizes read them)
 
 
 @dataclass
@@ -115,9 +115,9 @@ class ModelConfig:
     chunk_len: int = 16
     num_segments: int = 4
     history: int = 3
-    max_leaves: int = 4
+    max_leaves: int = MAX_LEAVES
     max_fixtures: int = 4  # fixture slots are the goal leaves' (labels are per leaf), so = max_leaves
-    num_phases: int = 8
+    num_phases: int = len(PHASES)
     backbone: BackboneConfig = field(default_factory=BackboneConfig)
     entity: EntityConfig = field(default_factory=EntityConfig)
     instruction: InstructionConfig = field(default_factory=InstructionConfig)

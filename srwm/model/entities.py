@@ -165,7 +165,7 @@ class EntityIteration(nn.Module):
         so sum_i w_i v_i = ((w u) * gamma + beta) Wv^T + bv. (bk has no effect on the output, so it
         gets no gradient, where the projected form gave it rounding noise.)"""
         a = self.cross
-        h, (n, nq, _) = a.heads, x.shape
+        h, (n, _, _) = a.heads, x.shape
         inner = a.to_q.out_features
         w_k, w_v = a.to_kv.weight[:inner], a.to_kv.weight[inner:]  # (h*dh, D) each
         gamma, beta = self.norm_kv.weight, self.norm_kv.bias

@@ -339,7 +339,7 @@ def srwm_objective(outputs: dict, labels: dict, weights: LossWeights | None = No
     terms["lewm"] = lewm_loss(outputs["lewm_pred"], outputs["lewm_target"], outputs["lewm_latents"], w.sig, sigreg_fn=sigreg_fn)
     terms["role"] = zero
     if role_names is not None and "role_patch_attention" in outputs:
-        pa, geo, ms, ts, tg, tgt_geo = [], [], [], [], [], []
+        pa, geo, ms, tg, tgt_geo = [], [], [], [], []
         for r in ("target", "goal"):
             dist, m = _label(labels, f"{r}_patch")
             centre, _ = _label(labels, f"{r}_center")

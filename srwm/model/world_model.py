@@ -33,7 +33,7 @@ from torch import nn
 from .backbone import BackboneOutput, LeWMBackbone
 from .config import ModelConfig
 from .entities import PatchTokenAugmenter, SoftEntityEncoder
-from .flow_matching import FlowMatchingHead, default_seeds
+from .flow_matching import FlowMatchingHead
 from .heads import SemanticHeads
 from srwm.inputs import ModelInputs
 from .instruction import InstructionEncoder
@@ -261,59 +261,15 @@ class WorldModel(nn.Module, abc.ABC):
 
     @torch.no_grad()
     def replan(self, inputs: ModelInputs, num_candidates: int = 4, steps: int | None = None, seeds=None, lambda_seg=None, leaf_mask=None) -> dict:
-        """leaf_mask (B, L) bool defaults to ``inputs.leaf_mask``."""
+        """One replan's first pass: encode, sample ``num_candidates`` chunks, score them; the decision over them
+        (acceptance, resampling, suffix repair within a call budget) is ``srwm.eval.rules.decide``, the one
+        decision rule. leaf_mask (B, L) bool defaults to ``inputs.leaf_mask``."""
         leaf_mask = inputs.leaf_mask if leaf_mask is None else leaf_mask
         enc = self.encode(inputs, lambda_seg)
         cands = self.generate(enc, num_candidates, steps, seeds)
         sel, heads, _ = self.score(enc, cands, leaf_mask)
         best = cands[torch.arange(cands.shape[0]), sel.best]
         return {"candidates": cands, "selection": sel, "heads": heads, "chunk": best}
-
-    @torch.no_grad()
-    def decide(
-        self,
-        inputs: ModelInputs,
-        num_candidates: int = 4,
-        eta: float = float("-inf"),
-        repair: bool = True,
-        steps: int | None = None,
-        seeds: torch.Tensor | None = None,
-        repair_seeds: torch.Tensor | None = None,
-        lambda_seg: float | None = None,
-        leaf_mask: torch.Tensor | None = None,
-    ) -> dict:
-        """One closed-loop replan (appendix algorithm "closed-loop selection and suffix repair").
-
-        Select k* = argmax S_k; accept when S_k* >= eta and no violation is predicted;
-        otherwise pin the prefix before j* = j_k* (j* = 0, i.e. full resampling, when
-        only the score is low), resample the suffix once and re-score it. Returns
-        chunk (B, H, A), accepted (B,) bool (False = hand over to the safe fallback),
-        repaired (B,) bool, and the first-pass candidates / selection. Inputs and the chunk are
-        raw (un-normalised); leaf_mask (B, L) bool defaults to ``inputs.leaf_mask``.
-        """
-        leaf_mask = inputs.leaf_mask if leaf_mask is None else leaf_mask
-        enc = self.encode(inputs, lambda_seg)
-        cands = self.generate(enc, num_candidates, steps, seeds)
-        sel, heads, _ = self.score(enc, cands, leaf_mask)
-        idx = torch.arange(cands.shape[0], device=cands.device)
-        best = cands[idx, sel.best]
-        score, jk = sel.scores[idx, sel.best], sel.violation_segment[idx, sel.best]
-        none = self.config.num_segments
-        needs = (score < eta) | (jk < none)
-        out = {"candidates": cands, "selection": sel, "heads": heads, "chunk": best,
-               "accepted": ~needs, "repaired": torch.zeros_like(needs)}
-        if repair and bool(needs.any()):
-            if repair_seeds is None:
-                repair_seeds = default_seeds(cands.shape[0], 1, base_seed=1_000_003)
-            jstar = torch.where(jk < none, jk, torch.zeros_like(jk))
-            rep = self.repair(enc, best, jstar, 1, steps, repair_seeds)
-            rsel, _, _ = self.score(enc, rep, leaf_mask)
-            ok = (rsel.scores[:, 0] >= eta) & (rsel.violation_segment[:, 0] == none)
-            out["chunk"] = torch.where(needs[:, None, None], rep[:, 0], best)
-            out["accepted"] = torch.where(needs, ok, torch.ones_like(ok))
-            out["repaired"] = needs
-            out["repair_segment"] = jstar
-        return out
 
     # ---- training ------------------------------------------------------------------------------
     def forward(self, inputs: ModelInputs, repair_prob: float = 0.5, lambda_seg: float | None = None) -> dict:
