@@ -29,6 +29,9 @@ Pools (meta/srwm_episodes.jsonl): `deviation` windows (injected off-demo actions
 steps of a `repair` window before its `suffix_start` are never positives: their rows carry
 `mask.action` = 0 (the training loop multiplies the flow-matching masks by it) and no
 ranking negative; their states, frames and labels still train the world model and heads.
+
+Why one module of this size: it is the window contract (what an item holds and how its indices map
+to stored frames); its labels, negatives and metadata already live in window_labels / window_meta.
 """
 
 from __future__ import annotations

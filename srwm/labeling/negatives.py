@@ -46,6 +46,9 @@ Columns of `negatives.parquet` (one row per negative; what the trainer reads):
                    the target's distance to its goal within DIST_TOL (recorded truth)
     outcome_diff   which of those differ ("" when same_outcome)
     neg_success, pos_success   conjunction at the last boundary
+
+Why one module of this size: construction, execution and outcome comparison of a negative share
+its anchor, its boundaries and its stored state; they change together when a type is added.
 """
 
 from __future__ import annotations

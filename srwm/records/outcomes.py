@@ -12,6 +12,9 @@ to refuse a table (selection split, init kind, hardware, seeds) is therefore sto
 
 Reading validates every row: a wrong type, an unknown enum value or a missing column raises ``RecordError``
 naming the file, the row and the field. The schema version is stored in each file's metadata and on each row.
+
+Why one module of this size: the schema is one contract (one version number, one validated reader and
+writer for every row kind); splitting it by row kind would put that contract in four places.
 """
 
 from __future__ import annotations
