@@ -16,6 +16,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+from srwm.confio import check_keys
 from srwm.vocab import CONTROL_HZ
 
 
@@ -56,9 +57,7 @@ class TimeBase:
 
     @classmethod
     def from_dict(cls, d: dict, where: str = "time_base") -> "TimeBase":
-        unknown = sorted(set(d) - set(cls.__dataclass_fields__))
-        if unknown:
-            raise TimeBaseError(f"{where}: unknown key {unknown[0]!r} (allowed: {', '.join(cls.__dataclass_fields__)})")
+        check_keys(d, cls.__dataclass_fields__, "time_base", where, TimeBaseError)
         return cls(**{k: int(v) for k, v in d.items()})
 
     @classmethod

@@ -73,6 +73,14 @@ def _rate_limit(x: np.ndarray, prev: np.ndarray, limit: np.ndarray) -> np.ndarra
     return y
 
 
+def _bisect(below, lo: float, hi: float, iters: int) -> float:
+    """The crossing in [lo, hi] of a predicate true below it and false above (``below(lo)`` true)."""
+    for _ in range(iters):
+        mid = (lo + hi) / 2
+        lo, hi = (mid, hi) if below(mid) else (lo, mid)
+    return (lo + hi) / 2
+
+
 def match_kinematics(neg: np.ndarray, pos: np.ndarray, prev: np.ndarray, rng: np.random.Generator,
                      spread: float = 0.1, iters: int = 40) -> tuple[np.ndarray, dict]:
     """A constructed negative chunk (H, A) made kinematically like its positive (H, A), both following the
@@ -93,7 +101,7 @@ def match_kinematics(neg: np.ndarray, pos: np.ndarray, prev: np.ndarray, rng: np
     ramp = _ramp(prev[ARM], arm[-1], len(arm))
     # the positive's own step-to-step jitter: its deviation from a 3-step moving average (edges kept)
     kernel = np.ones(3) / 3
-    smooth_pos = np.stack([np.convolve(np.pad(pos[:, d], 1, mode="edge"), kernel, "valid") for d in range(6)], 1)
+    smooth_pos = np.stack([np.convolve(np.pad(pos[:, d], 1, mode="edge"), kernel, "valid") for d in range(pos[:, ARM].shape[1])], 1)
     jitter = pos[:, ARM] - smooth_pos
     if not np.abs(jitter).sum() > 1e-9:  # a perfectly smooth positive: alternate by its largest step instead
         jitter = np.outer((-1.0) ** np.arange(len(pos)), limit / 2)
@@ -107,24 +115,17 @@ def match_kinematics(neg: np.ndarray, pos: np.ndarray, prev: np.ndarray, rng: np
     def tv(a):
         return total_variation(with_arm(a), prev)
 
-    if tv(arm) >= target:
-        how, lo, hi = "smooth", 0.0, 1.0  # tv(ramp + t (arm - ramp)) rises with t
+    if tv(arm) >= target:  # tv(ramp + t (arm - ramp)) rises with t from the smoothest chunk
         if tv(ramp) > target:
-            out, how, t = with_arm(ramp), "unreachable", 0.0
+            how, t = "unreachable", 0.0
         else:
-            for _ in range(iters):
-                t = (lo + hi) / 2
-                lo, hi = (t, hi) if tv(ramp + t * (arm - ramp)) < target else (lo, t)
-            t = (lo + hi) / 2
-            out = with_arm(ramp + t * (arm - ramp))
+            how, t = "smooth", _bisect(lambda t: tv(ramp + t * (arm - ramp)) < target, 0.0, 1.0, iters)
+        out = with_arm(ramp + t * (arm - ramp))
     else:
-        how, lo, hi = "roughen", 0.0, 1.0
+        hi = 1.0
         while tv(arm + hi * jitter) < target and hi < 1e3:
             hi *= 2
-        for _ in range(iters):
-            t = (lo + hi) / 2
-            lo, hi = (t, hi) if tv(arm + t * jitter) < target else (lo, t)
-        t = (lo + hi) / 2
+        how, t = "roughen", _bisect(lambda t: tv(arm + t * jitter) < target, 0.0, hi, iters)
         out = with_arm(arm + t * jitter)
     info = {"tv_pos": tv_pos, "tv_before": tv_before, "tv_after": total_variation(out, prev),
             "target": target, "how": how, "t": float(t)}
