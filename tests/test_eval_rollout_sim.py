@@ -192,6 +192,36 @@ def test_only_cameras_state_and_instruction_reach_the_model(checkpoint, envs):
     os.environ.setdefault("MUJOCO_GL", "egl")
 
 
+def test_temporal_ensemble_executes_the_mean_of_overlapping_chunks(checkpoint, envs):
+    """With [decision] temporal_ensemble, steps 8-15 execute the mean of chunk 0's rows 8-15 and
+    chunk 1's rows 0-7 (through the safety layer's bounds); without it, chunk 1's rows as they are."""
+    from srwm.eval.policy import load_generator
+    from srwm.eval.rollout import RolloutSettings, TaskEnv, run_rollout
+
+    gen = load_generator(str(checkpoint))
+    key = ("libero_spatial", 0, 64, ("agentview", "robot0_eye_in_hand"), True, "none", 0.3)
+    te = envs.get(key) or envs.setdefault(key, TaskEnv.make("libero_spatial", 0, 64,
+                                                            ["agentview", "robot0_eye_in_hand"]))
+    generate = gen.model.generate
+    for on in (True, False):
+        chunks = []
+
+        def spy(*a, **k):
+            out = generate(*a, **k)
+            chunks.append(out[0, 0].numpy().astype(np.float64))
+            return out
+
+        gen.model.generate = spy
+        st = RolloutSettings(K=1, prefix_steps=8, step_limit=16, temporal_ensemble=on)
+        res = run_rollout(te, gen, Rule("candidate0", 0), te.init_states[2], 2, 0, st)
+        assert len(chunks) == 2 and res.steps == 16
+        lo, hi = res.safety.low, res.safety.high
+        np.testing.assert_allclose(res.actions[:8], np.clip(chunks[0][:8], lo, hi), atol=1e-6)
+        want = (chunks[0][8:] + chunks[1][:8]) / 2 if on else chunks[1][:8]
+        np.testing.assert_allclose(res.actions[8:], np.clip(want, lo, hi), atol=1e-6)
+    gen.model.generate = generate
+
+
 def test_labels_after_a_run_read_the_states_in_the_rollouts_own_scene(tmp_path, monkeypatch):
     """A sampled placement's reset puts libero_goal's cabinet, stove and wine rack elsewhere than the
     label env's own reset does (1.5 cm at seed 7001), and a flattened state does not hold fixture poses.

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -61,6 +62,8 @@ class DecisionConfig:
     noise_seed: int = 0  # base of every candidate's recorded noise seed
     fallback: str = "safe_stop"  # when no chunk passes acceptance within the budget
     delta_dup: float = 0.05  # near-duplicate threshold (RMS over the normalised chunk) for effective coverage
+    temporal_ensemble: bool = False  # execute the weighted mean of overlapping chunks (ACT); off = the paper's
+    ensemble_m: float = 0.0  # ensemble weights exp(-m i), i = 0 the oldest prediction (0 = plain mean)
 
 
 @dataclass(frozen=True)
@@ -141,6 +144,8 @@ class RunConfig:
             d["protocol"].pop("gripper_threshold")
         if self.decision.noise_scale == 1.0:  # and before the noise-scale option
             d["decision"].pop("noise_scale")
+        if not self.decision.temporal_ensemble:  # and before the ensembling option
+            d["decision"].pop("temporal_ensemble"), d["decision"].pop("ensemble_m")
         return d
 
     def hash(self) -> str:
@@ -194,6 +199,8 @@ def _validate(c: RunConfig, file: str) -> None:
         bad(f"protocol.gripper {c.protocol.gripper!r} is not one of {list(GRIPPER_MODES)}")
     if not c.decision.noise_scale >= 0.0:
         bad(f"decision.noise_scale {c.decision.noise_scale} must be >= 0")
+    if not math.isfinite(c.decision.ensemble_m):
+        bad(f"decision.ensemble_m {c.decision.ensemble_m} must be finite")
     if not 0.0 <= c.protocol.gripper_threshold < 1.0:
         bad(f"protocol.gripper_threshold {c.protocol.gripper_threshold} is not in [0, 1)")
     if c.protocol.mask_condition not in ("none", "oracle", "corrupt"):

@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from srwm.eval.ensemble import TemporalEnsemble
 from srwm.eval.observe import History, Observer, model_inputs
 from srwm.eval.rules import Candidate, Rule, decide, first_pass, noise_seed, rule_rng
 from srwm.eval.safety import SafetyLayer
@@ -39,6 +40,8 @@ class RolloutSettings:
     delta_dup: float = 0.05
     gripper: str = "continuous"  # or "sign" / "hysteresis" (see SafetyLayer)
     gripper_threshold: float = 0.5
+    temporal_ensemble: bool = False  # execute the mean of overlapping chunks' predictions (eval.ensemble)
+    ensemble_m: float = 0.0  # its weights exp(-m i), i = 0 the oldest prediction
 
 
 @dataclass
@@ -173,9 +176,11 @@ class _Replan:
 
 
 def _replan(task_env: TaskEnv, gen, rule: Rule, settings: RolloutSettings, replanner: ReplanModel,
-            safety: SafetyLayer, rng, inputs, step: int, replan_index: int, init_index: int, env_seed: int) -> _Replan:
+            safety: SafetyLayer, rng, inputs, step: int, replan_index: int, init_index: int, env_seed: int,
+            ensemble: TemporalEnsemble | None = None) -> _Replan:
     """One decision (``rules.decide``, the rule's candidates and its resampling / repair calls within the
-    budget) from this replan's model inputs, and the prefix the safety layer lets through."""
+    budget) from this replan's model inputs, and the prefix the safety layer lets through (with
+    `ensemble`, the chosen chunk joins the overlapping predictions and their mean is executed)."""
     from srwm.eval.diagnostics import effective_count
 
     J, max_calls = gen.config.num_segments, settings.max_calls or settings.K
@@ -209,7 +214,11 @@ def _replan(task_env: TaskEnv, gen, rule: Rule, settings: RolloutSettings, repla
         origin, summary = f"fallback:{safety.fallback if prior is not None else 'safe_stop'}", {}
     else:
         chosen, chosen_heads, row = made[decision.chosen.handle]
-        chunk = safety.filter(chosen.numpy()[:n_exec], step)
+        if ensemble is not None:
+            ensemble.add(step, chosen.numpy())
+            chunk = safety.filter(ensemble.actions(step, n_exec), step)
+        else:
+            chunk = safety.filter(chosen.numpy()[:n_exec], step)
         origin, summary = decision.chosen.origin, _head_summary(chosen_heads, row)
     norm = (gen.norm_stats or {}).get("action")
     eff = effective_count(candidates[0].numpy(), norm, settings.delta_dup) if len(first_ids) > 1 else None
@@ -233,6 +242,7 @@ def run_rollout(task_env: TaskEnv, gen, rule: Rule, init_state: np.ndarray | Non
     rng = rule_rng(settings.noise_seed, task_env.task, init_index, env_seed,
                    rule.name if rule.stream is None else f"fixed{rule.stream}")
     history = History(cfg.history, cfg.segment_len)
+    ensemble = TemporalEnsemble(settings.ensemble_m) if settings.temporal_ensemble else None
     observer = task_env.observer
     observer.render_seconds = 0.0
     physics = 0.0
@@ -270,7 +280,7 @@ def run_rollout(task_env: TaskEnv, gen, rule: Rule, init_state: np.ndarray | Non
         if input_hook is not None:
             input_hook(inputs)
         chosen = _replan(task_env, gen, rule, settings, replanner, safety, rng, inputs, step, replan_index,
-                         init_index, env_seed)
+                         init_index, env_seed, ensemble)
         model_s += chosen.log.model_ms / 1e3
         replans.append(chosen.log)
         need = set(history.needed_steps(step + chosen.n_exec))

@@ -155,7 +155,8 @@ def run_group(args) -> list[str]:
                                  noise_scale=d.noise_scale,
                                  eta=s["eta"] if job.rule.name in REPLAN_RULES else float("-inf"),
                                  max_calls=s["max_calls"], fallback=d.fallback, delta_dup=d.delta_dup,
-                                 gripper=p.gripper, gripper_threshold=p.gripper_threshold)
+                                 gripper=p.gripper, gripper_threshold=p.gripper_threshold,
+                                 temporal_ensemble=d.temporal_ensemble, ensemble_m=d.ensemble_m)
             sampled = job.init_kind == "sampled"  # then job.init is the placement seed
             res = run_rollout(te, gen, job.rule, None if sampled else te.init_states[job.init], job.init, job.seed,
                               st, placement_seed=job.init if sampled else None)
