@@ -20,7 +20,7 @@ LAYERS = {
     "datasets": 3, "model": 3,
     "labeling": 2,
     "records": 1, "timebase": 1,
-    "inputs": 0, "vocab": 0, "confio": 0, "atomic": 0,
+    "inputs": 0, "vocab": 0, "confio": 0, "atomic": 0, "sched": 0,
     "srwm": 0,  # the package's own (empty) __init__, imported for its location
 }
 

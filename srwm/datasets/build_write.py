@@ -27,6 +27,7 @@ from srwm.datasets.build_plan import BuildError, TaskJob
 from srwm.datasets.manifest import Manifest
 from srwm.labeling.sim.scene import REPLAY_TOL, save_scene, scene_path
 from srwm.labeling.sim.signals import FIXTURE_REST_TOL
+from srwm.sched import normal_scheduling
 from srwm.timebase import TimeBase
 
 # LeRobot encodes videos with SVT-AV1, which prints its configuration at info level to stderr
@@ -143,7 +144,7 @@ def write_dataset(m: Manifest, jobs: list[TaskJob], cache: Path, root: Path, rep
                     frame = {k: arrays[k][t] for k in feats}
                     frame["task"] = job.language
                     ds.add_frame(frame)
-                with _no_image_embedding(feats):
+                with _no_image_embedding(feats), normal_scheduling():  # SVT-AV1 would run real-time (srwm.sched)
                     ds.save_episode(parallel_encoding=False)
                 cov = _coverage({k: v[fs:fe] for k, v in arrays.items() if k in feats}, n_leaves)
                 sc = _save_episode_scene(root, n_written, arrays, meta, fs, fe, m.stride) \
@@ -153,7 +154,8 @@ def write_dataset(m: Manifest, jobs: list[TaskJob], cache: Path, root: Path, rep
                                 "positive_frame_start": int(w["positive_frame_start"] - fs)})
                 n_written += 1
     finally:
-        ds.finalize()
+        with normal_scheduling():
+            ds.finalize()
     return records
 
 
