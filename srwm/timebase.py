@@ -50,7 +50,12 @@ class TimeBase:
 
     def boundaries(self) -> list[int]:
         """The J segment boundaries in control steps after a chunk's first step: [H/J, 2H/J, ..., H]."""
-        return [self.segment_len * (j + 1) for j in range(self.segments)]
+        return self.segment_ends(0, self.segments)[1:]
+
+    def segment_ends(self, start: int, m: int) -> list[int]:
+        """Control step `start` and the ends of the m segments that follow it: [start, start + H/J, ...,
+        start + m H/J] (a replan's executed segments, m may pass J)."""
+        return [start + self.segment_len * j for j in range(m + 1)]
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -59,6 +64,16 @@ class TimeBase:
     def from_dict(cls, d: dict, where: str = "time_base") -> "TimeBase":
         check_keys(d, cls.__dataclass_fields__, "time_base", where, TimeBaseError)
         return cls(**{k: int(v) for k, v in d.items()})
+
+    @classmethod
+    def of_log(cls, meta: dict, where: str = "rollout log") -> "TimeBase":
+        """An evaluator rollout log's time base (its meta ``time_base``); logs written before that key
+        store only ``segment_len``, all that their segment ends need."""
+        if isinstance(meta.get("time_base"), dict):
+            return cls.from_dict(meta["time_base"], f"{where} time_base")
+        if "segment_len" in meta:
+            return cls(chunk=int(meta["segment_len"]), segments=1)
+        raise TimeBaseError(f"{where}: records no time_base")
 
     @classmethod
     def of_dataset(cls, root: str | Path, srwm: dict) -> tuple["TimeBase", str]:

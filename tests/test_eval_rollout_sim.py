@@ -15,6 +15,7 @@ from srwm.records import outcomes as R
 from srwm.eval.parallel import MCAP_NAME, RunDirError, calibrate, evaluate
 from srwm.eval.protocol import load_calibration, load_run_config
 from srwm.eval.rules import Rule, oracle_at_k
+from srwm.timebase import TimeBase
 
 pytestmark = pytest.mark.sim
 torch.set_num_threads(1)
@@ -247,7 +248,7 @@ def test_labels_after_a_run_read_the_states_in_the_rollouts_own_scene(tmp_path, 
         res = SimpleNamespace(replans=[], safety=SimpleNamespace(events=[]), success=False, steps=1,
                               states=np.stack([flat_state(env)] * 2), actions=np.zeros((1, 7)))
         write_log(tmp_path / LOGS_SUBDIR / f"{key}.npz", job, res, SimpleNamespace(suite="libero_goal", env=env),
-                  {}, segment_len=8)
+                  {}, TimeBase(16, 2))
     finally:
         env.close()
         fresh.close()

@@ -206,8 +206,15 @@ def test_configs():
     paper, cpu = get_config("paper"), get_config("cpu")
     assert paper.backbone.embed_dim == 192 and paper.backbone.encoder_depth == 12  # ViT-Tiny
     assert ModelConfig.from_dict(cpu.to_dict()) == cpu
-    with pytest.raises(ValueError):
-        ModelConfig(chunk_len=10, num_segments=4)
+    with pytest.raises(ValueError, match="whole number"):
+        ModelConfig.from_dict({"chunk_len": 10, "num_segments": 4})
+    # the time base is one key of a saved config; configs saved before it (chunk_len / num_segments) read the same
+    assert cpu.to_dict()["time_base"] == {"chunk": 16, "segments": 4, "control_hz": 20, "stride": 1}
+    assert "chunk_len" not in cpu.to_dict()
+    legacy = {k: v for k, v in cpu.to_dict().items() if k != "time_base"} | {"chunk_len": 16, "num_segments": 4}
+    assert ModelConfig.from_dict(legacy) == cpu
+    with pytest.raises(ValueError, match="both"):
+        ModelConfig.from_dict(legacy | {"time_base": cpu.to_dict()["time_base"]})
     with pytest.raises(ValueError):  # fixture labels are per goal leaf
         ModelConfig(max_fixtures=3)
     with pytest.raises(KeyError):

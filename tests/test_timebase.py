@@ -38,3 +38,23 @@ def test_a_dataset_time_base_is_read_from_its_key_or_older_spellings(tmp_path):
     with pytest.raises(TimeBaseError, match="unknown key 'H'"):
         TimeBase.of_dataset(tmp_path, {"time_base": {"H": 16}})
     json.dumps(new)  # the stored form is plain JSON
+
+
+def test_segment_ends_and_the_rollout_log_reader():
+    tb = TimeBase(16, 4)
+    assert tb.segment_ends(10, 2) == [10, 14, 18] and tb.segment_ends(0, 0) == [0]
+    assert TimeBase.of_log({"time_base": tb.to_dict()}) == tb
+    old = TimeBase.of_log({"segment_len": 4})  # logs before the time_base key
+    assert old.segment_ends(10, 2) == tb.segment_ends(10, 2)
+    with pytest.raises(TimeBaseError, match="x.npz: records no time_base"):
+        TimeBase.of_log({}, "x.npz")
+
+
+def test_model_and_window_configs_carry_one_time_base():
+    from srwm.datasets.windows import WindowConfig
+    from srwm.model.config import cpu_config
+
+    mc = cpu_config()
+    wc = WindowConfig.from_model_config(mc)
+    assert wc.time_base is mc.time_base
+    assert (mc.chunk_len, mc.num_segments, mc.segment_len) == (wc.chunk_len, wc.num_segments, wc.segment_len) == (16, 4, 4)

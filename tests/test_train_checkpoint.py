@@ -63,7 +63,7 @@ def test_checkpoint_layout_no_pickles_and_exact_training_state(tmp_path):
             assert not p.read_bytes().startswith(b"\x80"), p
     cfg = json.loads((d / "pretrained_model" / "config.json").read_text())
     assert cfg["variant"] == "srwm" and cfg["vocabulary"] == list(VOCAB.words) and cfg["norm_stats"] == STATS
-    assert cfg["model_config"]["chunk_len"] == 16 and cfg["data_manifest_hashes"]["smoke"]["manifest_hash"] == "ab"
+    assert cfg["model_config"]["time_base"]["chunk"] == 16 and cfg["data_manifest_hashes"]["smoke"]["manifest_hash"] == "ab"
     # optimiser / scheduler / RNG come back exactly
     model2, opt2, sched2 = _trained_model()
     for p in model2.parameters():

@@ -16,6 +16,7 @@ from srwm.datasets.windows import (
 )
 from srwm.model.config import cpu_config, paper_config
 from srwm.inputs import CAMERA_KEYS, prepare_images
+from srwm.timebase import TimeBase
 
 
 # ------------------------------------------------------------------------------------------ pure logic
@@ -200,7 +201,7 @@ def test_windows_align_with_the_stored_frames(cpu_windows, smoke_dataset):
 
 @pytest.mark.sim
 def test_time_base_mismatch_is_refused(smoke_dataset):
-    for kw, want in (({"chunk_len": 8, "num_segments": 2}, "H=8, J=2"), ({"num_segments": 2}, "H=16, J=2")):
+    for kw, want in (({"time_base": TimeBase(8, 2)}, "H=8, J=2"), ({"time_base": TimeBase(16, 2)}, "H=16, J=2")):
         cfg = WindowConfig.from_model_config(cpu_config(), **kw)
         with pytest.raises(WindowError) as e:
             TrainingWindows(smoke_dataset, cfg)

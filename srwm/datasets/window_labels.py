@@ -16,7 +16,6 @@ import torch
 
 from srwm.datasets.schema import NEGATIVE_TYPES
 from srwm.datasets.window_meta import WindowError
-from srwm.timebase import TimeBase
 
 #: counterfactual outcome keys of every negative slot, (J,) or (J, L) each
 NEG_SCALAR = ("contact", "grasp", "conjunction", "phase", "phase_valid")
@@ -86,7 +85,7 @@ def read_negatives(root: Path, cfg, episodes: list[int]) -> dict:
     rows = pq.read_table(path).to_pylist()
     want, out = set(episodes), {}
     J, L, H = cfg.num_segments, cfg.max_leaves, cfg.chunk_len
-    bounds = TimeBase(cfg.chunk_len, J).boundaries()
+    bounds = cfg.time_base.boundaries()
     for r in rows:
         if r["episode_index"] not in want or r.get("dropped"):
             continue

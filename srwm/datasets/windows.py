@@ -37,7 +37,7 @@ to stored frames); its labels, negatives and metadata already live in window_lab
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, field, fields
 from functools import lru_cache
 from pathlib import Path
 
@@ -57,6 +57,7 @@ from srwm.datasets.window_meta import (  # noqa: F401
 )
 from srwm.labeling.sim.env import NOOP_ACTION
 from srwm.inputs import CAMERA_KEYS, InstructionVocabulary, ModelInputs, split_words
+from srwm.timebase import TimeBase
 from srwm.vocab import MAX_LEAVES
 
 log = logging.getLogger(__name__)
@@ -87,8 +88,7 @@ class WindowConfig:
     """What a window holds; `from_model_config` takes every size from the model's config."""
 
     history: int = 3  # T
-    chunk_len: int = 16  # H control steps
-    num_segments: int = 4  # J
+    time_base: TimeBase = field(default_factory=TimeBase)  # H, J control steps (the model's)
     image_size: int = 224
     patch_size: int = 14
     max_tokens: int = 24
@@ -103,13 +103,17 @@ class WindowConfig:
     demos_per_task: int | None = None
     progress: bool = True
 
-    def __post_init__(self):
-        if self.chunk_len % self.num_segments:
-            raise WindowError(f"chunk_len {self.chunk_len} is not a multiple of num_segments {self.num_segments}")
+    @property
+    def chunk_len(self) -> int:
+        return self.time_base.chunk
+
+    @property
+    def num_segments(self) -> int:
+        return self.time_base.segments
 
     @property
     def segment_len(self) -> int:
-        return self.chunk_len // self.num_segments
+        return self.time_base.segment_len
 
     @property
     def patch_grid(self) -> int:
@@ -117,7 +121,7 @@ class WindowConfig:
 
     @classmethod
     def from_model_config(cls, cfg, **overrides) -> "WindowConfig":
-        kw = dict(history=cfg.history, chunk_len=cfg.chunk_len, num_segments=cfg.num_segments,
+        kw = dict(history=cfg.history, time_base=cfg.time_base,
                   image_size=cfg.backbone.image_size, patch_size=cfg.backbone.patch_size,
                   max_tokens=cfg.instruction.max_tokens, vocab_size=cfg.instruction.vocab_size,
                   max_leaves=cfg.max_leaves, action_dim=cfg.action_dim, state_dim=cfg.state_dim)

@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from srwm.atomic import atomic_write_text
+from srwm.timebase import TimeBase
 from srwm.vocab import MAX_LEAVES, PHASES
 
 BIG = 20.0  # logit of a certain true label
@@ -39,11 +40,12 @@ class ReplanTruth:
     true_establish: bool
 
 
-def true_heads(labels, t: int, seg: int, m: int, n_leaves: int) -> dict:
-    """True labels of the boundaries t, t+seg, ..., t+m*seg as head-shaped logits (batch-free)."""
+def true_heads(labels, t: int, tb: TimeBase, m: int, n_leaves: int) -> dict:
+    """True labels of control step t and the m segment ends after it (``tb.segment_ends``) as head-shaped
+    logits (batch-free)."""
     import torch
 
-    b = [t + seg * j for j in range(m + 1)]
+    b = tb.segment_ends(t, m)
     L = MAX_LEAVES
 
     def leafpad(x):
@@ -63,7 +65,7 @@ def true_heads(labels, t: int, seg: int, m: int, n_leaves: int) -> dict:
             "grasp": lg(labels.grasp[b].astype(np.float32)), "phase_valid": lg(pv), "phase": torch.from_numpy(phase)}
 
 
-def replan_truths(labels, replans: list[dict], seg: int, n_leaves: int, T: int) -> list[ReplanTruth]:
+def replan_truths(labels, replans: list[dict], tb: TimeBase, n_leaves: int, T: int) -> list[ReplanTruth]:
     import torch
 
     from srwm.model.selector import earliest_violation
@@ -72,13 +74,13 @@ def replan_truths(labels, replans: list[dict], seg: int, n_leaves: int, T: int) 
     lm[:n_leaves] = True
     out = []
     for rp in replans:
-        m = min(rp["executed"], T - 1 - rp["step"]) // seg
+        m = min(rp["executed"], T - 1 - rp["step"]) // tb.segment_len
         if m < 1 or not rp["heads"]:
             continue
-        j_true = int(earliest_violation(true_heads(labels, rp["step"], seg, m, n_leaves), leaf_mask=lm))
+        j_true = int(earliest_violation(true_heads(labels, rp["step"], tb, m, n_leaves), leaf_mask=lm))
         j_pred = rp["violation"] if rp["violation"] is not None else 10 ** 6
         est_pred = np.asarray(rp["heads"]["establish"])[1: m + 1, :n_leaves] >= 0.5
-        b = [rp["step"] + seg * j for j in range(m + 1)]
+        b = tb.segment_ends(rp["step"], m)
         est_true = labels.establish[b[0] + 1: b[-1] + 1, :n_leaves].any()
         out.append(ReplanTruth(rp["step"], m, j_pred < m, j_true < m, bool(est_pred.any()), bool(est_true)))
     return out
@@ -153,7 +155,7 @@ def graded_summary(per_rollout: dict[str, dict]) -> dict[str, dict]:
 
 
 def plot_timeline(path: Path, labels, replans: list[dict], truths: list[ReplanTruth], title: str, n_leaves: int,
-                  seg: int = 4):
+                  tb: TimeBase):
     import matplotlib
 
     matplotlib.use("Agg")
@@ -175,7 +177,7 @@ def plot_timeline(path: Path, labels, replans: list[dict], truths: list[ReplanTr
             continue
         est = np.asarray(rp["heads"]["establish"])[:, :n_leaves].max(-1)
         pres = np.asarray(rp["heads"]["preserve"])[:, :n_leaves].max(-1)
-        xs = [rp["step"] + seg * j for j in range(len(est))]
+        xs = tb.segment_ends(rp["step"], len(est) - 1)
         ax[2].plot(xs, est, "b-", lw=0.8)
         ax[2].plot(xs, pres, "g-", lw=0.8)
     ax[2].set_ylabel("pred est(b)/pres(g)", fontsize=7)
@@ -261,14 +263,15 @@ def label_run(run_dir: Path, plots: int = 4, resume: bool = False) -> dict:
                     scene = (z["body_pos"], z["body_quat"]) if "body_pos" in z.files else own_scene
                 set_model_scene(env, *scene)
                 sig, labels = label_states(env, spec, states)
-                truths = replan_truths(labels, replans, meta["segment_len"], spec.n_leaves, len(states))
+                tb = TimeBase.of_log(meta, str(f))
+                truths = replan_truths(labels, replans, tb, spec.n_leaves, len(states))
                 all_truths += truths
                 per_rollout[meta["job"]] = (precision_recall(truths) | {"success": meta["success"]}
                                             | graded_outcome(labels, spec.n_leaves, sig).as_dict()
                                             | {"truths": [list(dataclasses.astuple(t)) for t in truths]})
                 if drawn < plots:
                     plot_timeline(run_dir / "timelines" / f"{meta['job']}.png", labels, replans, truths,
-                                  meta["job"], spec.n_leaves, meta["segment_len"])
+                                  meta["job"], spec.n_leaves, tb)
                     drawn += 1
                 bar.update(1)
         finally:

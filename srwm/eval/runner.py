@@ -29,6 +29,7 @@ from srwm.atomic import atomic_path
 from srwm.records import outcomes as R
 from srwm.eval.protocol import RunConfig, load_calibration
 from srwm.eval.rules import REPLAN_RULES, Rule, expand_rules
+from srwm.timebase import TimeBase
 
 RUNS_SUBDIR, LOGS_SUBDIR, VIDEOS_SUBDIR = "rollouts", "logs", "videos"
 
@@ -106,11 +107,11 @@ def _atomic_npz(path: Path, **arrays) -> None:
         np.savez_compressed(tmp, **arrays)
 
 
-def write_log(path: Path, job: Job, res, te, timings: dict, segment_len: int) -> None:
+def write_log(path: Path, job: Job, res, te, timings: dict, time_base: TimeBase) -> None:
     replans = [dataclasses.asdict(rp) for rp in res.replans]
     events = [dataclasses.asdict(e) for e in res.safety.events]
     meta = dict(job=job.key, suite=te.suite, task=job.task, init=job.init, seed=job.seed, rule=job.rule.name,
-                stream=job.rule.stream, success=res.success, steps=res.steps, timings=timings, segment_len=segment_len,
+                stream=job.rule.stream, success=res.success, steps=res.steps, timings=timings, time_base=time_base.to_dict(),
                 distance_to_official=timings.pop("distance_to_official", None))
     from srwm.labeling.sim.scene import body_poses
 
@@ -165,7 +166,7 @@ def run_group(args) -> list[str]:
                            renders=te.observer.renders)
             if sampled:
                 timings["distance_to_official"] = te.distance_to_official(res.start_state)
-            write_log(Path(out) / LOGS_SUBDIR / f"{job.key}.npz", job, res, te, timings, gen.config.segment_len)
+            write_log(Path(out) / LOGS_SUBDIR / f"{job.key}.npz", job, res, te, timings, gen.config.time_base)
             if video:
                 from srwm.eval.video import write_video
 

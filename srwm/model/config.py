@@ -5,10 +5,11 @@ rebuilt from ``dataclasses.asdict(config)`` alone. Nothing here is asserted
 against the paper's parameter totals; ``python -m srwm.model.summary`` counts
 them from the built modules.
 
-Time convention shared with the data windows: a chunk of ``chunk_len`` (H)
-actions is cut into ``num_segments`` (J) segments of ``segment_len = H / J``
-steps. History frames and future (boundary) frames are spaced one segment
-apart, so the LeWM predictor's unit step is one segment.
+Time convention shared with the data windows: ``time_base`` (``srwm.timebase``, the
+one definition) cuts a chunk of H = ``chunk_len`` control actions into J =
+``num_segments`` segments of ``segment_len = H / J`` steps. History frames and
+future (boundary) frames are spaced one segment apart, so the LeWM predictor's
+unit step is one segment. A checkpoint stores it under ``model_config.time_base``.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ from types import MappingProxyType
 from dataclasses import dataclass, field
 
 from srwm.confio import check_keys
+from srwm.timebase import TimeBase
 from srwm.vocab import MAX_LEAVES, PHASES, ROLES  # noqa: F401  (PHASES, ROLES re-exported: the head sizes read them)
 
 
@@ -106,14 +108,18 @@ class HeadsConfig:
     violation_threshold: float = 0.5
 
 
+LEGACY_TIME_KEYS = ("chunk_len", "num_segments")  # model_config keys of checkpoints before time_base
+
+
 @dataclass
 class ModelConfig:
     name: str = "paper"
     d_model: int = 192
     action_dim: int = 7
     state_dim: int = 8
-    chunk_len: int = 16
-    num_segments: int = 4
+    # H and J in 20 Hz control steps; a model reads frames at segment boundaries whatever a dataset's
+    # frame stride, so its own stride is 1 (the windows check H and J against the dataset's)
+    time_base: TimeBase = field(default_factory=TimeBase)
     history: int = 3
     max_leaves: int = MAX_LEAVES
     max_fixtures: int = 4  # fixture slots are the goal leaves' (labels are per leaf), so = max_leaves
@@ -132,10 +138,8 @@ class ModelConfig:
     role_norm: bool = False
 
     def __post_init__(self) -> None:
-        if self.chunk_len % self.num_segments:
-            raise ValueError(
-                f"chunk_len={self.chunk_len} must be divisible by num_segments={self.num_segments}"
-            )
+        if isinstance(self.time_base, dict):  # from a saved config
+            self.time_base = TimeBase.from_dict(self.time_base, "model_config.time_base")
         if self.max_fixtures != self.max_leaves:
             # the label schema stores fixture_state / fixture_joint per goal leaf (DESIGN §5)
             raise ValueError(f"max_fixtures={self.max_fixtures} must equal max_leaves={self.max_leaves}")
@@ -145,8 +149,18 @@ class ModelConfig:
             raise ValueError("image_size must be a multiple of patch_size")
 
     @property
+    def chunk_len(self) -> int:
+        """H: control steps per action chunk."""
+        return self.time_base.chunk
+
+    @property
+    def num_segments(self) -> int:
+        """J: segments per chunk."""
+        return self.time_base.segments
+
+    @property
     def segment_len(self) -> int:
-        return self.chunk_len // self.num_segments
+        return self.time_base.segment_len
 
     @property
     def patches_per_view(self) -> int:
@@ -160,8 +174,12 @@ class ModelConfig:
     def from_dict(cls, d: dict, file: str = "<model config>") -> "ModelConfig":
         """A saved ``to_dict()`` (a checkpoint's ``model_config``) -> ModelConfig; an unknown key raises
         ValueError naming ``file`` and the table (keys a config lacks take today's defaults)."""
-        check_keys(d, {f.name for f in dataclasses.fields(cls)}, "model_config", file)
+        check_keys(d, {f.name for f in dataclasses.fields(cls)} | set(LEGACY_TIME_KEYS), "model_config", file)
         d = dict(d)
+        if LEGACY_TIME_KEYS[0] in d or LEGACY_TIME_KEYS[1] in d:  # checkpoints from before the time_base key
+            if "time_base" in d:
+                raise ValueError(f"{file}: model_config has both time_base and {list(LEGACY_TIME_KEYS)}")
+            d["time_base"] = TimeBase(int(d.pop("chunk_len", 16)), int(d.pop("num_segments", 4)))
         subs = {
             "backbone": BackboneConfig,
             "entity": EntityConfig,
@@ -188,8 +206,7 @@ def cpu_config() -> ModelConfig:
         name="cpu",
         d_model=64,
         role_norm=True,
-        chunk_len=16,  # 20 Hz control steps, as paper (0.8 s); J = 4 segments of 4 steps = 2 frames at 10 fps
-        num_segments=4,
+        time_base=TimeBase(chunk=16, segments=4),  # 20 Hz control steps, as paper (0.8 s); 4 segments of 4 steps
         history=2,
         backbone=BackboneConfig(
             image_size=64,

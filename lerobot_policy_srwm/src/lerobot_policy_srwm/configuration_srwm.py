@@ -86,7 +86,9 @@ class SrwmConfig(PreTrainedConfig):
     # ---- time layout (the model config's; srwm.model.config) ----
     @property
     def chunk_len(self) -> int:
-        return int(self.model_config.get("chunk_len", 16))
+        from srwm.model.config import ModelConfig  # the one reader of a checkpoint's time base
+
+        return ModelConfig.from_dict(self.model_config).chunk_len if self.model_config else 16
 
     @property
     def observation_delta_indices(self) -> None:
