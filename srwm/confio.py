@@ -77,6 +77,8 @@ def _convert(tp, v, where: str, file: str, error):
             raise error(f"{file}: [{where}] must be a table, got {type(v).__name__}")
         return v
     if origin in (typing.Union, types.UnionType):
+        if v is None and type(None) in typing.get_args(tp):  # JSON null (a saved config); TOML has none
+            return None
         return _convert([a for a in typing.get_args(tp) if a is not type(None)][0], v, where, file, error)
     ok = {bool: isinstance(v, bool), int: isinstance(v, int) and not isinstance(v, bool),
           float: isinstance(v, (int, float)) and not isinstance(v, bool), str: isinstance(v, str)}

@@ -59,3 +59,19 @@ def test_train_config_nested_tables_refuse_unknown_keys(tmp_path):
     bad.write_text('variant = "srwm"\n[acceptance]\nmin_rank_ac = 0.5\n')
     with pytest.raises(ValueError, match=r"run.toml: unknown key 'min_rank_ac' in \[acceptance\]"):
         load_train_config(bad)
+
+
+@pytest.mark.parametrize("body, msg", [
+    ('batch_size = "16"\n', r"run.toml: batch_size must be int, got '16'"),
+    ('max_minutes = "ten"\n', r"run.toml: max_minutes must be float"),
+    ('[acceptance]\nmin_rank_acc = "high"\n', r"run.toml: acceptance.min_rank_acc must be float"),
+])
+def test_train_config_values_are_type_checked(tmp_path, body, msg):
+    bad = tmp_path / "run.toml"
+    bad.write_text('variant = "srwm"\n' + body)
+    with pytest.raises(ValueError, match=msg):
+        load_train_config(bad)
+    ok = tmp_path / "ok.toml"
+    ok.write_text('variant = "srwm"\nlr = 1\nmax_minutes = 5\n[acceptance]\nmin_rank_acc = 0.6\n')
+    cfg = load_train_config(ok)
+    assert cfg.lr == 1.0 and isinstance(cfg.lr, float) and cfg.acceptance.min_rank_acc == 0.6

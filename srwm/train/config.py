@@ -13,7 +13,7 @@ import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from srwm.confio import check_keys, config_hash, read_toml
+from srwm.confio import build_dataclass, check_keys, config_hash, read_toml
 from srwm.model.factory import VARIANTS
 from srwm.model.losses import TABLE4_VARIANTS, LossWeights
 
@@ -151,11 +151,10 @@ class TrainConfig:
 
     @classmethod
     def from_dict(cls, d: dict, file: str = "<train config>") -> "TrainConfig":
-        check_keys(d, {f.name for f in dataclasses.fields(cls)}, "train", file)
-        for key, sub in (("acceptance", AcceptanceConfig), ("loss_weights", LossWeights)):
-            if isinstance(d.get(key), dict):
-                check_keys(d[key], {f.name for f in dataclasses.fields(sub)}, key, file)
-        return cls(**d)
+        if isinstance(d.get("loss_weights"), dict):
+            check_keys(d["loss_weights"], {f.name for f in dataclasses.fields(LossWeights)}, "loss_weights", file)
+        # keys and types checked as every other config's (confio); the nested [acceptance] too
+        return build_dataclass(cls, d, "train", file, ValueError, top="train")
 
     def sha256(self) -> str:
         return config_hash(self.to_dict())
