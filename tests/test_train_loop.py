@@ -134,3 +134,28 @@ def test_a_non_finite_loss_stops_naming_step_and_term(smoke_dataset, tmp_path):
     with pytest.raises(NonFiniteLoss, match=r"step \d+: non-finite loss term\(s\) \[.+\]"):
         train(_cfg(smoke_dataset, lr=1e30, warmup_steps=0, max_steps=6, grad_clip=0.0), tmp_path / "nan", log=lambda *a: None)
     assert (tmp_path / "nan" / "checkpoints" / "last").exists()  # the state before it is kept for diagnosis
+
+
+def test_blind_images_trains_on_zeroed_images_and_is_refused_closed_loop(smoke_dataset, tmp_path, monkeypatch):
+    """The blind shortcut baseline (issue 23): every image the model sees in training and validation is
+    zero; its checkpoint says so and the evaluator refuses it as a policy."""
+    from srwm.eval.policy import load_generator
+    from srwm.model.world_model import WorldModel
+
+    seen = []
+    forward = WorldModel.forward
+
+    def spy(self, inputs, *a, **k):
+        seen.append((float(inputs.images.float().abs().max()), inputs.future_images is None
+                     or float(inputs.future_images.float().abs().max())))
+        return forward(self, inputs, *a, **k)
+
+    monkeypatch.setattr(WorldModel, "forward", spy)
+    cfg = _cfg(smoke_dataset, blind_images=True, max_steps=3)
+    assert cfg.to_dict()["blind_images"] and "blind_images" not in _cfg(smoke_dataset).to_dict()
+    train(cfg, tmp_path / "blind", log=lambda *a: None)
+    assert len(seen) >= 3 and all(m == 0.0 and f in (True, 0.0) for m, f in seen), seen[:4]
+    lp = load_policy(tmp_path / "blind")
+    assert lp.info["blind_images"]
+    with pytest.raises(ValueError, match="blind_images"):
+        load_generator(str(tmp_path / "blind"))

@@ -74,6 +74,9 @@ def load_generator(path: str, device: str = "cpu") -> Generator:
     from srwm.model.pretrained import load_policy  # contract 3
 
     lp = load_policy(path)
+    if lp.info.get("blind_images"):
+        raise ValueError(f"{path}: trained with blind_images (every image zeroed): a ranking baseline, "
+                         "not a policy for closed-loop evaluation")
     model = lp.model.to(device).eval()
     info = dict(lp.info or {})
     if not (info.get("checkpoint_sha256") or info.get("sha256")):

@@ -59,5 +59,6 @@ def load_policy(path: str | Path, device: str | torch.device = "cpu") -> LoadedP
         "selection": selection,
         "step": meta.get("step"),
         "train_config_sha256": meta.get("train_config_sha256"),
+        "blind_images": bool((meta.get("train_config") or {}).get("blind_images", False)),
     }
     return LoadedPolicy(model, config, meta["variant"], vocab, meta["norm_stats"], info)

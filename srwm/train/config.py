@@ -102,6 +102,9 @@ class TrainConfig:
     # default, a step shared with a build took 1.0 s, with 1 thread 0.4 s (the memorisation runs' logs)
     num_threads: int = 0
     loss_weights: dict = field(default_factory=dict)  # LossWeights overrides
+    #: train and validate with every image zeroed: the blind shortcut baseline beside a ranking figure
+    #: (issue 23; it ranks from actions, state and instruction alone). Not for closed-loop evaluation
+    blind_images: bool = False
     acceptance: AcceptanceConfig = field(default_factory=AcceptanceConfig)
 
     def __post_init__(self):
@@ -139,6 +142,8 @@ class TrainConfig:
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
         d["betas"] = list(self.betas)
+        if not self.blind_images:  # configs from before the option hash (and resume) as they did
+            d.pop("blind_images")
         return d
 
     def lr_factor(self, step: int) -> float:

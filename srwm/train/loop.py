@@ -214,7 +214,7 @@ class Trainer:
             return
         tv = time.monotonic()
         m = validate(self.raw, self.data.val_loader(), self.weights, self.device, self.acc.autocast, cfg.seed,
-                     cfg.val_max_windows)
+                     cfg.val_max_windows, cfg.blind_images)
         val = {"step": self.step, "epoch": epoch, **{k: v for k, v in m.items() if k != "losses"},
                "val_losses": m["losses"]}
         self.last_val = val
@@ -244,7 +244,7 @@ class Trainer:
         self.sig.step = self.step
         self.model.train()
         with self.acc.autocast():
-            out = self.model(batch_inputs(batch), repair_prob=cfg.repair_prob)
+            out = self.model(batch_inputs(batch, cfg.blind_images), repair_prob=cfg.repair_prob)
         out = apply_action_mask(float_outputs(out), batch.labels)
         total, terms = srwm_objective(out, batch.labels, self.weights, self.role_names, sigreg_fn=self.sig)
         bad = [k for k, v in terms.items() if not bool(torch.isfinite(v.detach()))]

@@ -26,10 +26,16 @@ def float_outputs(obj):
     return obj
 
 
-def batch_inputs(batch):
-    """ModelInputs of a WindowBatch with the task's leaf mask attached."""
+def batch_inputs(batch, blind: bool = False):
+    """ModelInputs of a WindowBatch with the task's leaf mask attached; `blind` zeroes every image
+    (history and future frames): the shortcut baseline of issue 23, the same variant without vision."""
     lm = batch.labels.get("leaf_mask")
-    return dataclasses.replace(batch.inputs, leaf_mask=None if lm is None else lm.bool())
+    inputs = dataclasses.replace(batch.inputs, leaf_mask=None if lm is None else lm.bool())
+    if blind:
+        inputs = dataclasses.replace(inputs, images=torch.zeros_like(inputs.images),
+                                     future_images=None if inputs.future_images is None
+                                     else torch.zeros_like(inputs.future_images))
+    return inputs
 
 
 def apply_action_mask(out: dict, labels: dict) -> dict:
@@ -43,8 +49,10 @@ def apply_action_mask(out: dict, labels: dict) -> dict:
 
 
 @torch.no_grad()
-def validate(model, loader, weights, device, autocast, seed: int = 0, max_windows: int | None = None) -> dict:
-    """model: the unwrapped WorldModel; loader yields WindowBatch. -> metric dict (see metrics.py)."""
+def validate(model, loader, weights, device, autocast, seed: int = 0, max_windows: int | None = None,
+             blind: bool = False) -> dict:
+    """model: the unwrapped WorldModel; loader yields WindowBatch (images zeroed when `blind`).
+    -> metric dict (see metrics.py)."""
     was_training = model.training
     model.eval()
     acc = MetricAccumulator(getattr(model, "role_names", None), model.config.num_phases)
@@ -56,7 +64,7 @@ def validate(model, loader, weights, device, autocast, seed: int = 0, max_window
             if max_windows is not None and seen >= max_windows:
                 break
             batch = batch.to(device)
-            inputs = batch_inputs(batch)
+            inputs = batch_inputs(batch, blind)
             with autocast():
                 out = model(inputs, repair_prob=0.0)
                 enc = model.encode(inputs)
