@@ -1,5 +1,5 @@
 """Imports point down only (DESIGN.md "Layout"): cli -> train | eval -> datasets | model -> labeling ->
-records -> inputs, vocab, confio, atomic. Siblings (train / eval, datasets / model) never import each
+records -> inputs, vocab, confio, atomic, executors. Siblings (train / eval, datasets / model) never import each
 other, and no two modules import each other round a cycle. Imports inside functions count too.
 """
 
@@ -20,7 +20,7 @@ LAYERS = {
     "datasets": 3, "model": 3,
     "labeling": 2,
     "records": 1, "timebase": 1,
-    "inputs": 0, "vocab": 0, "confio": 0, "atomic": 0,
+    "inputs": 0, "vocab": 0, "confio": 0, "atomic": 0, "executors": 0,
     "srwm": 0,  # the package's own (empty) __init__, imported for its location
 }
 
