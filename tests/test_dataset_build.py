@@ -126,23 +126,23 @@ def test_inspect_and_plot(smoke, tmp_path, capsys):
 
 
 def test_interrupted_build_leaves_nothing_then_resume_is_deterministic(smoke, tmp_path, monkeypatch):
-    from srwm.datasets import writer
+    from srwm.datasets import build_write, writer
 
     m = load_manifest(SMOKE)
     out = tmp_path / "smoke"
-    real_write = writer.write_dataset
+    real_write = build_write.write_dataset
 
     def interrupted(*a, **k):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(writer, "write_dataset", interrupted)
+    monkeypatch.setattr(build_write, "write_dataset", interrupted)  # the write stage calls it through the module
     with pytest.raises(KeyboardInterrupt):
         writer.build_dataset(m, out)
     assert not out.exists()
     stage = writer.staging_dir(out)
     assert list((stage / "cache").glob("episode_*.npz"))
     # resume must reuse the cached episode: the source may not run again
-    monkeypatch.setattr(writer, "write_dataset", real_write)
+    monkeypatch.setattr(build_write, "write_dataset", real_write)
     from srwm.datasets import build_generate
 
     monkeypatch.setattr(build_generate, "generate_episode", lambda *a, **k: pytest.fail("episode regenerated"))

@@ -2,7 +2,8 @@
 
     srwm-label parse FILE.bddl... [--json]     BDDL -> TaskSpec
     srwm-label rollout FILE.bddl [...]         scripted-expert rollout, labels per frame
-    srwm-label build MANIFEST [--out DIR] [--workers N] [--resume]
+    srwm-label build MANIFEST [--out DIR] [--executor local|slurm|ray] [--tasks N] [--workers N]
+                              [--logging-dir DIR] [--resume]
                                                labeled LeRobot v3 dataset from a data manifest
     srwm-label inspect DATASET [--episode E --plot OUT.png]
                                                episodes, coverage, phases, negatives; label plot
@@ -14,6 +15,7 @@ import argparse
 import signal
 import sys
 
+from srwm.cli.executor_args import add_executor_args
 from srwm.labeling.bddl import BDDLError, parse_bddl
 from srwm.labeling.taskspec import TaskSpec
 
@@ -81,19 +83,30 @@ def _interrupt(signum, frame):
 def _cmd_build(args) -> int:
     from pathlib import Path
 
+    from srwm.cli.executor_args import describe_submission, spec_from_args
     from srwm.datasets.manifest import load_manifest
     from srwm.datasets.writer import build_dataset, staging_dir
+    from srwm.executors import ShardsIncomplete
 
     m = load_manifest(args.manifest)
     out = Path(args.out) if args.out else Path("outputs") / "datasets" / m.name
+    spec = spec_from_args(args, f"srwm-build-{m.name}")
+    again = f"srwm-label build {args.manifest} --out {out} --resume"
     signal.signal(signal.SIGTERM, _interrupt)  # a killed build stops its workers and stays resumable
     try:
-        build_dataset(m, out, workers=args.workers, resume=args.resume)
+        res = build_dataset(m, out, resume=args.resume, executor=spec)
     except KeyboardInterrupt:
-        print(f"srwm-label: interrupted; nothing at {out}. Finish with: srwm-label build {args.manifest} "
-              f"--out {out} --resume (partial work in {staging_dir(out)})", file=sys.stderr)
+        print(f"srwm-label: interrupted; nothing at {out}. Finish with: {again} (partial work in "
+              f"{staging_dir(out)})", file=sys.stderr)
         return 130
-    print(f"srwm-label: wrote {out}")
+    except ShardsIncomplete as e:
+        print(f"srwm-label: build incomplete, nothing merged at {out}: {e}\nRerun the missing shards with: {again}",
+              file=sys.stderr)
+        return 3
+    if isinstance(res, dict):
+        print(f"srwm-label: submitted {describe_submission(res)}; the merge stage writes {out}")
+    else:
+        print(f"srwm-label: wrote {out}")
     return 0
 
 
@@ -124,8 +137,9 @@ def build_parser() -> argparse.ArgumentParser:
     sb = sub.add_parser("build", help="build a labeled LeRobot v3 dataset from a data manifest")
     sb.add_argument("manifest")
     sb.add_argument("--out", default=None, help="dataset folder (default outputs/datasets/<name>)")
-    sb.add_argument("--workers", type=int, default=1, help="processes generating tasks in parallel")
-    sb.add_argument("--resume", action="store_true", help="reuse the episodes of an interrupted build")
+    sb.add_argument("--resume", action="store_true", help="reuse the episodes, shards and parts of an interrupted "
+                                                          "build; run only the ranks that did not finish")
+    add_executor_args(sb, "ranks (a rank builds a block of the manifest's tasks)")
     sb.set_defaults(fn=_cmd_build)
     si = sub.add_parser("inspect", help="summarise a built dataset; --plot draws one episode's labels")
     si.add_argument("dataset")

@@ -92,22 +92,32 @@ def quiet_libav() -> None:
     av.logging.set_libav_level(av.logging.ERROR)
 
 
-def write_dataset(m: Manifest, jobs: list[TaskJob], cache: Path, root: Path, repo_id: str) -> list[dict]:
+def sim_state_dim(cache: Path, jobs: list[TaskJob]) -> int | None:
+    """The widest simulator state among the cached episodes of `jobs` (None: every one dropped): the
+    padded width of `observation.sim_state`."""
+    dims = []
+    for job in jobs:
+        for e in job.episodes:
+            with np.load(cache / f"episode_{e.index:06d}.npz") as z:
+                if "ctrl.states" in z:
+                    dims.append(z["ctrl.states"].shape[1])
+    return max(dims) if dims else None
+
+
+def write_dataset(m: Manifest, jobs: list[TaskJob], cache: Path, root: Path, repo_id: str,
+                  state_dim: int | None = None) -> list[dict]:
     """Cached episodes -> LeRobot v3 dataset at `root` (must not exist). Returns episode records.
 
     Episodes are written split by split (train, then val) so that `info.json` `splits`
-    are two contiguous ranges; within a split in manifest order."""
+    are two contiguous ranges; within a split in manifest order. `state_dim`: the width
+    `observation.sim_state` is padded to (default: the widest of these episodes); the parts of
+    a sharded build pass the whole build's, so that LeRobot's aggregation sees one feature shape."""
     quiet_libav()
     eps = [(job, e) for job in jobs for e in job.episodes]
     eps.sort(key=lambda je: (SPLIT_ORDER.index(je[1].split), je[1].index))
-    dims = []
-    for job, e in eps:
-        with np.load(cache / f"episode_{e.index:06d}.npz") as z:
-            if "ctrl.states" in z:
-                dims.append(z["ctrl.states"].shape[1])
-    if not dims:
+    S = state_dim or sim_state_dim(cache, jobs)
+    if S is None:
         raise BuildError(f"{m.path}: no episode to write (all dropped?)")
-    S = max(dims)
     feats = schema.features(list(m.cameras), m.image_size, S, m.stride, m.use_videos)
     ds = LeRobotDataset.create(repo_id, m.fps, feats, root=root, robot_type="panda", use_videos=m.use_videos)
     records = []

@@ -6,7 +6,9 @@ Contents (all JSON):
 - metadata record `srwm.provenance`: flat string key fields (manifest name and hash,
   label schema version, git commit, package versions, input file hashes);
 - metadata record `srwm.build`: what the build dropped and retried (failed source
-  episodes, retries, their reasons, negatives dropped for their replay error);
+  episodes, retries, their reasons, negatives dropped for their replay error) and the executor that ran it;
+- metadata record `srwm.shards`: every shard of the build (suite, task, episodes, placement seeds or init
+  indices per split and pool), one JSON value each;
 - channel `/srwm/episodes`: one message per source episode window (task, split, placement
   and its seed or init index, source, pool, length, success, retries and failure reasons,
   label coverage; dropped episodes too, with why), log_time = record index.
@@ -99,7 +101,10 @@ def write_provenance(path: Path, manifest, records: list[dict], hashes: dict, bu
         _flat("hash", hashes, flat)
         w.add_metadata("srwm.provenance", flat)
         if build is not None:
-            w.add_metadata("srwm.build", _flat("", build, {}))
+            w.add_metadata("srwm.build", _flat("", {k: v for k, v in build.items() if k != "shards"}, {}))
+            if build.get("shards"):  # the shards the build ran: one JSON value each, keyed by shard index
+                w.add_metadata("srwm.shards", {f"{s['shard']:04d}": json.dumps(s, sort_keys=True)
+                                               for s in build["shards"]})
         sid = w.register_schema("srwm.Episode", "jsonschema", json.dumps(EPISODE_SCHEMA).encode())
         ch = w.register_channel(EPISODE_TOPIC, "json", sid)
         for i, r in enumerate(records):
