@@ -1,7 +1,8 @@
 """`srwm-eval`: closed-loop LIBERO evaluation of registered run configs.
 
-    srwm-eval run RUN.toml [--out DIR] [--workers N] [--resume] [--video]   (`srwm-eval RUN.toml` too)
-        every (checkpoint, task, test init, seed, rule) rollout of a run config -> records
+    srwm-eval run RUN.toml [--out DIR] [--executor local|slurm|ray] [--tasks N] [--workers N] [--resume] [--video]
+        every (checkpoint, task, test init, seed, rule) rollout of a run config -> records (`srwm-eval RUN.toml`
+        too); shards of (checkpoint, task, init slice, rules) on datatrove's local, Slurm or Ray executor
     srwm-eval calibrate RUN.toml [--out DIR] [--workers N]
         fixed streams + selector on sampled validation placements -> the run's calibration file
     srwm-eval select RUN.toml [--out DIR] [--workers N] [--resume]
@@ -32,7 +33,14 @@ def _parser() -> argparse.ArgumentParser:
         sp = sub.add_parser(name, help=what)
         sp.add_argument("config", metavar="RUN.toml", help="run config (data_manifests/runs/*.toml)")
         sp.add_argument("--out", help="run directory (default outputs/eval/<run name>[-calibration|-select])")
-        sp.add_argument("--workers", type=int, default=1, help="parallel rollout processes")
+        if name == "run":
+            from srwm.cli.executor_args import add_executor_args
+
+            add_executor_args(sp, "ranks (a rank runs a block of (checkpoint, task, init slice) shards)")
+            sp.add_argument("--inits-per-shard", type=int, default=None,
+                            help="starts in a shard's init slice (default: all of a task's)")
+        else:
+            sp.add_argument("--workers", type=int, default=1, help="parallel rollout processes")
         if name != "calibrate":
             sp.add_argument("--resume", action="store_true", help="continue a run directory, skipping finished rollouts")
         if name == "run":
@@ -50,6 +58,7 @@ def main(argv=None) -> int:
         argv.insert(0, "run")  # `srwm-eval RUN.toml`: the run command, as before subcommands
     args = _parser().parse_args(argv)
     from srwm.eval.protocol import RunConfigError, load_run_config
+    from srwm.executors import ShardsIncomplete
     from srwm.records.outcomes import RecordError
 
     try:
@@ -73,15 +82,26 @@ def main(argv=None) -> int:
                 print(f"{name}: selected step {sel['step']} ({100 * sel['value']:.1f}% on {cfg.name}); {rates}")
             print(_success_table(out))
             return 0
+        from srwm.cli.executor_args import describe_submission, spec_from_args
         from srwm.eval.parallel import evaluate
 
         out = Path(args.out or f"outputs/eval/{cfg.name}")
-        summary = evaluate(cfg, out, args.workers, args.resume, args.video)
-        print(f"{cfg.name}: {summary['ran']} rollouts run, {summary['skipped']} already done, "
-              f"{summary['derived']} best-fixed rows, {summary['rows']} records in {out} "
-              f"({summary['wall_s']:.0f} s)")
+        summary = evaluate(cfg, out, args.workers, args.resume, args.video,
+                           executor=spec_from_args(args, f"srwm-eval-{cfg.name}"), inits_per_shard=args.inits_per_shard)
+        if summary["submitted"]:
+            print(f"{cfg.name}: {summary['jobs'] - summary['skipped']} rollouts in {summary['shards']} shards "
+                  f"submitted ({describe_submission(summary)}); records land in {out}. Check, or rerun what "
+                  f"failed, with: srwm-eval run {args.config} --out {out} --resume --executor slurm ...")
+            return 0
+        print(f"{cfg.name}: {summary['ran']} rollouts run in {summary['shards']} shards on {summary['tasks']} "
+              f"rank(s), {summary['skipped']} already done, {summary['derived']} best-fixed rows, "
+              f"{summary['rows']} records in {out} ({summary['wall_s']:.0f} s)")
         print(_success_table(out))
         return 0
+    except ShardsIncomplete as e:
+        print(f"srwm-eval: run incomplete: {e}\nRerun the missing shards with: srwm-eval run {args.config} "
+              f"--out {args.out or 'DIR'} --resume", file=sys.stderr)
+        return 3
     except (RunConfigError, RecordError, ValueError, FileNotFoundError) as e:
         print(f"srwm-eval: {e}", file=sys.stderr)
         return 1

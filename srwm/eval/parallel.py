@@ -1,27 +1,27 @@
-"""Run a registered evaluation: plan, skip what is done, fan out over processes, show progress.
+"""Run a registered evaluation: plan, skip what is done, fan out over datatrove shards (``eval.sweep``).
 
-``evaluate(cfg, out, workers, resume, video)`` writes the run manifest (JSON through
-``records`` and an MCAP copy), runs every missing rollout, then the derived
-best-fixed rows. ``calibrate(cfg, out)`` runs the fixed streams and the selector on
-validation episodes from sampled placements and writes the calibration file a test
-run reads (best fixed ID, eta, call budget).
+``evaluate(cfg, out, workers, resume, video, executor=)`` writes the run manifest (JSON through
+``records`` and an MCAP copy), runs every missing rollout in shards on the local, Slurm or Ray
+executor, then the derived best-fixed rows (a one-rank finishing stage, so that on Slurm it runs on
+the cluster after the rollouts). ``calibrate(cfg, out)`` runs the fixed streams and the selector on
+validation episodes from sampled placements and writes the calibration file a test run reads (best
+fixed ID, eta, call budget).
 """
 
 from __future__ import annotations
 
 import json
-import multiprocessing as mp
 import time
 from pathlib import Path
 
 import numpy as np
-from tqdm import tqdm
 
+from srwm.executors import ExecutorSpec
 from srwm.records import outcomes as R
 from srwm.eval.protocol import Calibration, GeneratorCalibration, RunConfig, load_calibration, write_calibration
 from srwm.eval.rules import Rule, best_fixed_from_validation, eta_from_validation
-from srwm.eval.runner import (LOGS_SUBDIR, RUNS_SUBDIR, Job, derived_records, plan_jobs, run_group,
-                              run_manifest)
+from srwm.eval.runner import LOGS_SUBDIR, RUNS_SUBDIR, Job, derived_records, plan_jobs, run_manifest
+from srwm.eval.sweep import run_sweep
 
 MCAP_NAME = "run_manifest.mcap"
 ROLLOUT_TOPIC = "/srwm/rollouts"
@@ -31,48 +31,11 @@ class RunDirError(ValueError):
     pass
 
 
-def _groups(jobs: list[Job]) -> list[tuple[str, int, list[Job]]]:
-    """Jobs per (checkpoint, task), ordered task-major so that the generators of one task finish
-    together (an interrupted run leaves paired cells, not one generator's tasks)."""
-    out: dict[tuple[str, int], list[Job]] = {}
-    for j in jobs:
-        out.setdefault((j.checkpoint, j.task), []).append(j)
-    order = {ck: i for i, ck in enumerate(dict.fromkeys(j.checkpoint for j in jobs))}
-    keys = sorted(out, key=lambda k: (k[1], order[k[0]]))
-    return [(ck, t, out[(ck, t)]) for ck, t in keys]
-
-
-def _execute(cfg, cal, jobs: list[Job], out: Path, workers: int, video: bool, desc: str, envs=None) -> None:
-    groups = _groups(jobs)
-    bar = tqdm(total=len(jobs), desc=desc, unit="rollout")
-    if workers <= 1 or len(groups) == 1:
-        class _Q:  # progress straight to the bar
-            def put(self, item):
-                bar.update(1)
-                bar.set_postfix_str(item[0][-30:])
-
-        for ck, t, js in groups:
-            run_group((cfg, cal, ck, t, js, str(out), video, _Q(), envs))
-        bar.close()
-        return
-    ctx = mp.get_context("spawn")  # EGL and torch do not survive a fork
-    with ctx.Manager() as mgr:
-        q = mgr.Queue()
-        with ctx.Pool(min(workers, len(groups))) as pool:
-            res = pool.map_async(run_group, [(cfg, cal, ck, t, js, str(out), video, q, None) for ck, t, js in groups])
-            seen = 0
-            while seen < len(jobs):
-                if res.ready() and q.empty():
-                    break
-                try:
-                    key, _ = q.get(timeout=1.0)
-                except Exception:
-                    continue
-                seen += 1
-                bar.update(1)
-                bar.set_postfix_str(key[-30:])
-            res.get()  # re-raises a worker's exception
-    bar.close()
+def _execute(cfg, cal, jobs: list[Job], out: Path, workers: int, video: bool, stage: str, envs=None,
+             spec: ExecutorSpec | None = None, finish=None, inits_per_shard: int | None = None) -> dict:
+    """`jobs` in datatrove shards (``sweep.run_sweep``): `spec`'s executor, or `workers` local processes."""
+    return run_sweep(cfg, cal, jobs, out, spec or ExecutorSpec(workers=workers), video, envs, stage,
+                     inits_per_shard, finish)
 
 
 def _todo(jobs: list[Job], out: Path) -> list[Job]:
@@ -137,9 +100,12 @@ def _generator_ids(cfg: RunConfig) -> tuple[dict[str, str], dict[str, str]]:
 
 
 def evaluate(cfg: RunConfig, out: Path, workers: int = 1, resume: bool = False, video: bool = False,
-             envs: dict | None = None) -> dict:
+             envs: dict | None = None, executor: ExecutorSpec | None = None,
+             inits_per_shard: int | None = None) -> dict:
     """Run (or continue) a registered run in `out`; `envs`: an optional caller-owned TaskEnv cache
-    (single process only), see ``runner.run_group``."""
+    (one local worker only), see ``runner.run_group``; `executor`: datatrove's local (default, `workers`
+    processes), Slurm or Ray executor; `inits_per_shard`: the init slice of a shard (default: all of a
+    task's). With Slurm the stages are submitted, and the summary says so."""
     out = Path(out)
     _check_run_dir(cfg, out, resume)
     cal = load_calibration(cfg.resolve(cfg.calibration), cfg) if cfg.calibration else None
@@ -156,13 +122,23 @@ def evaluate(cfg: RunConfig, out: Path, workers: int = 1, resume: bool = False, 
     jobs, derived = plan_jobs(cfg, cal)
     todo = _todo(jobs, out)
     t0 = time.time()
-    if todo:
-        _execute(cfg, cal, todo, out, workers, video or cfg.video, cfg.name, envs)
-    n_derived = derived_records(out, derived, cal, cfg)
+    report = _execute(cfg, cal, jobs, out, workers, video or cfg.video, "rollouts", envs, executor,
+                      finish=(finish_run, (cfg, cal, str(out), manifest, derived)), inits_per_shard=inits_per_shard)
+    rows = R.read_rollouts(sorted((out / RUNS_SUBDIR).glob(f"*{R.ROLLOUTS_SUFFIX}")))
+    n_derived = sum(r.rule == R.BEST_FIXED for r in rows)
+    return dict(jobs=len(jobs), ran=len(todo), skipped=len(jobs) - len(todo), derived=n_derived, rows=len(rows),
+                wall_s=time.time() - t0, submitted=report["submitted"], shards=report["shards"],
+                tasks=report["tasks"], stages=report["stages"])
+
+
+def finish_run(cfg: RunConfig, cal, out: str, manifest: R.RunManifest, derived) -> int:
+    """After every rollout: the derived best-fixed rows and the MCAP copy of the run manifest (one message
+    per record). -> the number of derived rows."""
+    out = Path(out)
+    n = derived_records(out, derived, cal, cfg)
     rows = R.read_rollouts(sorted((out / RUNS_SUBDIR).glob(f"*{R.ROLLOUTS_SUFFIX}")))
     write_mcap_manifest(out / MCAP_NAME, cfg, manifest, rows)
-    return dict(jobs=len(jobs), ran=len(todo), skipped=len(jobs) - len(todo), derived=n_derived,
-                rows=len(rows), wall_s=time.time() - t0)
+    return n
 
 
 def calibrate(cfg: RunConfig, out: Path, workers: int = 1, envs: dict | None = None) -> Path:
@@ -175,9 +151,7 @@ def calibrate(cfg: RunConfig, out: Path, workers: int = 1, envs: dict | None = N
     vcfg = _validation_config(cfg)
     jobs = [Job(ck.name, t, s, 0, r, init_kind="sampled", split="val")
             for ck in cfg.checkpoints for t in tasks for s in v.placement_seeds for r in rules]
-    todo = _todo(jobs, out)
-    if todo:
-        _execute(vcfg, None, todo, out, workers, False, f"{cfg.name} calibrate", envs)
+    _execute(vcfg, None, jobs, out, workers, False, "calibrate", envs)
     gens = {}
     for ck in cfg.checkpoints:
         mine = [j for j in jobs if j.checkpoint == ck.name]
@@ -223,4 +197,4 @@ def _min_distance(out: Path, jobs: list[Job]) -> float:
     return best
 
 
-__all__ = ["evaluate", "calibrate", "write_mcap_manifest", "RunDirError", "MCAP_NAME", "ROLLOUT_TOPIC"]
+__all__ = ["evaluate", "calibrate", "finish_run", "write_mcap_manifest", "RunDirError", "MCAP_NAME", "ROLLOUT_TOPIC"]
