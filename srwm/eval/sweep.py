@@ -16,7 +16,6 @@ rollouts whose record exists. A shard that raises is retried ``retries`` times, 
 
 from __future__ import annotations
 
-import copy
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -73,6 +72,24 @@ def has_record(out: Path, job: Job) -> bool:
     return (Path(out) / RUNS_SUBDIR / f"{job.key}{R.ROLLOUTS_SUFFIX}").exists()
 
 
+class ProcessLocal:
+    """A value that stays in this process. datatrove's one-worker local executor deep-copies the pipeline for
+    every rank in this process: a copy shares the value (live simulators are not copied). A pickle (a pool
+    worker, Ray, Slurm) carries None: another process makes its own. datatrove's executor.json shows its repr."""
+
+    def __init__(self, value=None):
+        self.value = value
+
+    def __deepcopy__(self, memo):
+        return self
+
+    def __reduce__(self):
+        return ProcessLocal, (None,)
+
+    def __repr__(self) -> str:
+        return f"ProcessLocal({type(self.value).__name__})"
+
+
 class EvalShards(PipelineStep):
     """The rollouts of a rank's block of shards (each shard: its env, its policy, its missing rollouts)."""
 
@@ -84,17 +101,7 @@ class EvalShards(PipelineStep):
         super().__init__()
         self.cfg, self.cal, self.shards, self.out, self.video = cfg, cal, shards, out, video
         self.tasks, self.logging_dir, self.stage, self.retries = tasks, logging_dir, stage, retries
-        self.envs = envs  # a caller-owned env cache: only ever used in the caller's own process
-
-    def __deepcopy__(self, memo):
-        # datatrove's single-worker local executor deep-copies the pipeline per rank in this process:
-        # share the caller's env cache instead of copying live simulators
-        new = copy.copy(self)
-        new.__dict__ = {k: (v if k == "envs" else copy.deepcopy(v, memo)) for k, v in self.__dict__.items()}
-        return new
-
-    def __getstate__(self):  # another process (a pool worker, Ray, Slurm) makes its own envs
-        return {**self.__dict__, "envs": None}
+        self.envs = ProcessLocal(envs)  # a caller-owned env cache: only ever used in the caller's own process
 
     def block(self, rank: int) -> list[EvalShard]:
         return [self.shards[i] for i in shard_block(len(self.shards), self.tasks, rank)]
@@ -102,7 +109,8 @@ class EvalShards(PipelineStep):
     def run_shard(self, shard: EvalShard) -> None:
         todo = [j for j in shard.jobs if not has_record(self.out, j)]
         if todo:
-            run_group((self.cfg, self.cal, shard.checkpoint, shard.task, todo, self.out, self.video, None, self.envs))
+            run_group((self.cfg, self.cal, shard.checkpoint, shard.task, todo, self.out, self.video, None,
+                       self.envs.value))
 
     def run(self, data=None, rank: int = 0, world_size: int = 1):
         run_shards(self.logging_dir, self.stage, rank, self.block(rank), self.run_shard, self.retries,
