@@ -21,6 +21,7 @@ returns; the last stage's step then finishes the job on the cluster.
 from __future__ import annotations
 
 import json
+import math
 import os
 import shutil
 import traceback
@@ -195,9 +196,9 @@ def make_executor(spec: ExecutorSpec, stage: Stage, logging_dir: str | Path, dep
                                    mem_per_cpu_gb=spec.mem_per_cpu_gb, gpus_per_task=gpus)
     from datatrove.executor import SlurmPipelineExecutor
 
-    return SlurmPipelineExecutor(
+    return SlurmPipelineExecutor(  # sbatch takes whole GB and whole GPUs
         stage.steps, tasks=stage.tasks, time=spec.time, partition=spec.partition, workers=workers,
-        cpus_per_task=spec.cpus_per_task, mem_per_cpu_gb=spec.mem_per_cpu_gb, gpus_per_task=int(gpus),
+        cpus_per_task=spec.cpus_per_task, mem_per_cpu_gb=math.ceil(spec.mem_per_cpu_gb), gpus_per_task=math.ceil(gpus),
         job_name=f"{spec.job_name}-{stage.name}", qos=spec.qos, venv_path=spec.venv_path or _venv(),
         env_command=spec.env_command, sbatch_args=dict(spec.sbatch_args), logging_dir=folder, depends=depends)
 

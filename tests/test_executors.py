@@ -1,44 +1,22 @@
-"""srwm.executors on datatrove's real local executor (no simulator): a raising shard is retried, then named,
-and a relaunch runs only its rank; shard blocks and a build's parts keep the single build's order."""
+"""srwm.executors on datatrove's real executors (no simulator): a raising shard is retried, then named, and a
+relaunch runs only its rank (local, and Slurm through a one-machine sbatch stand-in); shard blocks and a build's
+parts keep the single build's order."""
 
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 import pytest
-from datatrove.pipeline.base import PipelineStep
 
 from srwm.datasets.build_plan import EpisodeJob, TaskJob
 from srwm.datasets.build_write import SPLIT_ORDER
 from srwm.datasets.shards import BuildPlan
-from srwm.executors import ExecutorSpec, ShardsIncomplete, Stage, completed_ranks, run_shards, run_stages, shard_block
+from executor_steps import After, Work
+from srwm.executors import ExecutorSpec, ShardsIncomplete, Stage, completed_ranks, read_failures, run_stages, shard_block
 
-
-class Work(PipelineStep):
-    """Shard s of rank s appends s to runs.txt; shard 1 raises while `broken` exists, shard 2 on its first run."""
-
-    type, name = "test", "work"
-
-    def __init__(self, folder: str, logs: str):
-        super().__init__()
-        self.folder, self.logs = Path(folder), logs
-
-    def shard(self, s: int) -> None:
-        with open(self.folder / "runs.txt", "a") as f:
-            f.write(f"{s}\n")
-        if s == 1 and (self.folder / "broken").exists():
-            raise RuntimeError("shard 1 is broken")
-        if s == 2 and self.runs().count(2) == 1:
-            raise OSError("a transient error")
-
-    def runs(self) -> list[int]:
-        p = self.folder / "runs.txt"
-        return [int(x) for x in p.read_text().split()] if p.exists() else []
-
-    def run(self, data=None, rank: int = 0, world_size: int = 1):
-        run_shards(self.logs, "work", rank, [rank], self.shard, retries=1)
-        return iter(())
+HERE = Path(__file__).resolve().parent
 
 
 def test_failed_shard_is_named_and_a_relaunch_runs_only_its_rank(tmp_path):
@@ -58,6 +36,30 @@ def test_failed_shard_is_named_and_a_relaunch_runs_only_its_rank(tmp_path):
     run_stages(spec, [Stage("work", [step], 3)], logs)  # ranks 0 and 2 are skipped by their markers
     assert step.runs() == [0, 1, 1, 2, 2, 1]
     assert completed_ranks(logs, "work") == {0, 1, 2} and not list((logs / "work" / "failures").glob("*.json"))
+
+
+def test_slurm_chain_submits_afterok_arrays_and_resubmits_only_the_failed_rank(tmp_path, monkeypatch):
+    """datatrove's SlurmPipelineExecutor as it is, with `tests/slurm_stub/` standing in for sbatch / srun /
+    scontrol on one machine (the array tasks run when submitted): the real launch scripts, pickled executors
+    and `launch_pickled_pipeline` runs of each array task."""
+    monkeypatch.setenv("PATH", f"{HERE / 'slurm_stub'}{os.pathsep}{os.environ['PATH']}")
+    monkeypatch.setenv("SLURM_STUB_STATE", str(tmp_path / "slurm.json"))
+    monkeypatch.setenv("PYTHONPATH", os.pathsep.join([str(HERE), str(HERE.parent), os.environ.get("PYTHONPATH", "")]))
+    logs = tmp_path / "logs"
+    (tmp_path / "broken").touch()
+    spec = ExecutorSpec("slurm", workers=2, retries=1, partition="debug", mem_per_cpu_gb=1.5)
+    stages = [Stage("work", [Work(str(tmp_path), str(logs))], 3), Stage("after", [After(str(tmp_path), str(logs))], 1)]
+    report = run_stages(spec, stages, logs)
+    assert report["submitted"] and [s["tasks"] for s in report["stages"].values()] == [3, 1]
+    script = (logs / "work" / "launch_script.slurm").read_text()
+    assert "#SBATCH --array=0-2%2" in script and "#SBATCH --partition=debug" in script and "--mem-per-cpu=2G" in script
+    assert [f["shard"] for f in read_failures(logs, "work")] == ["1"]
+    assert not (tmp_path / "after.txt").exists()  # the stage after it refused to start
+
+    (tmp_path / "broken").unlink()
+    run_stages(spec, stages, logs)
+    assert json.loads((logs / "work" / "ranks_to_run.json").read_text()) == [1]  # only the failed rank
+    assert completed_ranks(logs, "work") == {0, 1, 2} and (tmp_path / "after.txt").read_text() == "done"
 
 
 @pytest.mark.parametrize("n", [1, 2, 5, 7])
