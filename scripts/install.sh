@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Install srwm into .venv (Python 3.12) with its test extras, and its LeRobot policy plugin
+# Install srwm into .venv (Python 3.12) with its test and Ray extras (datatrove's Ray executor), and its LeRobot policy plugin
 # (lerobot_policy_srwm/). Safe to re-run: an install whose inputs (the two pyproject.toml files)
 # have not changed is reused.
 set -euo pipefail
@@ -31,7 +31,7 @@ fi
 
 stamp=.venv/.srwm-install-stamp
 want=$(cat pyproject.toml lerobot_policy_srwm/pyproject.toml | sha256sum | cut -c1-16)
-if [ -f "$stamp" ] && [ "$(cat "$stamp")" = "$want" ] && .venv/bin/python -c 'import srwm, lerobot, libero, torch, lerobot_policy_srwm' 2>/dev/null; then
+if [ -f "$stamp" ] && [ "$(cat "$stamp")" = "$want" ] && .venv/bin/python -c 'import srwm, lerobot, libero, torch, lerobot_policy_srwm, datatrove, ray' 2>/dev/null; then
   echo "install.sh: .venv is complete (pyproject unchanged)"
   exit 0
 fi
@@ -42,7 +42,7 @@ if [ ! -x .venv/bin/python ]; then
 fi
 .venv/bin/python -m pip install -q --upgrade pip
 echo "install.sh: installing srwm and its dependencies into .venv (a few minutes on a fresh machine)"
-.venv/bin/python -m pip install -q -e '.[test]'
+.venv/bin/python -m pip install -q -e '.[test,ray]'
 # the LeRobot policy plugin (lerobot-eval / lerobot-train find it by its name, lerobot_policy_*)
 .venv/bin/python -m pip install -q -e ./lerobot_policy_srwm
 echo "$want" > "$stamp"
