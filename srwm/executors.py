@@ -24,6 +24,7 @@ import json
 import math
 import os
 import shutil
+import time
 import traceback
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -106,10 +107,11 @@ def stage_dir(logging_dir: str | Path, stage: str) -> Path:
 
 
 def run_shards(logging_dir: str | Path, stage: str, rank: int, shards: Sequence, fn: Callable, retries: int,
-               name: Callable = str, log=None) -> list:
+               name: Callable = str, log=None, fatal: tuple = ()) -> list:
     """``fn(shard)`` for every shard of this rank; a shard that raises runs again up to ``retries`` times, then
     is written to ``<stage>/failures/<rank>.json`` and the rank goes on. -> the shards that failed.
 
+    ``fatal`` exceptions (a configuration error that every attempt would meet) are raised at once, and
     KeyboardInterrupt / SystemExit are not caught: an interrupted shard is a killed one, resumed later."""
     failed = []
     for shard in shards:
@@ -117,6 +119,8 @@ def run_shards(logging_dir: str | Path, stage: str, rank: int, shards: Sequence,
             try:
                 fn(shard)
                 break
+            except fatal:
+                raise
             except Exception as ex:  # noqa: BLE001 -- recorded with its traceback, the rank goes on
                 reason = f"{type(ex).__name__}: {ex}"
                 if log:
@@ -218,7 +222,7 @@ def _init_ray(spec: ExecutorSpec) -> None:
 def run_stages(spec: ExecutorSpec, stages: list[Stage], logging_dir: str | Path) -> dict:
     """Run ``stages`` in order. Local / Ray: blocking; raises ShardsIncomplete at the first stage that did
     not finish (its failed shards cleared for the next launch). Slurm: submits the chain and returns.
-    -> {"submitted": bool, "stages": {name: {"tasks", "job_id"?}}}."""
+    -> {"submitted": bool, "stages": {name: {"tasks", "wall_s" (local / Ray) | "job_id" (Slurm)}}}."""
     for st in stages:
         cleared = clear_failed(logging_dir, st.name)
         if cleared:
@@ -235,9 +239,10 @@ def run_stages(spec: ExecutorSpec, stages: list[Stage], logging_dir: str | Path)
     if spec.kind == "ray":
         _init_ray(spec)
     for st in stages:
+        t0 = time.perf_counter()
         make_executor(spec, st, logging_dir).run()
         require_complete(logging_dir, st.name, st.tasks)
-        report["stages"][st.name] = dict(tasks=st.tasks)
+        report["stages"][st.name] = dict(tasks=st.tasks, wall_s=round(time.perf_counter() - t0, 2))
     return report
 
 

@@ -97,3 +97,17 @@ def test_parts_concatenate_in_the_single_build_episode_order(tasks):
     assert names == (["all_00000"] if tasks == 1 else
                      [f"train_{r:05d}" for r in range(tasks)] + [f"val_{r:05d}" for r in range(tasks)])
     assert [s.units for s in plan.shards][0] == {"train/expert": [0, 1], "val/expert": [9], "train/deviation": [50]}
+
+
+def test_fatal_errors_are_raised_at_once_and_not_recorded(tmp_path):
+    from srwm.executors import run_shards
+
+    calls = []
+
+    def fn(s):
+        calls.append(s)
+        raise ValueError("a configuration error every attempt meets")
+
+    with pytest.raises(ValueError, match="configuration"):
+        run_shards(tmp_path, "st", 0, [0, 1], fn, retries=2, fatal=(ValueError,))
+    assert calls == [0] and not (tmp_path / "st" / "failures").exists()

@@ -211,7 +211,7 @@ class GenerateShards(_BuildStep):
         block = p.block(rank)
         with tqdm(total=sum(len(s.episodes) for s in block), desc=f"generate {p.m.name} rank {rank}", unit="ep") as bar:
             run_shards(p.logging_dir, "generate", rank, block, lambda s: p.generate(s, bar.update), p.retries,
-                       name=lambda s: s.name, log=print)
+                       name=lambda s: s.name, log=print, fatal=(BuildError,))
         return iter(())
 
 
@@ -224,7 +224,7 @@ class WriteParts(_BuildStep):
         p = self.plan
         require_complete(p.logging_dir, "generate", p.tasks)  # Slurm: `afterok` alone does not see failures
         block = p.block(rank)
-        run_shards(p.logging_dir, "write", rank, [rank], p.write, p.retries, log=print,
+        run_shards(p.logging_dir, "write", rank, [rank], p.write, p.retries, log=print, fatal=(BuildError,),
                    name=lambda r: f"parts of rank {r} (shards {block[0].index}-{block[-1].index})")
         return iter(())
 
@@ -240,7 +240,7 @@ class MergeParts(_BuildStep):
         p = self.plan
         require_complete(p.logging_dir, "write", p.tasks)
         run_shards(p.logging_dir, "merge", rank, [p.out], lambda _: merge_parts(p), p.retries, log=print,
-                   name=lambda out: f"merge into {out}")
+                   fatal=(BuildError,), name=lambda out: f"merge into {out}")
         return iter(())
 
 

@@ -88,7 +88,11 @@ def build_dataset(m: Manifest, out: str | Path, workers: int = 1, resume: bool =
     report = run_stages(spec, [Stage("generate", [GenerateShards(plan)], tasks),
                                Stage("write", [WriteParts(plan)], tasks),
                                Stage("merge", [MergeParts(plan)], 1, workers=1, gpus=False)], logs)
-    return report if report["submitted"] else out
+    if report["submitted"]:
+        return report
+    log(f"srwm-label: {m.name}: " + ", ".join(f"{name} {st['tasks']} rank(s) {st['wall_s']:.1f} s"
+                                          for name, st in report["stages"].items()))
+    return out
 
 
 __all__ = ["build_dataset", "staging_dir", "logging_dir"]
