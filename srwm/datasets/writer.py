@@ -85,8 +85,11 @@ def build_dataset(m: Manifest, out: str | Path, workers: int = 1, resume: bool =
     _prepare_stage(m, stage, logs, tasks, resume, log)
     plan = BuildPlan(m, jobs, str(stage.resolve()), str(out.resolve()), tasks, str(logs.resolve()), spec.retries,
                      dict(kind=spec.kind, workers=spec.workers))
+    # locally the write stage runs its ranks in this process: writing is a small part of a build (7.5 of 243 s
+    # on the two-task smoke build) and a spawned worker's imports cost more than a second writer saves
+    write_workers = 1 if spec.kind == "local" else None
     report = run_stages(spec, [Stage("generate", [GenerateShards(plan)], tasks),
-                               Stage("write", [WriteParts(plan)], tasks),
+                               Stage("write", [WriteParts(plan)], tasks, workers=write_workers),
                                Stage("merge", [MergeParts(plan)], 1, workers=1, gpus=False)], logs)
     if report["submitted"]:
         return report
