@@ -143,7 +143,7 @@ def open_replay(root: str) -> tuple[ReplayModel, object, int, str]:
     tb, _ = TimeBase.of_dataset(path, meta["srwm"])
     H, J = tb.chunk, tb.segments
     cfg = cpu_config()  # only its observation settings are read (image size, history, tokens)
-    cfg.chunk_len, cfg.num_segments = H, J
+    cfg.time_base = TimeBase(H, J)  # a model's time base counts control steps (stride 1)
     size = int(meta["info"]["features"]["observation.images.image"]["shape"][1])  # render as it was stored
     return ReplayModel(path, H, J), cfg, size, f"replay:{path.resolve()}"
 
