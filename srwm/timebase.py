@@ -100,4 +100,25 @@ class TimeBase:
                             "'chunk'/'segments', or negatives.parquet)")
 
 
-__all__ = ["CONTROL_HZ", "TimeBase", "TimeBaseError"]
+class TimedConfig:
+    """A config with a ``time_base`` field (the model's, the training windows'): H, J and the segment length
+    as read-only properties, so there is one place each is defined."""
+
+    time_base: TimeBase
+
+    @property
+    def chunk_len(self) -> int:
+        """H: control steps per action chunk."""
+        return self.time_base.chunk
+
+    @property
+    def num_segments(self) -> int:
+        """J: segments per chunk."""
+        return self.time_base.segments
+
+    @property
+    def segment_len(self) -> int:
+        return self.time_base.segment_len
+
+
+__all__ = ["CONTROL_HZ", "TimeBase", "TimeBaseError", "TimedConfig"]

@@ -57,7 +57,7 @@ from srwm.datasets.window_meta import (  # noqa: F401
 )
 from srwm.labeling.sim.env import NOOP_ACTION
 from srwm.inputs import CAMERA_KEYS, InstructionVocabulary, ModelInputs, split_words
-from srwm.timebase import TimeBase
+from srwm.timebase import TimeBase, TimedConfig
 from srwm.vocab import MAX_LEAVES
 
 log = logging.getLogger(__name__)
@@ -84,7 +84,7 @@ def libero_vocabulary() -> InstructionVocabulary:
 
 
 @dataclass
-class WindowConfig:
+class WindowConfig(TimedConfig):
     """What a window holds; `from_model_config` takes every size from the model's config."""
 
     history: int = 3  # T
@@ -102,18 +102,6 @@ class WindowConfig:
     # one build serves the learning curve over demonstrations per task (None = all)
     demos_per_task: int | None = None
     progress: bool = True
-
-    @property
-    def chunk_len(self) -> int:
-        return self.time_base.chunk
-
-    @property
-    def num_segments(self) -> int:
-        return self.time_base.segments
-
-    @property
-    def segment_len(self) -> int:
-        return self.time_base.segment_len
 
     @property
     def patch_grid(self) -> int:

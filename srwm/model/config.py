@@ -19,7 +19,7 @@ from types import MappingProxyType
 from dataclasses import dataclass, field
 
 from srwm.confio import check_keys
-from srwm.timebase import TimeBase
+from srwm.timebase import TimeBase, TimedConfig
 from srwm.vocab import MAX_LEAVES, PHASES, ROLES  # noqa: F401  (PHASES, ROLES re-exported: the head sizes read them)
 
 
@@ -112,7 +112,7 @@ LEGACY_TIME_KEYS = ("chunk_len", "num_segments")  # model_config keys of checkpo
 
 
 @dataclass
-class ModelConfig:
+class ModelConfig(TimedConfig):
     name: str = "paper"
     d_model: int = 192
     action_dim: int = 7
@@ -147,20 +147,6 @@ class ModelConfig:
             raise ValueError("the LeWM predictor's window history + num_segments - 1 exceeds backbone.max_frames")
         if self.backbone.image_size % self.backbone.patch_size:
             raise ValueError("image_size must be a multiple of patch_size")
-
-    @property
-    def chunk_len(self) -> int:
-        """H: control steps per action chunk."""
-        return self.time_base.chunk
-
-    @property
-    def num_segments(self) -> int:
-        """J: segments per chunk."""
-        return self.time_base.segments
-
-    @property
-    def segment_len(self) -> int:
-        return self.time_base.segment_len
 
     @property
     def patches_per_view(self) -> int:
