@@ -29,11 +29,15 @@ class TemporalEnsemble:
     def actions(self, step: int, n: int) -> np.ndarray:
         """(n, A) ensembled actions for control steps step .. step + n - 1; every step must be
         covered by the newest chunk."""
+        if not self.chunks:
+            raise ValueError(f"step {step} is not covered by the newest chunk (none stored)")
+        newest, chunk = self.chunks[-1]
+        end = newest + len(chunk)  # the newest chunk covers newest .. end - 1
+        if step < newest or step + n > end:
+            raise ValueError(f"step {step if step < newest else end} is not covered by the newest chunk")
         out = []
         for t in range(step, step + n):
             preds = [c[t - s] for s, c in self.chunks if s <= t < s + len(c)]
-            if not preds or self.chunks[-1][0] > t or t - self.chunks[-1][0] >= len(self.chunks[-1][1]):
-                raise ValueError(f"step {t} is not covered by the newest chunk")
             w = np.exp(-self.m * np.arange(len(preds)))
             out.append((w[:, None] * np.stack(preds)).sum(0) / w.sum())
         return np.stack(out)

@@ -216,9 +216,8 @@ def _replan(task_env: TaskEnv, gen, rule: Rule, settings: RolloutSettings, repla
         chosen, chosen_heads, row = made[decision.chosen.handle]
         if ensemble is not None:
             ensemble.add(step, chosen.numpy())
-            chunk = safety.filter(ensemble.actions(step, n_exec), step)
-        else:
-            chunk = safety.filter(chosen.numpy()[:n_exec], step)
+        prefix = chosen.numpy()[:n_exec] if ensemble is None else ensemble.actions(step, n_exec)
+        chunk = safety.filter(prefix, step)
         origin, summary = decision.chosen.origin, _head_summary(chosen_heads, row)
     norm = (gen.norm_stats or {}).get("action")
     eff = effective_count(candidates[0].numpy(), norm, settings.delta_dup) if len(first_ids) > 1 else None

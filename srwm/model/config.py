@@ -165,7 +165,7 @@ class ModelConfig(TimedConfig):
         if LEGACY_TIME_KEYS[0] in d or LEGACY_TIME_KEYS[1] in d:  # checkpoints from before the time_base key
             if "time_base" in d:
                 raise ValueError(f"{file}: model_config has both time_base and {list(LEGACY_TIME_KEYS)}")
-            d["time_base"] = TimeBase(int(d.pop("chunk_len", 16)), int(d.pop("num_segments", 4)))
+            d["time_base"] = TimeBase(int(d.pop("chunk_len", TimeBase.chunk)), int(d.pop("num_segments", TimeBase.segments)))
         subs = {
             "backbone": BackboneConfig,
             "entity": EntityConfig,
