@@ -62,6 +62,21 @@ def test_select_ranks_every_kept_eligible_checkpoint_by_validation_success(train
     assert load_policy(train_run).info["step"] == sel["step"]  # what a run config's path now loads
 
 
+def test_select_min_step_leaves_earlier_checkpoints_out(train_run, tmp_path):
+    from srwm.eval.select import select
+
+    text = SELECT.format(placement="sampled", split="val", run=train_run)
+    (tmp_path / "sel.toml").write_text(text.replace('path = "', 'min_step = 3\npath = "'))
+    with pytest.raises(RunConfigError, match=r"\['lewm'\] are not registered"):
+        select(load_run_config(tmp_path / "sel.toml"), tmp_path / "out", checkpoints=("lewm",))
+    sel = select(load_run_config(tmp_path / "sel.toml"), tmp_path / "out", checkpoints=("srwm",))["srwm"]
+    assert set(sel["candidates"]) == {"4"} and sel["step"] == 4 and sel["min_step"] == 3
+    assert [k.split("__")[0] for k in sel["validation"]["rollout_keys"]] == ["srwm@000004"]
+    (tmp_path / "late.toml").write_text(text.replace('path = "', 'min_step = 5\npath = "'))
+    with pytest.raises(RunConfigError, match="no eligible checkpoint at step >= 5"):
+        select(load_run_config(tmp_path / "late.toml"), tmp_path / "out2")
+
+
 @pytest.mark.parametrize("placement,split", [("official", "test"), ("sampled", "train")])
 def test_select_refuses_anything_but_validation_placements(train_run, tmp_path, placement, split):
     from srwm.eval.select import select

@@ -1,11 +1,13 @@
 """`srwm-eval`: closed-loop LIBERO evaluation of registered run configs.
 
     srwm-eval run RUN.toml [--out DIR] [--executor local|slurm|ray] [--tasks N] [--workers N] [--resume] [--video]
+                  [--rules R1,R2] [--checkpoints NAME1,NAME2]
         every (checkpoint, task, test init, seed, rule) rollout of a run config -> records (`srwm-eval RUN.toml`
-        too); shards of (checkpoint, task, init slice, rules) on datatrove's local, Slurm or Ray executor
+        too); shards of (checkpoint, task, init slice, rules) on datatrove's local, Slurm or Ray executor;
+        --rules / --checkpoints run it in stages (the rest by a later --resume into the same directory)
     srwm-eval calibrate RUN.toml [--out DIR] [--workers N]
         fixed streams + selector on sampled validation placements -> the run's calibration file
-    srwm-eval select RUN.toml [--out DIR] [--workers N] [--resume]
+    srwm-eval select RUN.toml [--out DIR] [--workers N] [--resume] [--checkpoints NAME1,NAME2]
         every eligible checkpoint of the registered training runs on sampled validation placements;
         the best success rate becomes each run's selection.json (eval.select)
     srwm-eval label RUN_DIR [--plots N] [--resume]
@@ -25,6 +27,10 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 COMMANDS = ("run", "calibrate", "select", "label")
 
 
+def _names(s: str) -> tuple[str, ...]:
+    return tuple(x.strip() for x in s.split(",") if x.strip())
+
+
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="srwm-eval", description=__doc__.split("\n")[0])
     sub = p.add_subparsers(dest="command", required=True)
@@ -39,8 +45,15 @@ def _parser() -> argparse.ArgumentParser:
             add_executor_args(sp, "ranks (a rank runs a block of (checkpoint, task, init slice) shards)")
             sp.add_argument("--inits-per-shard", type=int, default=None,
                             help="starts in a shard's init slice (default: all of a task's)")
+            sp.add_argument("--rules", type=_names, default=None, metavar="R1,R2",
+                            help="a stage: only these registered rules now, the rest by a later --resume")
+            sp.add_argument("--checkpoints", type=_names, default=None, metavar="NAME1,NAME2",
+                            help="a stage: only these registered [[checkpoints]] names now")
         else:
             sp.add_argument("--workers", type=int, default=1, help="parallel rollout processes")
+        if name == "select":
+            sp.add_argument("--checkpoints", type=_names, default=None, metavar="NAME1,NAME2",
+                            help="only these registered training runs now (default --out gets their names)")
         if name != "calibrate":
             sp.add_argument("--resume", action="store_true", help="continue a run directory, skipping finished rollouts")
         if name == "run":
@@ -76,8 +89,9 @@ def main(argv=None) -> int:
         if args.command == "select":
             from srwm.eval.select import select
 
-            out = Path(args.out or f"outputs/eval/{cfg.name}-select")
-            for name, sel in select(cfg, out, args.workers, args.resume).items():
+            stage = "-" + "+".join(args.checkpoints) if args.checkpoints else ""
+            out = Path(args.out or f"outputs/eval/{cfg.name}-select{stage}")
+            for name, sel in select(cfg, out, args.workers, args.resume, args.checkpoints).items():
                 rates = ", ".join(f"{s}: {100 * c['success']:.0f}%" for s, c in sel["candidates"].items())
                 print(f"{name}: selected step {sel['step']} ({100 * sel['value']:.1f}% on {cfg.name}); {rates}")
             print(_success_table(out))
@@ -87,7 +101,8 @@ def main(argv=None) -> int:
 
         out = Path(args.out or f"outputs/eval/{cfg.name}")
         summary = evaluate(cfg, out, args.workers, args.resume, args.video,
-                           executor=spec_from_args(args, f"srwm-eval-{cfg.name}"), inits_per_shard=args.inits_per_shard)
+                           executor=spec_from_args(args, f"srwm-eval-{cfg.name}"), inits_per_shard=args.inits_per_shard,
+                           rules=args.rules, checkpoints=args.checkpoints)
         if summary["submitted"]:
             print(f"{cfg.name}: {summary['jobs'] - summary['skipped']} rollouts in {summary['shards']} shards "
                   f"submitted ({describe_submission(summary)}); records land in {out}. Check, or rerun what "
@@ -96,6 +111,10 @@ def main(argv=None) -> int:
         print(f"{cfg.name}: {summary['ran']} rollouts run in {summary['shards']} shards on {summary['tasks']} "
               f"rank(s), {summary['skipped']} already done, {summary['derived']} best-fixed rows, "
               f"{summary['rows']} records in {out} ({summary['wall_s']:.0f} s)")
+        if args.rules or args.checkpoints:
+            print(f"stage rules={','.join(args.rules or ('all',))} checkpoints={','.join(args.checkpoints or ('all',))}: "
+                  f"{summary['jobs']} of {summary['registered']} registered rollouts; the rest with "
+                  f"srwm-eval run {args.config} --out {out} --resume")
         print(_success_table(out))
         return 0
     except ShardsIncomplete as e:

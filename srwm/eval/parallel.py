@@ -10,6 +10,7 @@ fixed ID, eta, call budget).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 from pathlib import Path
@@ -18,7 +19,8 @@ import numpy as np
 
 from srwm.executors import ExecutorSpec
 from srwm.records import outcomes as R
-from srwm.eval.protocol import Calibration, GeneratorCalibration, RunConfig, load_calibration, write_calibration
+from srwm.eval.protocol import (CALIBRATED_RULES, Calibration, GeneratorCalibration, RunConfig, RunConfigError,
+                                load_calibration, write_calibration)
 from srwm.eval.rules import Rule, best_fixed_from_validation, eta_from_validation
 from srwm.eval.runner import LOGS_SUBDIR, RUNS_SUBDIR, Job, derived_records, plan_jobs, run_manifest
 from srwm.eval.sweep import run_sweep
@@ -88,45 +90,79 @@ def write_mcap_manifest(path: Path, cfg: RunConfig, manifest: R.RunManifest, row
         w.finish()
 
 
-def _generator_ids(cfg: RunConfig) -> tuple[dict[str, str], dict[str, str]]:
-    """checkpoint name -> sha256, variant (loads each generator once in this process)."""
+def _staged(rule: str, stage_rules: set[str]) -> bool:
+    """Is a rollout of `rule` in the stage? Candidate 0 is also fixed stream 0 and best_fixed's source."""
+    if rule == "candidate0":
+        return bool({"candidate0", "fixed", "best_fixed"} & stage_rules)
+    return rule in stage_rules or (rule == "fixed" and "best_fixed" in stage_rules)
+
+
+def _generator_ids(cfg: RunConfig, names=None) -> tuple[dict[str, str], dict[str, str]]:
+    """checkpoint name -> sha256, variant (loads each generator once in this process); `names`: only these."""
     from srwm.eval.policy import load_generator
 
     shas, variants = {}, {}
-    for ck in cfg.checkpoints:
+    for ck in (c for c in cfg.checkpoints if names is None or c.name in names):
         g = load_generator(cfg.resolve(ck.path))
         shas[ck.name], variants[ck.name] = g.sha256, g.variant
     return shas, variants
 
 
+def _stage(cfg: RunConfig, rules, checkpoints) -> tuple[set[str], set[str]]:
+    """Check a stage (a subset of the registered rules / checkpoint names) -> (rules, checkpoint names)."""
+    reg_rules, reg_cks = set(cfg.decision.rules), {c.name for c in cfg.checkpoints}
+    rules, cks = set(rules or reg_rules), set(checkpoints or reg_cks)
+    for what, got, reg in (("rules", rules, reg_rules), ("checkpoints", cks, reg_cks)):
+        if got - reg:
+            raise RunConfigError(f"{cfg.path}: stage {what} {sorted(got - reg)} are not registered "
+                                 f"(registered: {sorted(reg)})")
+    return rules, cks
+
+
 def evaluate(cfg: RunConfig, out: Path, workers: int = 1, resume: bool = False, video: bool = False,
              envs: dict | None = None, executor: ExecutorSpec | None = None,
-             inits_per_shard: int | None = None) -> dict:
+             inits_per_shard: int | None = None, rules=None, checkpoints=None) -> dict:
     """Run (or continue) a registered run in `out`; `envs`: an optional caller-owned TaskEnv cache
     (one local worker only), see ``runner.run_group``; `executor`: datatrove's local (default, `workers`
     processes), Slurm or Ray executor; `inits_per_shard`: the init slice of a shard (default: all of a
-    task's). With Slurm the stages are submitted, and the summary says so."""
+    task's). With Slurm the stages are submitted, and the summary says so.
+
+    `rules` / `checkpoints`: run the registered run in stages, only the rollouts of these registered rule
+    and checkpoint names now (Candidate 0 of one model first, say), the rest by a later ``resume=True``
+    into the same directory; the run config, its hash and every record are those of the whole run, and
+    a table refuses the run until every registered rollout is there. A stage of rules that read no
+    calibration runs before the calibration file exists."""
     out = Path(out)
     _check_run_dir(cfg, out, resume)
-    cal = load_calibration(cfg.resolve(cfg.calibration), cfg) if cfg.calibration else None
-    shas, variants = _generator_ids(cfg)
+    stage_rules, stage_cks = _stage(cfg, rules, checkpoints)
+    cal = None
+    if cfg.calibration and (stage_rules & CALIBRATED_RULES or Path(cfg.resolve(cfg.calibration)).exists()):
+        cal = load_calibration(cfg.resolve(cfg.calibration), cfg)
+    shas, variants = _generator_ids(cfg, stage_cks)
     if cal is not None:
-        for ck in cfg.checkpoints:
+        for ck in (c for c in cfg.checkpoints if c.name in stage_cks):
             want = cal.generators[ck.calibration or ck.name].checkpoint_sha256
             if want != shas[ck.name]:
                 raise RunDirError(f"{cal.path}: calibrated on checkpoint {want[:16]}, run config's {ck.name!r} "
                                   f"is {shas[ck.name][:16]}")
     manifest = run_manifest(cfg, cal, shas, variants)
+    if (out / R.MANIFEST_NAME).exists():  # an earlier stage's generators stay named (same run config hash)
+        old = R.read_manifest(out / R.MANIFEST_NAME)
+        manifest = dataclasses.replace(manifest, checkpoints={**old.checkpoints, **manifest.checkpoints},
+                                       call_budget=manifest.call_budget if cal is not None else old.call_budget)
     out.mkdir(parents=True, exist_ok=True)
     R.write_manifest(out / R.MANIFEST_NAME, manifest)
     jobs, derived = plan_jobs(cfg, cal)
+    registered = len(jobs)
+    jobs = [j for j in jobs if j.checkpoint in stage_cks and _staged(j.rule.name, stage_rules)]
+    derived = {k: v for k, v in derived.items() if k in stage_cks and "best_fixed" in stage_rules}
     todo = _todo(jobs, out)
     t0 = time.time()
     report = _execute(cfg, cal, jobs, out, workers, video or cfg.video, "rollouts", envs, executor,
                       finish=(finish_run, (cfg, cal, str(out), manifest, derived)), inits_per_shard=inits_per_shard)
     rows = R.read_rollouts(sorted((out / RUNS_SUBDIR).glob(f"*{R.ROLLOUTS_SUFFIX}")))
     n_derived = sum(r.rule == R.BEST_FIXED for r in rows)
-    return dict(jobs=len(jobs), ran=len(todo), skipped=len(jobs) - len(todo), derived=n_derived, rows=len(rows),
+    return dict(jobs=len(jobs), registered=registered, ran=len(todo), skipped=len(jobs) - len(todo), derived=n_derived, rows=len(rows),
                 wall_s=time.time() - t0, submitted=report["submitted"], shards=report["shards"],
                 tasks=report["tasks"], stages=report["stages"])
 

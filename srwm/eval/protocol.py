@@ -50,6 +50,7 @@ class CheckpointEntry:
     name: str
     path: str
     calibration: str = ""  # key in the calibration file; default: `name`
+    min_step: int = 0  # `srwm-eval select` only: the earliest kept checkpoint it considers (0 = every one)
 
 
 @dataclass(frozen=True)
@@ -137,6 +138,9 @@ class RunConfig:
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
         d.pop("path"), d.pop("root")
+        for ck in d["checkpoints"]:  # configs from before selection's min_step hash as they did
+            if not ck["min_step"]:
+                ck.pop("min_step")
         if not self.sampled:  # official runs hash as before the sampled option existed (resume stays valid)
             for k in ("placement", "placement_seeds", "placement_split"):
                 d.pop(k)
@@ -157,6 +161,8 @@ class RunConfig:
 
 
 # ------------------------------------------------------------------------------------ parsing
+
+CALIBRATED_RULES = frozenset({"best_fixed", "full_resampling", "suffix_repair"})  # read the calibration file
 
 def _validate(c: RunConfig, file: str) -> None:
     def bad(msg):
@@ -205,7 +211,7 @@ def _validate(c: RunConfig, file: str) -> None:
         bad(f"protocol.gripper_threshold {c.protocol.gripper_threshold} is not in [0, 1)")
     if c.protocol.mask_condition not in ("none", "oracle", "corrupt"):
         bad(f"protocol.mask_condition {c.protocol.mask_condition!r} is not one of {MASK_CONDITIONS}")
-    needs_cal = {"best_fixed", "full_resampling", "suffix_repair"} & set(d.rules)
+    needs_cal = CALIBRATED_RULES & set(d.rules)
     if needs_cal and not c.calibration:
         bad(f"rules {sorted(needs_cal)} need a calibration file (key 'calibration'; make one with "
             f"`srwm-eval calibrate {file}`)")
@@ -290,7 +296,7 @@ def write_calibration(cal: Calibration, path: str | Path) -> None:
     atomic_write_text(path, json.dumps(d, indent=1, sort_keys=True))
 
 
-__all__ = ["STEP_LIMITS", "STEP_LIMIT_SOURCE", "WAIT_STEPS", "RULES", "MASK_CONDITIONS", "FALLBACKS",
+__all__ = ["CALIBRATED_RULES", "STEP_LIMITS", "STEP_LIMIT_SOURCE", "WAIT_STEPS", "RULES", "MASK_CONDITIONS", "FALLBACKS",
            "RunConfigError", "CheckpointEntry", "DecisionConfig", "ProtocolConfig", "ValidationConfig",
            "RunConfig", "GeneratorCalibration", "Calibration", "load_run_config", "load_calibration",
            "write_calibration"]

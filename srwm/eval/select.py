@@ -47,9 +47,11 @@ def eligible_steps(train_run: Path) -> dict[int, dict]:
     return out
 
 
-def select(cfg: RunConfig, out: Path, workers: int = 1, resume: bool = False) -> dict[str, dict]:
+def select(cfg: RunConfig, out: Path, workers: int = 1, resume: bool = False, checkpoints=None) -> dict[str, dict]:
     """Evaluate every eligible checkpoint of each registered training run on the validation
-    placements and write each run's ``selection.json``; -> {run name: selection}."""
+    placements and write each run's ``selection.json``; -> {run name: selection}. `checkpoints`:
+    only these registered run names now (one finished run before the other), each such stage in its own
+    `out` (the checkpoints it expands to make its own run config)."""
     from srwm.eval.parallel import evaluate
 
     if not cfg.sampled or cfg.placement_split != "val":
@@ -58,12 +60,16 @@ def select(cfg: RunConfig, out: Path, workers: int = 1, resume: bool = False) ->
     if len(cfg.decision.rules) != 1:
         raise RunConfigError(f"{cfg.path}: selection ranks by one registered rule, got {list(cfg.decision.rules)}")
     out = Path(out)
+    names = {c.name for c in cfg.checkpoints}
+    if checkpoints and set(checkpoints) - names:
+        raise RunConfigError(f"{cfg.path}: {sorted(set(checkpoints) - names)} are not registered [[checkpoints]] "
+                             f"(registered: {sorted(names)})")
     entries, runs = [], {}
-    for ck in cfg.checkpoints:
+    for ck in (c for c in cfg.checkpoints if not checkpoints or c.name in checkpoints):
         run = Path(cfg.resolve(ck.path))
-        steps = eligible_steps(run)
+        steps = {s: v for s, v in eligible_steps(run).items() if s >= ck.min_step}
         if not steps:
-            raise RunConfigError(f"{run}: no eligible checkpoint on disk to select from")
+            raise RunConfigError(f"{run}: no eligible checkpoint at step >= {ck.min_step} on disk to select from")
         runs[ck.name] = (run, steps)
         entries += [CheckpointEntry(f"{ck.name}@{s:06d}", str(run / "checkpoints" / f"{s:06d}" / "pretrained_model"))
                     for s in sorted(steps)]
@@ -91,7 +97,7 @@ def select(cfg: RunConfig, out: Path, workers: int = 1, resume: bool = False) ->
         acc = json.loads((run / "acceptance.json").read_text()).get("acceptance", {})
         sel = dict(step=best, split="val", selected_by=SELECTED_BY, value=cands[best]["success"],
                    tie_break="lower fm_action_error, then the earlier step", acceptance=acc,
-                   n_eligible=len(steps), candidates={str(s): c for s, c in sorted(cands.items())},
+                   n_eligible=len(steps), min_step=ck.min_step, candidates={str(s): c for s, c in sorted(cands.items())},
                    validation=dict(run_dir=str(out), run_config=cfg.path, run_config_sha256=cfg.hash(),
                                    tasks=list(cfg.tasks), placement_seeds=list(cfg.placement_seeds),
                                    seeds=list(cfg.seeds), rules=list(cfg.decision.rules),
