@@ -30,7 +30,7 @@ path = "random:lewm_fm:cpu:0"
 
 [decision]
 K = 2
-rules = ["candidate0", "fixed", "suffix_repair"]
+rules = ["candidate0", "fixed", "best_fixed", "suffix_repair"]
 prefix_steps = 8
 
 [protocol]
@@ -52,7 +52,7 @@ def test_a_staged_run_adds_its_rules_and_checkpoints_to_one_run_directory(tmp_pa
         evaluate(cfg, out)  # suffix repair reads eta from the calibration: the whole run cannot start yet
 
     first = evaluate(cfg, out, rules=("candidate0",), checkpoints=("srwm",))
-    # registered: 2 checkpoints x (candidate0, fixed stream 1, suffix_repair) on one start
+    # registered: 2 checkpoints x (candidate0, fixed stream 1, suffix_repair) on one start; best_fixed is one of them
     assert (first["jobs"], first["registered"], first["ran"], first["rows"]) == (1, 6, 1, 1)
     (c0,) = _rollouts(out)
     assert c0 == f"srwm__test_t00_i001_s0__candidate0{R.ROLLOUTS_SUFFIX}"

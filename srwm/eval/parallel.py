@@ -90,13 +90,6 @@ def write_mcap_manifest(path: Path, cfg: RunConfig, manifest: R.RunManifest, row
         w.finish()
 
 
-def _staged(rule: str, stage_rules: set[str]) -> bool:
-    """Is a rollout of `rule` in the stage? Candidate 0 is also fixed stream 0 and best_fixed's source."""
-    if rule == "candidate0":
-        return bool({"candidate0", "fixed", "best_fixed"} & stage_rules)
-    return rule in stage_rules or (rule == "fixed" and "best_fixed" in stage_rules)
-
-
 def _generator_ids(cfg: RunConfig, names=None) -> tuple[dict[str, str], dict[str, str]]:
     """checkpoint name -> sha256, variant (loads each generator once in this process); `names`: only these."""
     from srwm.eval.policy import load_generator
@@ -152,10 +145,11 @@ def evaluate(cfg: RunConfig, out: Path, workers: int = 1, resume: bool = False, 
                                        call_budget=manifest.call_budget if cal is not None else old.call_budget)
     out.mkdir(parents=True, exist_ok=True)
     R.write_manifest(out / R.MANIFEST_NAME, manifest)
-    jobs, derived = plan_jobs(cfg, cal)
-    registered = len(jobs)
-    jobs = [j for j in jobs if j.checkpoint in stage_cks and _staged(j.rule.name, stage_rules)]
-    derived = {k: v for k, v in derived.items() if k in stage_cks and "best_fixed" in stage_rules}
+    # without the calibration best_fixed's stream is unknown; it is one of the fixed streams when those are registered
+    registered = len(plan_jobs(cfg, cal, None if cal else set(cfg.decision.rules) - {"best_fixed"})[0])
+    jobs, derived = plan_jobs(cfg, cal, stage_rules)
+    jobs = [j for j in jobs if j.checkpoint in stage_cks]
+    derived = {k: v for k, v in derived.items() if k in stage_cks}
     todo = _todo(jobs, out)
     t0 = time.time()
     report = _execute(cfg, cal, jobs, out, workers, video or cfg.video, "rollouts", envs, executor,

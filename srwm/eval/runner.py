@@ -64,16 +64,19 @@ def generator_settings(cfg: RunConfig, cal, ck_name: str) -> dict:
     return dict(eta=g.eta, max_calls=g.max_generation_calls, best_fixed_id=g.best_fixed_id, cal_split=cal.split)
 
 
-def plan_jobs(cfg: RunConfig, cal) -> tuple[list[Job], dict[str, dict[str, Rule]]]:
+def plan_jobs(cfg: RunConfig, cal, rules=None) -> tuple[list[Job], dict[str, dict[str, Rule]]]:
+    """Every rollout of the run (-> jobs, derived best-fixed rules per checkpoint); `rules`: only the
+    rollouts these registered rule names need (a stage of the run, ``parallel.evaluate``)."""
+    names = [r for r in cfg.decision.rules if rules is None or r in rules]
     jobs, derived = [], {}
     for ck in cfg.checkpoints:
         s = generator_settings(cfg, cal, ck.name)
-        rules, der = expand_rules(cfg.decision.rules, cfg.decision.K, s["best_fixed_id"])
+        rules_, der = expand_rules(names, cfg.decision.K, s["best_fixed_id"])
         derived[ck.name] = der
         for task in cfg.tasks:
             for init, kind, split in cfg.units():
                 for seed in cfg.seeds:
-                    jobs += [Job(ck.name, task, init, seed, r, init_kind=kind, split=split) for r in rules]
+                    jobs += [Job(ck.name, task, init, seed, r, init_kind=kind, split=split) for r in rules_]
     return jobs, derived
 
 
