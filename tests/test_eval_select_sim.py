@@ -44,7 +44,7 @@ def train_run(train_smoke, tmp_path_factory):
                        acceptance=AcceptanceConfig(min_shuffle_gap=-1.0, min_rank_acc=0.0, floor={}, max_relative_drop=1.0))
 
 
-def test_select_ranks_every_kept_eligible_checkpoint_by_validation_success(train_run, tmp_path):
+def test_select_ranks_every_kept_eligible_checkpoint_by_validation_success(train_run, tmp_path, capsys):
     from srwm.cli.eval import main
     from srwm.model.pretrained import load_policy
 
@@ -53,6 +53,10 @@ def test_select_ranks_every_kept_eligible_checkpoint_by_validation_success(train
     (tmp_path / "sel.toml").write_text(SELECT.format(placement="sampled", split="val", run=train_run))
     assert main(["select", str(tmp_path / "sel.toml"), "--out", str(tmp_path / "out")]) == 0
     sel = json.loads((train_run / "selection.json").read_text())
+    printed = capsys.readouterr().out  # one success line per checkpoint, each named by its weights' hash
+    assert sorted(line.split()[0] for line in printed.splitlines() if line.startswith("srwm@")) == sorted(
+        f"srwm@{c['checkpoint_sha256'][:8]}" for c in sel["candidates"].values())
+    assert "Oracle@1" not in printed
     assert sel["selected_by"] == "closed_loop_validation" and sel["split"] == "val"
     assert set(sel["candidates"]) == {"2", "4"} and sel["step"] in (2, 4)
     assert sel["value"] == max(c["success"] for c in sel["candidates"].values())

@@ -127,10 +127,18 @@ def main(argv=None) -> int:
 
 
 def _success_table(out: Path) -> str:
+    import dataclasses
+
     from srwm.records.outcomes import read_rollouts, ROLLOUTS_SUFFIX
     from srwm.eval.rules import oracle_at_k
 
     rows = read_rollouts(sorted((out / "rollouts").glob(f"*{ROLLOUTS_SUFFIX}")))
+    shas: dict[str, set] = {}
+    for r in rows:
+        shas.setdefault(r.variant, set()).add(r.checkpoint_sha256)
+    # a selection run holds several checkpoints of one variant: name each by its weights' hash
+    rows = [dataclasses.replace(r, variant=f"{r.variant}@{r.checkpoint_sha256[:8]}") if len(shas[r.variant]) > 1 else r
+            for r in rows]
     cells: dict[tuple, list[int]] = {}
     for r in rows:
         name = r.rule + (f":{r.candidate_id}" if r.rule in ("fixed", "best_fixed") else "")
@@ -138,7 +146,7 @@ def _success_table(out: Path) -> str:
     lines = [f"{'generator':<20} {'rule':<18} {'success':>8} {'n':>4}"]
     for (v, name), s in sorted(cells.items()):
         lines.append(f"{v:<20} {name:<18} {100 * sum(s) / len(s):>7.1f}% {len(s):>4}")
-    if rows:
+    if rows and rows[0].K > 1:  # Oracle@1 is Candidate 0
         K = rows[0].K
         try:
             orc = oracle_at_k(rows, K)
