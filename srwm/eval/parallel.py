@@ -156,8 +156,8 @@ def evaluate(cfg: RunConfig, out: Path, workers: int = 1, resume: bool = False, 
                       finish=(finish_run, (cfg, cal, str(out), manifest, derived)), inits_per_shard=inits_per_shard)
     rows = R.read_rollouts(sorted((out / RUNS_SUBDIR).glob(f"*{R.ROLLOUTS_SUFFIX}")))
     n_derived = sum(r.rule == R.BEST_FIXED for r in rows)
-    return dict(jobs=len(jobs), registered=registered, ran=len(todo), skipped=len(jobs) - len(todo), derived=n_derived, rows=len(rows),
-                wall_s=time.time() - t0, submitted=report["submitted"], shards=report["shards"],
+    return dict(jobs=len(jobs), registered=registered, ran=len(todo), skipped=len(jobs) - len(todo),
+                derived=n_derived, rows=len(rows), wall_s=time.time() - t0, submitted=report["submitted"], shards=report["shards"],
                 tasks=report["tasks"], stages=report["stages"])
 
 

@@ -164,6 +164,7 @@ class RunConfig:
 
 CALIBRATED_RULES = frozenset({"best_fixed", "full_resampling", "suffix_repair"})  # read the calibration file
 
+
 def _validate(c: RunConfig, file: str) -> None:
     def bad(msg):
         raise RunConfigError(f"{file}: {msg}")

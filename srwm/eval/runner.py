@@ -71,12 +71,12 @@ def plan_jobs(cfg: RunConfig, cal, rules=None) -> tuple[list[Job], dict[str, dic
     jobs, derived = [], {}
     for ck in cfg.checkpoints:
         s = generator_settings(cfg, cal, ck.name)
-        rules_, der = expand_rules(names, cfg.decision.K, s["best_fixed_id"])
+        expanded, der = expand_rules(names, cfg.decision.K, s["best_fixed_id"])
         derived[ck.name] = der
         for task in cfg.tasks:
             for init, kind, split in cfg.units():
                 for seed in cfg.seeds:
-                    jobs += [Job(ck.name, task, init, seed, r, init_kind=kind, split=split) for r in rules_]
+                    jobs += [Job(ck.name, task, init, seed, r, init_kind=kind, split=split) for r in expanded]
     return jobs, derived
 
 
