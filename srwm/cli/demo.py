@@ -74,7 +74,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"  eval        {eval_dir.resolve()}  (rollouts/*.parquet, run_manifest.json + .mcap)")
     print(f"  table 1     {(eval_dir / 'tables').resolve()}")
     print("At this size (one episode, a minute of CPU training) closed-loop success is expected to be 0;")
-    print("data_manifests/train/libero_object_cpu.toml and data_manifests/runs/libero_object_cpu.toml are the real runs.")
+    print("the real runs are data_manifests/train/libero_object50_srwm_cpu.toml (its selected checkpoint is committed in")
+    print("checkpoints/libero_object50_srwm_cpu) and data_manifests/runs/libero_object50_test.toml.")
     return 0
 
 
