@@ -47,14 +47,12 @@ def _parser() -> argparse.ArgumentParser:
                             help="starts in a shard's init slice (default: all of a task's)")
             sp.add_argument("--rules", type=_names, default=None, metavar="R1,R2",
                             help="a stage: only these registered rules now, the rest by a later --resume")
-            sp.add_argument("--checkpoints", type=_names, default=None, metavar="NAME1,NAME2",
-                            help="a stage: only these registered [[checkpoints]] names now")
         else:
             sp.add_argument("--workers", type=int, default=1, help="parallel rollout processes")
-        if name == "select":
-            sp.add_argument("--checkpoints", type=_names, default=None, metavar="NAME1,NAME2",
-                            help="only these registered training runs now (default --out gets their names)")
         if name != "calibrate":
+            sp.add_argument("--checkpoints", type=_names, default=None, metavar="NAME1,NAME2",
+                            help="a stage: only these registered [[checkpoints]] names now" + (
+                                "" if name == "run" else " (default --out gets their names)"))
             sp.add_argument("--resume", action="store_true", help="continue a run directory, skipping finished rollouts")
         if name == "run":
             sp.add_argument("--video", action="store_true", help="write an MP4 per rollout")

@@ -19,8 +19,8 @@ import numpy as np
 
 from srwm.executors import ExecutorSpec
 from srwm.records import outcomes as R
-from srwm.eval.protocol import (CALIBRATED_RULES, Calibration, GeneratorCalibration, RunConfig, RunConfigError,
-                                load_calibration, write_calibration)
+from srwm.eval.protocol import (CALIBRATED_RULES, Calibration, GeneratorCalibration, RunConfig, load_calibration,
+                                write_calibration)
 from srwm.eval.rules import Rule, best_fixed_from_validation, eta_from_validation
 from srwm.eval.runner import LOGS_SUBDIR, RUNS_SUBDIR, Job, derived_records, plan_jobs, run_manifest
 from srwm.eval.sweep import run_sweep
@@ -101,17 +101,6 @@ def _generator_ids(cfg: RunConfig, names=None) -> tuple[dict[str, str], dict[str
     return shas, variants
 
 
-def _stage(cfg: RunConfig, rules, checkpoints) -> tuple[set[str], set[str]]:
-    """Check a stage (a subset of the registered rules / checkpoint names) -> (rules, checkpoint names)."""
-    reg_rules, reg_cks = set(cfg.decision.rules), {c.name for c in cfg.checkpoints}
-    rules, cks = set(rules or reg_rules), set(checkpoints or reg_cks)
-    for what, got, reg in (("rules", rules, reg_rules), ("checkpoints", cks, reg_cks)):
-        if got - reg:
-            raise RunConfigError(f"{cfg.path}: stage {what} {sorted(got - reg)} are not registered "
-                                 f"(registered: {sorted(reg)})")
-    return rules, cks
-
-
 def evaluate(cfg: RunConfig, out: Path, workers: int = 1, resume: bool = False, video: bool = False,
              envs: dict | None = None, executor: ExecutorSpec | None = None,
              inits_per_shard: int | None = None, rules=None, checkpoints=None) -> dict:
@@ -127,7 +116,7 @@ def evaluate(cfg: RunConfig, out: Path, workers: int = 1, resume: bool = False, 
     calibration runs before the calibration file exists."""
     out = Path(out)
     _check_run_dir(cfg, out, resume)
-    stage_rules, stage_cks = _stage(cfg, rules, checkpoints)
+    stage_rules, stage_cks = cfg.stage(rules, checkpoints)
     cal = None
     if cfg.calibration and (stage_rules & CALIBRATED_RULES or Path(cfg.resolve(cfg.calibration)).exists()):
         cal = load_calibration(cfg.resolve(cfg.calibration), cfg)

@@ -135,6 +135,17 @@ class RunConfig:
             return tuple((s, "sampled", self.placement_split) for s in self.placement_seeds)
         return tuple((i, "official", "test") for i in self.test_inits)
 
+    def stage(self, rules=None, checkpoints=None) -> tuple[set[str], set[str]]:
+        """A stage of the run: these registered rule and [[checkpoints]] names (None = every one)
+        -> (rules, checkpoint names); a name that is not registered is refused."""
+        reg_rules, reg_cks = set(self.decision.rules), {c.name for c in self.checkpoints}
+        rules, cks = set(rules or reg_rules), set(checkpoints or reg_cks)
+        for what, got, reg in (("rules", rules, reg_rules), ("checkpoints", cks, reg_cks)):
+            if got - reg:
+                raise RunConfigError(f"{self.path}: stage {what} {sorted(got - reg)} are not registered "
+                                     f"(registered: {sorted(reg)})")
+        return rules, cks
+
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
         d.pop("path"), d.pop("root")

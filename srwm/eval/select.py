@@ -60,12 +60,9 @@ def select(cfg: RunConfig, out: Path, workers: int = 1, resume: bool = False, ch
     if len(cfg.decision.rules) != 1:
         raise RunConfigError(f"{cfg.path}: selection ranks by one registered rule, got {list(cfg.decision.rules)}")
     out = Path(out)
-    names = {c.name for c in cfg.checkpoints}
-    if checkpoints and set(checkpoints) - names:
-        raise RunConfigError(f"{cfg.path}: {sorted(set(checkpoints) - names)} are not registered [[checkpoints]] "
-                             f"(registered: {sorted(names)})")
+    _, names = cfg.stage(checkpoints=checkpoints)
     entries, runs = [], {}
-    for ck in (c for c in cfg.checkpoints if not checkpoints or c.name in checkpoints):
+    for ck in (c for c in cfg.checkpoints if c.name in names):
         run = Path(cfg.resolve(ck.path))
         steps = {s: v for s, v in eligible_steps(run).items() if s >= ck.min_step}
         if not steps:
