@@ -112,3 +112,44 @@ def test_metric_accumulator_masks_undefined_labels():
     assert r["relation_auroc_preserve"] is None
     assert r["phase_macro_f1"] == pytest.approx(1.0)  # the masked row 1 labels never count
     assert r["fm_action_error"] is None
+
+
+def _typed(model: dict, kin: dict, n: dict, gap: dict) -> dict:
+    """Validation metrics with per-type figures; pooled figures as a shortcut-explained model would show."""
+    return {**_m(0.5, 1.0), "rank_acc_by_type": model, "kinematic_rank_acc_by_type": kin,
+            "n_pairs_by_type": n, "shuffle_gap_by_type": gap}
+
+
+def test_near_chance_acceptance_reads_only_types_the_kinematic_scorer_cannot_separate():
+    cfg = AcceptanceConfig(min_shuffle_gap=0.05, min_rank_acc=0.5, kinematic_near_chance=0.6,
+                           min_margin_over_kinematic=0.05)
+    acc = Acceptance(cfg)
+    kin, n = {"segment_shuffle": 1.0, "release_timing": 0.5, "cross_trajectory": 0.55}, \
+        {"segment_shuffle": 30, "release_timing": 10, "cross_trajectory": 30}
+    # perfect where kinematics separates, chance where it does not: pooled RankAcc 1.0 hides it
+    v = acc.judge(1, _typed({"segment_shuffle": 1.0, "release_timing": 0.5, "cross_trajectory": 0.5}, kin, n,
+                            {"segment_shuffle": 0.9, "release_timing": 0.0, "cross_trajectory": 0.01}))
+    assert not v.eligible
+    assert v.metrics["acceptance_types"] == ["cross_trajectory", "release_timing"]
+    # pair-weighted over the two near-chance types: (10 x 0.5 + 30 x 0.5) / 40; kinematic (5 + 16.5) / 40
+    assert v.metrics["acceptance_rank_acc"] == pytest.approx(0.5)
+    assert v.metrics["acceptance_kinematic_rank_acc"] == pytest.approx(21.5 / 40)
+    assert any("shortcut explains" in r for r in v.reasons) and any("shuffle_gap" in r for r in v.reasons)
+    v = acc.judge(2, _typed({"segment_shuffle": 1.0, "release_timing": 0.8, "cross_trajectory": 0.7}, kin, n,
+                            {"segment_shuffle": 0.9, "release_timing": 0.2, "cross_trajectory": 0.1}))
+    assert v.eligible, v.reasons
+    assert v.metrics["acceptance_rank_acc"] == pytest.approx((8 + 21) / 40)
+    assert v.metrics["acceptance_shuffle_gap"] == pytest.approx((2 + 3) / 40)
+    assert acc.selected().step == 2
+    # no type near chance: nothing measures the world model, so nothing is eligible
+    v = acc.judge(3, _typed({"segment_shuffle": 1.0}, {"segment_shuffle": 0.9}, {"segment_shuffle": 5},
+                            {"segment_shuffle": 0.9}))
+    assert not v.eligible and "near chance" in v.reasons[0]
+
+
+def test_near_chance_option_keeps_earlier_acceptance_hashes_and_is_checked():
+    assert "kinematic_near_chance" not in AcceptanceConfig().to_dict()
+    assert AcceptanceConfig().sha256() == AcceptanceConfig(min_margin_over_kinematic=0.3).sha256()
+    assert AcceptanceConfig(kinematic_near_chance=0.6).to_dict()["min_margin_over_kinematic"] == 0.05
+    with pytest.raises(ValueError, match="kinematic_near_chance"):
+        AcceptanceConfig(kinematic_near_chance=0.3)

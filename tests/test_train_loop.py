@@ -73,6 +73,9 @@ def test_training_reduces_the_loss_and_writes_logs_curves_records(smoke_dataset,
     assert val["n_pairs"] > 0 and val["rank_acc_by_type"]
     assert set(val["rank_acc_by_type"]) == set(val["kinematic_rank_acc_by_type"])
     assert all(0.0 <= x <= 1.0 for x in val["kinematic_rank_acc_by_type"].values())
+    # the per-type figures near-chance acceptance pools (issue 23): every pair counted once
+    assert set(val["shuffle_gap_by_type"]) == set(val["n_pairs_by_type"]) == set(val["rank_acc_by_type"])
+    assert sum(val["n_pairs_by_type"].values()) == val["n_pairs"]
     b = RunLog.rows(run / "logs" / "batches.jsonl")[0]
     assert len(b["pool"]) == 4 and set(b["pool"]) <= {"expert", "deviation", "repair"} and "source_episode" in b
     assert (run / "curves.png").stat().st_size > 1000

@@ -2,7 +2,9 @@
 
 Each validated checkpoint is judged against the thresholds registered in the train
 config BEFORE training (``AcceptanceConfig``): eligible only when the shuffled-action
-margin passes and no semantic metric has collapsed. The best eligible checkpoint is
+margin passes and no semantic metric has collapsed. With ``kinematic_near_chance`` the margin
+and RankAcc are read on the negative types a model-free kinematic scorer cannot separate, and
+the model must beat that scorer there (issue 23). The best eligible checkpoint is
 chosen on validation data only: by the closed-loop validation hook when configured,
 else by ``select_metric``; a tie breaks on the lower FM action error. A checkpoint whose
 FM action error has grown past ``max_fm_growth`` x the lowest seen so far (a diverging
@@ -61,9 +63,13 @@ class Acceptance:
         """Judge the checkpoint of ``step`` from its validation ``metrics`` (ValidationRecord fields)."""
         c = self.cfg
         reasons = []
+        metrics = dict(metrics)
         gap, acc = metrics.get("shuffle_gap"), metrics.get("rank_acc")
+        if c.kinematic_near_chance is not None:
+            gap, acc, reasons = self._near_chance(metrics)
         if gap is None:
-            reasons.append("no registered positive/negative pair in validation: shuffle margin unknown")
+            if not reasons:
+                reasons.append("no registered positive/negative pair in validation: shuffle margin unknown")
         elif gap < c.min_shuffle_gap:
             reasons.append(f"shuffle_gap {gap:.4f} < registered {c.min_shuffle_gap}")
         if acc is not None and acc < c.min_rank_acc:
@@ -79,12 +85,38 @@ class Acceptance:
             if best is not None and v < (1 - c.max_relative_drop) * best:
                 reasons.append(f"{name} collapsed: {v:.4f} < (1 - {c.max_relative_drop}) x best {best:.4f}")
         reasons += self._fm_reasons(metrics.get("fm_action_error"))
-        verdict = Verdict(step, not reasons, reasons, dict(metrics))
+        verdict = Verdict(step, not reasons, reasons, metrics)
         hook = load_hook(c.closed_loop_hook)
         if verdict.eligible and hook is not None and pretrained_dir is not None:
             verdict.closed_loop = float(hook(Path(pretrained_dir), step))
         self.verdicts.append(verdict)
         return verdict
+
+    def _near_chance(self, metrics: dict) -> tuple:
+        """(gap, rank_acc, reasons) pooled over the negative types where the kinematic scorer is near chance.
+
+        Pooled pair-weighted from the per-type figures of ``metrics`` (``MetricAccumulator.result``),
+        which gains ``acceptance_types`` / ``acceptance_rank_acc`` / ``acceptance_shuffle_gap`` /
+        ``acceptance_kinematic_rank_acc`` so that the decision log shows what was read.
+        """
+        c = self.cfg
+        kin, n = metrics.get("kinematic_rank_acc_by_type") or {}, metrics.get("n_pairs_by_type") or {}
+        types = sorted(t for t, k in kin.items() if k is not None and k <= c.kinematic_near_chance and n.get(t))
+        metrics["acceptance_types"] = types
+        if not types:
+            return None, None, [f"no negative type where the kinematic scorer is near chance (RankAcc <= "
+                                f"{c.kinematic_near_chance}; by type {kin}): the ranking is not measured beyond "
+                                f"the shortcut"]
+        w = {t: n[t] / sum(n[t] for t in types) for t in types}
+        pooled = lambda d: sum(w[t] * d[t] for t in types)  # noqa: E731
+        acc, gap = pooled(metrics["rank_acc_by_type"]), pooled(metrics["shuffle_gap_by_type"])
+        k = pooled(kin)
+        metrics.update(acceptance_rank_acc=acc, acceptance_shuffle_gap=gap, acceptance_kinematic_rank_acc=k)
+        reasons = []
+        if acc < k + c.min_margin_over_kinematic:
+            reasons.append(f"rank_acc {acc:.4f} on the near-chance types {types} does not beat the kinematic "
+                           f"scorer's {k:.4f} by the registered {c.min_margin_over_kinematic}: the shortcut explains it")
+        return gap, acc, reasons
 
     def _fm_reasons(self, fm) -> list:
         """FM-divergence check against the lowest finite FM error of the earlier verdicts."""

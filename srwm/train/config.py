@@ -41,13 +41,28 @@ class AcceptanceConfig:
     select_metric: str = "rank_acc"  # ties break on the lower FM action error, then the earlier step
     #: "module:function" called as fn(pretrained_model_dir: Path, step: int) -> validation success in [0, 1]
     closed_loop_hook: str | None = None
+    #: issue 23: margin and RankAcc are read only on the negative types whose model-free kinematic
+    #: scorer (``labeling.kinematic``) ranks at most this well on the same validation pairs, i.e. near
+    #: chance: types kinematics alone separates say nothing about the world model. None = every type
+    #: pooled (the rule of the runs registered before the option)
+    kinematic_near_chance: float | None = None
+    #: with ``kinematic_near_chance``: ineligible unless the model's RankAcc on those types beats the
+    #: kinematic scorer's on the same pairs by at least this (a ranking the shortcut explains)
+    min_margin_over_kinematic: float = 0.05
 
     def __post_init__(self):
+        if self.kinematic_near_chance is not None and not 0.5 <= self.kinematic_near_chance < 1.0:
+            raise ValueError(f"acceptance.kinematic_near_chance is a kinematic RankAcc in [0.5, 1), got "
+                             f"{self.kinematic_near_chance}")
         if self.max_fm_growth is not None and not self.max_fm_growth > 1.0:
             raise ValueError(f"acceptance.max_fm_growth must be > 1 (a multiple of the lowest FM error), got {self.max_fm_growth}")
 
     def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
+        d = dataclasses.asdict(self)
+        if self.kinematic_near_chance is None:  # runs registered before the option hash (and resume) as they did
+            d.pop("kinematic_near_chance")
+            d.pop("min_margin_over_kinematic")
+        return d
 
     def sha256(self) -> str:
         return config_hash(self.to_dict())

@@ -141,11 +141,13 @@ class MetricAccumulator:
         defined = [v for v in per_head.values() if v is not None]
         fm = cat(self.fm_err)
         types, kin = cat(self.pair_type), cat(self.pair_kin)
-        by_type, kin_by_type = {}, {}
+        by_type, kin_by_type, gap_by_type, n_by_type = {}, {}, {}, {}
         for i, name in enumerate(NEGATIVE_TYPES):
             sel = types == i
             if sel.any():
                 by_type[name] = float((pos[sel] > neg[sel]).mean())
+                gap_by_type[name] = float((pos[sel] - neg[sel]).mean())
+                n_by_type[name] = int(sel.sum())
                 k = kin[sel]
                 kin_by_type[name] = float(np.nanmean(k)) if np.isfinite(k).any() else None
         return {
@@ -154,6 +156,8 @@ class MetricAccumulator:
             "kinematic_rank_acc": float(np.nanmean(kin)) if kin.size and np.isfinite(kin).any() else None,
             "kinematic_rank_acc_by_type": kin_by_type,
             "shuffle_gap": float((pos - neg).mean()) if pos.size else None,
+            "shuffle_gap_by_type": gap_by_type,
+            "n_pairs_by_type": n_by_type,
             "binding_acc": float(bind.mean()) if bind.size else None,
             "role_error": float(rerr.mean()) if rerr.size else None,
             "relation_auroc": float(np.mean(defined)) if defined else None,
