@@ -70,6 +70,8 @@ def test_closed_loop_records_accounting_oracle_resume(checkpoint, envs, tmp_path
     assert cal.split == "val" and cal.placement == "sampled" and cal.min_distance_to_official > 1e-6
     g = cal.generators["srwm"]
     assert g.max_generation_calls == 4 and 0 <= g.best_fixed_id < 2 and np.isfinite(g.eta)
+    # the repair rules' operating point on validation: passing needs both the score and no predicted violation
+    assert 0.0 <= g.validation_acceptance <= g.validation_no_violation <= 1.0
     val_rows = R.read_rollouts(sorted((tmp_path / "calib" / "rollouts").glob("*.parquet")))
     assert {(r.split, r.init_kind) for r in val_rows} == {("val", "sampled")}
 

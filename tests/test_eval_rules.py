@@ -270,3 +270,17 @@ def test_registered_run_configs_load(path):
     cfg = load_run_config(path)
     assert cfg.name == path.stem and cfg.units() and len(cfg.hash()) == 64
     assert all(u[2] != "test" or u[0] < 10 for u in cfg.units())  # learned-policy runs test on inits 0-9 only
+
+
+def test_calibrations_made_before_the_acceptance_rate_still_load_and_new_ones_round_trip(tmp_path):
+    from srwm.eval.protocol import write_calibration
+
+    old = Path(__file__).resolve().parents[1] / "bench/records/libero_object50_test_calibration/calibration.json"
+    cal = load_calibration(old)
+    assert "validation_acceptance" not in json.loads(old.read_text())["generators"]["srwm"]
+    assert cal.generators["srwm"].validation_acceptance is None and cal.generators["srwm"].best_fixed_id == 1
+    import dataclasses
+    g = dataclasses.replace(cal.generators["srwm"], validation_acceptance=0.33, validation_no_violation=0.5)
+    write_calibration(dataclasses.replace(cal, generators={"srwm": g}), tmp_path / "c.json")
+    back = load_calibration(tmp_path / "c.json").generators["srwm"]
+    assert (back.validation_acceptance, back.validation_no_violation) == (0.33, 0.5)

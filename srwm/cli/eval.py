@@ -68,7 +68,7 @@ def main(argv=None) -> int:
     if argv and argv[0] not in COMMANDS and not argv[0].startswith("-"):
         argv.insert(0, "run")  # `srwm-eval RUN.toml`: the run command, as before subcommands
     args = _parser().parse_args(argv)
-    from srwm.eval.protocol import RunConfigError, load_run_config
+    from srwm.eval.protocol import RunConfigError, load_calibration, load_run_config
     from srwm.executors import ShardsIncomplete
     from srwm.records.outcomes import RecordError
 
@@ -83,6 +83,11 @@ def main(argv=None) -> int:
             cal = calibrate(cfg, out, args.workers)
             print(f"calibration -> {cal}")
             print(Path(cal).read_text())
+            for name, g in load_calibration(cal).generators.items():
+                # the repair rules' operating point: a low rate means most replans resample or fall back
+                print(f"{name}: {100 * g.validation_acceptance:.0f}% of validation replans pass acceptance "
+                      f"(score >= eta {g.eta:.4g}: {100 * (1 - cfg.validation.eta_quantile):.0f}% by construction; "
+                      f"no predicted violation: {100 * g.validation_no_violation:.0f}%)")
             return 0
         if args.command == "select":
             from srwm.eval.select import select

@@ -175,7 +175,7 @@ def calibrate(cfg: RunConfig, out: Path, workers: int = 1, envs: dict | None = N
     for ck in cfg.checkpoints:
         mine = [j for j in jobs if j.checkpoint == ck.name]
         succ = {k: [] for k in range(d.K)}
-        best_scores = []
+        best_scores, clean = [], []  # clean: no predicted violation (calibration runs with eta = -inf)
         for j in mine:
             f = out / LOGS_SUBDIR / f"{j.key}.npz"
             rec = R.read_rollouts(out / RUNS_SUBDIR / f"{j.key}{R.ROLLOUTS_SUFFIX}")[0]
@@ -183,12 +183,17 @@ def calibrate(cfg: RunConfig, out: Path, workers: int = 1, envs: dict | None = N
                 succ[j.rule.stream].append(int(rec.success))
             else:
                 with np.load(f) as z:
-                    best_scores += [rp["score"] for rp in json.loads(str(z["replans"])) if rp["score"] is not None]
+                    rps = [rp for rp in json.loads(str(z["replans"])) if rp["score"] is not None]
+                best_scores += [rp["score"] for rp in rps]
+                clean += [bool(rp["accepted"]) for rp in rps]
         k_best, rates = best_fixed_from_validation(succ)
+        eta = eta_from_validation(best_scores, v.eta_quantile)
+        passed = [c and s >= eta for s, c in zip(best_scores, clean)]
         gens[ck.calibration or ck.name] = GeneratorCalibration(
-            best_fixed_id=k_best, eta=eta_from_validation(best_scores, v.eta_quantile),
+            best_fixed_id=k_best, eta=eta,
             max_generation_calls=d.K + v.repair_calls, checkpoint_sha256=shas[ck.name],
-            validation_success=tuple(rates))
+            validation_success=tuple(rates), validation_acceptance=float(np.mean(passed)),
+            validation_no_violation=float(np.mean(clean)))
     dist = _min_distance(out, jobs)
     cal = Calibration(run=cfg.name, split="val", placement="sampled", suite=cfg.suite, tasks=tuple(tasks),
                       placement_seeds=tuple(v.placement_seeds), min_distance_to_official=dist, generators=gens,

@@ -251,6 +251,11 @@ class GeneratorCalibration:
     max_generation_calls: int  # per replan, every FM chunk counted (first-pass K included)
     checkpoint_sha256: str
     validation_success: tuple[float, ...] = ()  # per fixed stream k, on the validation placements
+    #: fraction of the selector's validation replans whose chosen chunk passes acceptance under this eta
+    #: (score >= eta and no predicted violation): the repair rules resample at the other replans, and fall
+    #: back where the budget finds no passing chunk. None in calibrations made before it
+    validation_acceptance: float | None = None
+    validation_no_violation: float | None = None  # ... of those replans with no predicted violation
 
 
 @dataclass(frozen=True)
