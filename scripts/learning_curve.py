@@ -21,15 +21,20 @@ import sys
 from pathlib import Path
 
 
-def _demos(run: Path, cfg: dict) -> int:
+def _demos(run: Path, cfg: dict, given: int | None = None) -> int:
     n = cfg.get("demos_per_task")
     if n is not None:
         return int(n)
+    if given is not None:  # --demos: the build is not on this machine (a committed run directory)
+        return given
     counts: dict = {}
     for root in cfg.get("data", []):
         path = Path(root) / "meta" / "srwm_episodes.jsonl"
         if not path.is_absolute():
             path = Path.cwd() / path
+        if not path.is_file():
+            raise SystemExit(f"{run}: trained on every demonstration of {root}, whose {path.name} is not here: "
+                             f"build it, or give the count with --demos {run.name}=N")
         for line in path.read_text().splitlines():
             r = json.loads(line)
             if line.strip() and r.get("pool") == "expert" and r.get("split") == "train":
@@ -39,7 +44,7 @@ def _demos(run: Path, cfg: dict) -> int:
     return min(counts.values())
 
 
-def read_run(run: Path) -> list[dict]:
+def read_run(run: Path, demos: int | None = None) -> list[dict]:
     try:
         sel = json.loads((run / "selection.json").read_text())
         cfg = json.loads((run / "train_config.json").read_text())["config"]
@@ -48,7 +53,7 @@ def read_run(run: Path) -> list[dict]:
     if sel.get("selected_by") != "closed_loop_validation":
         raise SystemExit(f"{run}/selection.json: selected by {sel.get('selected_by')!r}, not by "
                          "closed-loop validation (run srwm-eval select first)")
-    demos = _demos(run, cfg)
+    demos = _demos(run, cfg, demos)
     return [dict(run=run.name, variant=cfg.get("variant"), demos_per_task=demos, step=int(s),
                  success=float(c["success"]), n=int(c["n"]), validation=sel["validation"]["run_config"])
             for s, c in sorted(sel["candidates"].items(), key=lambda kv: int(kv[0]))]
@@ -62,6 +67,7 @@ def write(rows: list[dict], out: Path) -> None:
         w.writerows(rows)
     steps = sorted({r["step"] for r in rows})
     runs = sorted({(r["demos_per_task"], r["run"]) for r in rows})
+    variant = {r["run"]: r["variant"] for r in rows}
     cell = {(r["run"], r["step"]): r for r in rows}
     lines = ["| run | demos / task | " + " | ".join(f"step {s}" for s in steps) + " |",
              "|---|---|" + "---|" * len(steps)]
@@ -79,13 +85,25 @@ def write(rows: list[dict], out: Path) -> None:
     fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4))
     for d, name in runs:
         mine = [r for r in rows if r["run"] == name]
-        a.plot([r["step"] for r in mine], [100 * r["success"] for r in mine], marker="o", label=f"{d} demos/task")
+        a.plot([r["step"] for r in mine], [100 * r["success"] for r in mine], marker="o",
+               label=f"{variant[name]}, {d} demos/task")
     a.set_xlabel("training step")
     a.set_ylabel("validation success (%)")
     a.legend()
-    shared = [s for s in steps if all((name, s) in cell for _, name in runs)]
-    for s in shared:
-        b.plot([d for d, _ in runs], [100 * cell[(name, s)]["success"] for _, name in runs], marker="o", label=f"step {s}")
+    # one line per (variant, step) that every run of the variant kept; a variant with one demos count has no line
+    shared = []
+    for v in sorted(set(variant.values()), key=str):
+        mine = [(d, name) for d, name in runs if variant[name] == v]
+        if len({d for d, _ in mine}) < 2:
+            continue
+        for s in steps:
+            if all((name, s) in cell for _, name in mine):
+                shared.append(s)
+                b.plot([d for d, _ in mine], [100 * cell[(name, s)]["success"] for _, name in mine], marker="o",
+                       label=f"{v}, step {s}")
+    if not shared:
+        b.text(0.5, 0.5, "one demonstrations count per variant:\nno curve over demonstrations yet",
+               ha="center", va="center", transform=b.transAxes)
     b.set_xscale("log")
     b.set_xlabel("demonstrations per task")
     b.set_ylabel("validation success (%)")
@@ -100,8 +118,17 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("runs", nargs="+", help="srwm-train run directories after srwm-eval select")
     p.add_argument("--out", required=True, help="output path without suffix (.md, .csv, .png are written)")
+    p.add_argument("--demos", action="append", default=[], metavar="RUN=N",
+                   help="demonstrations per task of a run trained on all of a build that is not on this machine "
+                        "(RUN: the run directory's name; the count is the build manifest's train split)")
     args = p.parse_args(argv)
-    rows = [r for run in args.runs for r in read_run(Path(run))]
+    given = {}
+    for item in args.demos:
+        name, _, n = item.partition("=")
+        if not n.isdigit():
+            p.error(f"--demos {item!r}: expected RUN=N")
+        given[name] = int(n)
+    rows = [r for run in args.runs for r in read_run(Path(run), given.get(Path(run).name))]
     write(rows, Path(args.out))
     print(Path(args.out).with_suffix(".md").read_text())
     print(f"wrote {Path(args.out).with_suffix('.csv')}, .md, .png")
