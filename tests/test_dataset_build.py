@@ -107,7 +107,7 @@ def test_negatives_table_executed(smoke):
     types = {r["type"] for r in rows}
     # release_timing needs a release: the episode ends with the gripper opening (the
     # expert's own release, else the source's release tail after LIBERO's success)
-    assert set(schema.NEGATIVE_TYPES) == types
+    assert set(schema.DEFAULT_NEGATIVE_TYPES) == types  # the expert-driven types are built by name only
     for r in rows:
         assert len(r["actions"]) == r["chunk"] * 7 and r["episode_index"] == 0
         assert len(r["neg_phase"]) == r["segments"] and len(r["neg_predicate"]) == r["segments"] * schema.MAX_LEAVES

@@ -29,6 +29,7 @@ from srwm.labeling.sim.env import set_state
 from srwm.labeling.sim.render import FrameRenderer, make_build_env
 from srwm.labeling.sim.scene import set_model_scene
 from srwm.labeling.sim.signals import SignalReader
+from srwm.labeling.sources.expert import ExpertConfig
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -254,7 +255,7 @@ def generate_task(m: Manifest, job: TaskJob, cache: Path, progress=None) -> None
                                     signals={k[4:]: z[k] for k in z.files if k.startswith("sig.")},
                                     windows=_negative_windows(wins, m.stride)))
             rows = make_task_negatives(env, spec, eps, m.negatives, m.stride, m.seed + job.task_index,
-                                       reader=reader) \
+                                       reader=reader, expert_config=ExpertConfig.from_dict(m.expert)) \
                 if m.negatives.types and m.negatives.anchors_per_episode > 0 else []
             write_table(rows, neg_path)
     finally:

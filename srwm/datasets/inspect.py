@@ -97,7 +97,7 @@ def summary(root: str | Path) -> str:
         # the kinematic shortcut baseline (labeling.kinematic): near 0.5 = kinematics alone cannot tell the pair apart
         sub = np.asarray(hf["action.substeps"], np.float64)
         kin = rank_acc_by_type(rows, {e: sub[ep_idx == e].reshape(-1, sub.shape[-1]) for e in set(ep_idx.tolist())})
-        for k in schema.NEGATIVE_TYPES:
+        for k in [t for t in schema.NEGATIVE_TYPES if t in schema.DEFAULT_NEGATIVE_TYPES or t in by]:
             ex = [r for r in rows if r["type"] == k and r.get("executed")]
             diff = sum(1 for r in ex if r.get("same_outcome") is False)
             frac = f"{diff / len(ex):.2f}" if ex else "-"

@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from srwm.confio import build_dataclass, config_hash, read_toml
-from srwm.datasets.schema import CAMERA_KEYS, CONTROL_HZ, NEGATIVE_TYPES, SCHEMA_VERSION, SOURCES
+from srwm.datasets.schema import CAMERA_KEYS, CONTROL_HZ, DEFAULT_NEGATIVE_TYPES, NEGATIVE_TYPES, SCHEMA_VERSION, SOURCES
 
 
 class ManifestError(ValueError):
@@ -71,7 +71,7 @@ class NegativeConfig:
     anchors_per_episode: int = 2  # anchors sampled per type and episode
     chunk: int = 16  # control steps per negative action chunk
     segments: int = 4  # J: segment boundaries at which outcomes are recorded
-    types: tuple[str, ...] = NEGATIVE_TYPES
+    types: tuple[str, ...] = DEFAULT_NEGATIVE_TYPES
     execute: bool = True  # simulate each negative from the stored state
     #: no kinematic seam (labeling/negatives.py): steps no larger than the positive's, total variation
     #: matched to the positive's; False in builds registered before it (left out of their hash)

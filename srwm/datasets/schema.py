@@ -36,7 +36,11 @@ CAMERA_KEYS = {"agentview": "image", "robot0_eye_in_hand": "image2"}
 SOURCES = ("expert", "hdf5", "deviation")
 
 # Negative types (labeling.negatives)
-NEGATIVE_TYPES = ("segment_shuffle", "reversed_approach_grasp", "cross_trajectory", "release_timing")
+NEGATIVE_TYPES = ("segment_shuffle", "reversed_approach_grasp", "cross_trajectory", "release_timing",
+                  "wrong_target", "wrong_goal")
+#: the types a manifest builds when it names none: the constructed four (builds registered before the
+#: expert-driven types keep their hashes; those are asked for by name)
+DEFAULT_NEGATIVE_TYPES = NEGATIVE_TYPES[:4]
 
 # name -> (dtype, per-leaf?) for the event labels of labeling.events.EpisodeLabels
 _SCALAR_LABELS = {
@@ -97,7 +101,7 @@ def features(cameras: list[str], image_size: int, sim_state_dim: int, stride: in
     return f
 
 
-__all__ = ["SCHEMA_VERSION", "CONTROL_HZ", "MAX_LEAVES", "CAMERA_KEYS", "SOURCES", "NEGATIVE_TYPES",
+__all__ = ["SCHEMA_VERSION", "CONTROL_HZ", "MAX_LEAVES", "CAMERA_KEYS", "SOURCES", "NEGATIVE_TYPES", "DEFAULT_NEGATIVE_TYPES",
            "EVENT_LABELS", "PHASES", "features", "binding_names"]
 
 

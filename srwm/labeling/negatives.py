@@ -15,6 +15,10 @@ chunk / segments`; anchors are frame-aligned):
                              positive's among a few drawn candidates (it leaves the goal path)
     release_timing           the gripper-open onset inside the chunk moved by delta steps,
                              |delta| >= one segment so a boundary sees the change
+    wrong_target, wrong_goal the scripted expert's own chunk from the anchor's state toward another
+                             object (at a grasp), or carrying the target toward another object (at
+                             the carry's turn from the lift)
+                             (``negatives_expert``): real kinematics, a different outcome
 
 With ``[negatives] match_kinematics`` (off in builds registered before it), no type keeps the kinematic
 seam a model-free scorer reads (``srwm.labeling.kinematic``): segment_shuffle reorders the arm's
@@ -61,12 +65,13 @@ import numpy as np
 from srwm.atomic import atomic_path
 from srwm.labeling.events import EpisodeSignals, label_episode
 from srwm.labeling.kinematic import match_kinematics
+from srwm.labeling.negatives_expert import EXPERT_TYPES, expert_negative
 from srwm.labeling.sim.env import NOOP_ACTION, unwrap_env
 from srwm.labeling.sim.scene import REPLAY_TOL, restore_state, set_model_scene
 from srwm.labeling.sim.signals import SignalReader
 from srwm.labeling.taskspec import TaskSpec
 from srwm.timebase import CONTROL_HZ, TimeBase
-from srwm.vocab import MAX_LEAVES
+from srwm.vocab import MAX_LEAVES, PHASES
 
 GRIP = 6
 DIST_TOL = 0.01  # m: a target displacement toward / away from its goal that counts as a change
@@ -94,6 +99,29 @@ def _establish_steps(ep: dict) -> np.ndarray:
         return np.zeros(0, int)
     rise = (~sat[:-1]) & sat[1:]
     return np.unique(np.nonzero(rise)[0] + 1)
+
+
+def _phase_onsets(spec: TaskSpec, ep: dict, phase: str) -> np.ndarray:
+    """Control steps where the event-driven phase (``labeling.phases``) becomes ``phase``."""
+    sig = ep.get("signals")
+    if not sig:
+        return np.zeros(0, int)
+    ph = label_episode(spec, EpisodeSignals(**{k: v for k, v in sig.items() if k != "predicate_mask"})).arrays()["phase"]
+    hit = (ph[1:] == PHASES.index(phase)) & (ph[:-1] != PHASES.index(phase))
+    return np.flatnonzero(hit) + 1
+
+
+def _carry_turns(spec: TaskSpec, ep: dict) -> np.ndarray:
+    """Per transport onset, the first control step after it whose commanded motion is more horizontal
+    than vertical: where the lift ends and the carry toward the goal begins."""
+    acts = ep["actions"]
+    out = []
+    for s in _phase_onsets(spec, ep, "transport"):
+        a = acts[s:]
+        turn = np.flatnonzero(np.linalg.norm(a[:, :2], axis=1) > np.abs(a[:, 2]))
+        if len(turn):
+            out.append(s + int(turn[0]))
+    return np.array(out, int)
 
 
 def _anchor_near(event: int, H: int, T: int, stride: int, rng, offset: int | None = None) -> int | None:
@@ -214,6 +242,23 @@ def _construct(kind: str, ep: dict, others: list[dict], a: int, H: int, J: int, 
     raise ValueError(f"unknown negative type {kind!r}")
 
 
+def _expert_perturb(env, spec: TaskSpec, ep: dict, kind: str, H: int, stride: int, rng, config, fit=None):
+    """``_perturb`` for the expert-driven types: the chunk around a closing onset (wrong_target) or an
+    establishment (wrong_goal), as the expert makes it from the stored state there."""
+    acts = ep["actions"]
+    # early in the chunk: the grasp (the positive has closed on the target by its end), or the carry's turn from
+    # the lift toward the goal (the positive turns there too; at the establishment it moves slowly and a carry
+    # re-planned elsewhere is a kinematic seam; at the transport onset both chunks only lift: the same outcome)
+    events = _onsets(acts, closing=True) if kind == "wrong_target" else _carry_turns(spec, ep)
+    hit = _event_anchor(events, len(acts), H, stride, rng, H // 4)
+    got = expert_negative(env, spec, ep, kind, hit, H, rng, config)
+    if got is None or fit is None:
+        return got
+    a, neg, params = got
+    neg, info = fit(a, neg)
+    return a, neg, {**params, "kinematics": info}
+
+
 def _valid_starts(ep: dict, H: int) -> np.ndarray:
     """Steps s where [s, s + H) lies inside one of the episode's valid windows."""
     T = len(ep["actions"])
@@ -284,7 +329,8 @@ def _window_of(windows, a: int, H: int):
 
 
 def make_task_negatives(env, spec: TaskSpec, episodes: list[dict], cfg, stride: int, seed: int,
-                        max_leaves: int = MAX_LEAVES, reader: SignalReader | None = None) -> list[dict]:
+                        max_leaves: int = MAX_LEAVES, reader: SignalReader | None = None,
+                        expert_config=None) -> list[dict]:
     """Negatives of every episode of one task.
 
     episodes: dicts with index, seed, states (T+1, S), actions (T, 7), signals (the
@@ -293,6 +339,7 @@ def make_task_negatives(env, spec: TaskSpec, episodes: list[dict], cfg, stride: 
     state (`srwm.labeling.sim.scene`; older caches: gripper (T+1, 2)), and windows
     [(window index, start step, end step)] where anchors may lie (default: the whole
     episode, window 0); a chunk must lie inside one window. cfg: manifest NegativeConfig.
+    expert_config: the manifest's ExpertConfig, for the expert-driven types.
     """
     H, J = cfg.chunk, cfg.segments
     bounds = TimeBase(H, J, CONTROL_HZ, stride).boundaries()
@@ -319,7 +366,12 @@ def make_task_negatives(env, spec: TaskSpec, episodes: list[dict], cfg, stride: 
                     return match_kinematics(neg, acts[a:a + H], acts[a - 1] if a > 0 else NOOP_ACTION, rng)
             for n in range(cfg.anchors_per_episode):
                 a0 = int(rng.choice(frames_ok))
-                got = _perturb(kind, ep, others, a0, H, J, stride, rng, fit)
+                if kind in EXPERT_TYPES:  # its anchor is drawn anew each time: one that admits none is skipped
+                    got = _expert_perturb(env, spec, ep, kind, H, stride, rng, expert_config, fit)
+                    if got is None:
+                        continue
+                else:
+                    got = _perturb(kind, ep, others, a0, H, J, stride, rng, fit)
                 if got is None:
                     break
                 a, neg, params = got
