@@ -327,6 +327,14 @@ def test_table1_from_runs_compares_generators_paired_and_newcombe(runs):
     # SR-WM C0 [1, 0, 0, 0] vs LeWM C0 [0, 0, 0, 1] on the same units: one discordant pair each way
     assert (obj.diff_pp, obj.n10, obj.n01, obj.p_mcnemar) == (0.0, 1, 1, 1.0)
     assert obj.w_lo < 0.0 < obj.w_hi
+    # within a generator, on the same units: suffix repair against Candidate 0 and Random@4, Oracle@4 against C0
+    within = {(c.a, c.b): c.result for c in table.comparisons if c.col == "libero_object"}
+    sr = "SR-WM role-conditioned FM | {} / libero_object"
+    rep = within[(sr.format("+ suffix repair"), sr.format("Candidate 0"))]
+    assert (rep.diff_pp, rep.n10, rep.n01) == (75.0, 3, 0)  # repair 4 of 4, C0 unit 0 only
+    assert (sr.format("+ suffix repair"), sr.format("Random@4")) in within
+    orc = within[(sr.format("Oracle@4"), sr.format("Candidate 0"))]
+    assert (orc.diff_pp, orc.n10, orc.n01) == (50.0, 2, 0)  # streams cover units 0, 1, 3
     spa = cross[(key.format("SR-WM role-conditioned FM", "libero_spatial"),
                  key.format("LeWM latent + FM", "libero_spatial"), "libero_spatial")]
     # all-zero on both sides: the bootstrap collapses to 0, Newcombe's interval is +- the Wilson upper bound

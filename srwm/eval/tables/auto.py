@@ -74,7 +74,9 @@ def table1_spec_from_manifests(manifests: Iterable[tuple[R.RunManifest, Path]]) 
     rid = {(r["variant"], r["rule"]): i for i, r in ids.items()}
     comparisons = [{"a": rid[(v, a)], "b": rid[(v, b)]} for v in variants
                    for a, b in ((R.SELECTOR, R.RANDOM), (R.SELECTOR, R.CANDIDATE0),
-                                (R.SUFFIX_REPAIR, R.FULL_RESAMPLING)) if (v, a) in rid and (v, b) in rid]
+                                (R.SUFFIX_REPAIR, R.CANDIDATE0), (R.SUFFIX_REPAIR, R.RANDOM),
+                                (R.SUFFIX_REPAIR, R.FULL_RESAMPLING), (ORACLE, R.CANDIDATE0))
+                   if (v, a) in rid and (v, b) in rid]
     # generation and coverage across generators on the same (task, init, seed): SR-WM vs each baseline
     comparisons += [{"a": rid[("srwm", r)], "b": rid[(v, r)]} for v in variants if v != "srwm"
                     for r in (R.CANDIDATE0, ORACLE) if ("srwm", r) in rid and (v, r) in rid]
