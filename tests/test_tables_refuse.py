@@ -72,6 +72,21 @@ def test_missing_rollouts_refuse_and_partial_marks_them(tmp_path, capsys):
     assert "MISSING [1]" in capsys.readouterr().out and (tmp_path / "o" / "table1.md").is_file()
 
 
+def test_oracle_missing_streams_named_once_per_set(tmp_path):
+    _default_runs(tmp_path)
+    path = next((tmp_path / "eval-srwm-obj").rglob("*.rollouts.parquet"))
+    gone = {(0, 0), (0, 1), (1, 0)}  # (task, init): streams 2 and 3 never ran there
+    recs = [r for r in R.read_rollouts(path)
+            if not (r.rule == R.FIXED and r.candidate_id in (2, 3) and (r.task_index, r.init_index) in gone)]
+    R.write_rollouts(path, recs)
+    err = _refusal(tmp_path)
+    oracle = [p for p in err.problems if "Oracle@4 / libero_object" in p.cell and "lacks" in p.message]
+    assert len(oracle) == 1  # one line for the three units, not one per unit
+    _has(err, "missing", "SR-WM | Oracle@4 / libero_object", "eval-srwm-obj",
+         "Oracle@4 lacks fixed stream(s) [2, 3] on 3 unit(s): libero_object task 0 init 0 seed 0, "
+         "libero_object task 0 init 1 seed 0, libero_object task 1 init 0 seed 0")
+
+
 def test_duplicated_run_and_duplicated_rollouts(tmp_path):
     _default_runs(tmp_path)
     shutil.copytree(tmp_path / "eval-srwm-spa", tmp_path / "again" / "eval-srwm-spa")

@@ -212,13 +212,16 @@ def rollout_cell(cell: Cell, store: RecordStore, sel: Selection) -> None:
                 continue  # fixed stream 0 recorded too: it is the same stream
             streams.setdefault(u, {})[k] = bool(y)
             cell.noise[u] = tuple(noise)
+        short: dict[tuple[int, ...], list[tuple]] = {}  # lacking streams -> units (one line per set, not per unit)
         for u, s in streams.items():
-            lacking = [k for k in range(sel.K) if k not in s]
+            lacking = tuple(k for k in range(sel.K) if k not in s)
             if lacking:
-                cell.problem(cell.runs[0], "missing", f"Oracle@{sel.K} lacks fixed stream(s) {lacking} on "
-                                                      f"{_units_text([u])}")
+                short.setdefault(lacking, []).append(u)
             else:
                 outcomes[u] = any(s.values())
+        for lacking, us in sorted(short.items()):
+            cell.problem(cell.runs[0], "missing", f"Oracle@{sel.K} lacks fixed stream(s) {list(lacking)} on "
+                                                  f"{len(us)} unit(s): {_units_text(us)}")
     else:
         for u, y, noise in zip(_units(rows), rows.success, rows.candidate_noise_seeds):
             outcomes[u] = bool(y)
