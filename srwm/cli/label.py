@@ -89,12 +89,17 @@ def _cmd_build(args) -> int:
     from srwm.executors import ShardsIncomplete
 
     m = load_manifest(args.manifest)
+    policy = None
+    if m.source == "policy_rollout":  # the closed loop is srwm.eval's: passed down to the source
+        from srwm.eval.handover import policy_driver
+
+        policy = policy_driver(m)
     out = Path(args.out) if args.out else Path("outputs") / "datasets" / m.name
     spec = spec_from_args(args, f"srwm-build-{m.name}")
     again = f"srwm-label build {args.manifest} --out {out} --resume"
     signal.signal(signal.SIGTERM, _interrupt)  # a killed build stops its workers and stays resumable
     try:
-        res = build_dataset(m, out, resume=args.resume, executor=spec)
+        res = build_dataset(m, out, resume=args.resume, executor=spec, policy=policy)
     except KeyboardInterrupt:
         print(f"srwm-label: interrupted; nothing at {out}. Finish with: {again} (partial work in "
               f"{staging_dir(out)})", file=sys.stderr)

@@ -181,11 +181,13 @@ def _run_source(m: Manifest, sources: dict, env, spec, init_states, e: EpisodeJo
         except Exception as ex:  # noqa: BLE001 -- the reason is recorded, the build goes on
             sep, reason = None, f"{type(ex).__name__}: {ex}"
         else:
-            reason = None if sep.success else "source episode failed (task not solved)"
+            reason = None if sep.success else (sep.info.get("failure") or "source episode failed (task not solved)")
         if reason is None or (not m.require_success and sep is not None):
             return sep, job, failures
         failures.append(dict(attempt=r, placement_seed=job.placement_seed, init_index=job.init_index,
                              reason=reason))
+        if sep is not None and "handover" in sep.info:  # a policy rollout the expert could not finish
+            failures[-1]["handover"] = sep.info["handover"]
     return None, job, failures
 
 
@@ -201,8 +203,9 @@ def _negative_windows(wins: list[dict], stride: int) -> list[tuple[int, int, int
     return out
 
 
-def generate_task(m: Manifest, job: TaskJob, cache: Path, progress=None) -> None:
-    """All episodes of one task, then its negatives; skips what `cache` already holds."""
+def generate_task(m: Manifest, job: TaskJob, cache: Path, progress=None, policy=None) -> None:
+    """All episodes of one task, then its negatives; skips what `cache` already holds. `policy`: the
+    policy driver of a `policy_rollout` manifest (``sources.make_source``)."""
     ep_paths = [cache / f"episode_{e.index:06d}.npz" for e in job.episodes]
     neg_path = cache / f"negatives_task_{job.task_index:04d}.parquet"
     todo = [(e, p) for e, p in zip(job.episodes, ep_paths) if not p.exists()]
@@ -214,7 +217,7 @@ def generate_task(m: Manifest, job: TaskJob, cache: Path, progress=None) -> None
     init_states = _load_init_states(job.init_states_path) if job.init_states_path else None
     env = make_build_env(job.bddl_path, m.image_size, m.cameras, m.fast_render)
     try:
-        sources = {k: make_source(m, k) for k in {e.source for e in job.episodes}}
+        sources = {k: make_source(m, k, policy=policy, task=job) for k in {e.source for e in job.episodes}}
         reader = SignalReader(env, spec)
         renderer = FrameRenderer(env, spec, m.cameras, m.image_size, schema.MAX_LEAVES)
         if progress:

@@ -11,7 +11,7 @@ import numpy as np
 
 from srwm.datasets import schema
 from srwm.datasets.manifest import Manifest
-from srwm.datasets.sources import make_source
+from srwm.datasets.sources import SourceUnavailable, make_source
 from srwm.labeling.bddl import parse_bddl
 from srwm.labeling.fixtures import resolve_fixture_joints
 from srwm.labeling.sim.env import (
@@ -67,9 +67,13 @@ def _load_init_states(path: str) -> np.ndarray:
     return load_init_states(TaskRef("", 0, "", path, ""))
 
 
-def plan_build(m: Manifest) -> list[TaskJob]:
-    """Resolve and check every task (BDDL parse, fixture joints, init-state indices)."""
-    make_source(m)  # an unavailable source fails here, before anything is written
+def plan_build(m: Manifest, policy=None) -> list[TaskJob]:
+    """Resolve and check every task (BDDL parse, fixture joints, init-state indices). `policy`: the policy
+    driver of a `policy_rollout` manifest (``sources.make_source``)."""
+    try:
+        make_source(m, policy=policy)  # an unavailable source fails here, before anything is written
+    except SourceUnavailable as e:
+        raise BuildError(str(e)) from None
     refs = []
     for sel in m.tasks:
         if sel.suite is not None:

@@ -72,6 +72,13 @@ def summary(root: str | Path) -> str:
         for t in b.get("failed_by_task", []):
             lines.append(f"  {t['suite']} task {t['task_id']}: {t['failed']}/{t['of']} source episodes dropped"
                          f" ({'; '.join(t['reasons'])[:80]})  {t['language']}")
+    for t in (b or {}).get("handovers_by_task", []):
+        why = ", ".join(f"{k} {v}" for k, v in t["by_reason"].items()) or "-"
+        lines.append(f"handover  {t['suite']} task {t['task_id']}: {t['attempts']} policy rollouts, {t['handovers']} "
+                     f"handed over ({why}), {t['recovered']} recovered by the expert, {t['policy_solved']} solved by "
+                     f"the policy, {t['failed']} failed (not kept); {t['kept']}/{t['episodes']} episodes kept")
+        for reason in t["failure_reasons"][:3]:
+            lines.append(f"  failure: {reason[:110]}")
     fx = np.asarray(hf["mask.fixture_state"], np.float32) if "mask.fixture_state" in hf else None
     fleaf = np.zeros_like(leaf_ok)
     for e in eps:

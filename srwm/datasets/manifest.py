@@ -14,6 +14,7 @@ from pathlib import Path
 
 from srwm.confio import build_dataclass, config_hash, read_toml
 from srwm.datasets.schema import CAMERA_KEYS, CONTROL_HZ, DEFAULT_NEGATIVE_TYPES, NEGATIVE_TYPES, SCHEMA_VERSION, SOURCES
+from srwm.labeling.handover import HANDOVER_TRIGGERS
 
 
 class ManifestError(ValueError):
@@ -101,6 +102,34 @@ class DeviationConfig:
     split: str = "train"
 
 
+#: decision rules a policy rollout may drive with: the ones that read no calibration file
+POLICY_RULES = ("candidate0",)
+
+
+@dataclass(frozen=True)
+class PolicyRolloutConfig:
+    """[policy_rollout]: the episodes of `source = "policy_rollout"`. A trained checkpoint drives from each
+    sampled placement of [splits] under a decision rule (`srwm.eval`'s rollout code, the settings of a run
+    config's [decision]) until the hand-over: after `handover_step` control steps, or as soon as the labeler
+    sees one of the `handover_on` violations; the scripted expert then re-plans from the reached state and
+    finishes the task. The policy's steps are the deviation pool, the expert's the repair pool (`suffix_start`
+    = the hand-over). Left out of the manifest's hash while unset (earlier manifests keep theirs)."""
+
+    checkpoint: str = ""  # a training run dir (its selection.json names the step) or a pretrained_model dir
+    rule: str = "candidate0"
+    K: int = 1
+    prefix_steps: int = 8  # control steps executed per replan
+    noise_scale: float = 1.0  # the FM sampler's initial noise scale
+    noise_seed: int = 0  # base of the candidates' recorded noise seeds
+    flow_steps: int = 0  # 0 = the model's default
+    render_size: int = 0  # the policy's camera size; 0 = the checkpoint's training image size
+    cameras: tuple[str, ...] = ("agentview", "robot0_eye_in_hand")  # what the policy observes
+    handover_step: int = 0  # the policy drives at most this many control steps (0: until a violation)
+    handover_on: tuple[str, ...] = ()  # HANDOVER_TRIGGERS that hand over as soon as they are seen
+    stall_steps: int = 40  # "stalled": the hand moved less than 1 cm and no grasp / leaf changed for this long
+    repair_prefix: int = 10  # policy steps kept before the hand-over in the repair window (context)
+
+
 @dataclass(frozen=True)
 class Manifest:
     name: str
@@ -119,6 +148,7 @@ class Manifest:
     negatives: NegativeConfig = field(default_factory=NegativeConfig)
     hdf5: HDF5Config = field(default_factory=HDF5Config)
     deviation: DeviationConfig = field(default_factory=DeviationConfig)
+    policy_rollout: PolicyRolloutConfig = field(default_factory=PolicyRolloutConfig)
     # [expert]: overrides of the scripted expert's tuned constants (ExpertConfig field names);
     # part of the manifest, so of its hash in the dataset's provenance
     expert: dict = field(default_factory=dict)
@@ -134,6 +164,8 @@ class Manifest:
         d.pop("path"), d.pop("root")
         if not d["negatives"]["match_kinematics"]:  # manifests from before the option hash as they did
             d["negatives"].pop("match_kinematics")
+        if self.policy_rollout == PolicyRolloutConfig():  # likewise manifests from before policy rollouts
+            d.pop("policy_rollout")
         return d
 
     def resolve(self, p: str | None) -> str | None:
@@ -148,7 +180,7 @@ class Manifest:
     @property
     def require_success(self) -> bool:
         r = self.episodes.require_success
-        return self.source in ("expert", "deviation") if r is None else bool(r)
+        return self.source in ("expert", "deviation", "policy_rollout") if r is None else bool(r)
 
     @property
     def placement(self) -> str:
@@ -245,6 +277,7 @@ def _validate(m: Manifest, file: str) -> None:
         for k in m.deviation.kinds:
             if k not in DEVIATION_KINDS:
                 bad(f"deviation.kinds: unknown kind {k!r} (known: {DEVIATION_KINDS})")
+    _validate_policy(m, bad)
     if m.episodes.release_tail < 0:
         bad("episodes.release_tail must be >= 0")
     from srwm.labeling.sources.expert import ExpertConfig
@@ -253,6 +286,40 @@ def _validate(m: Manifest, file: str) -> None:
         ExpertConfig.from_dict(m.expert)
     except ValueError as e:
         bad(f"[expert]: {e}")
+
+
+def _validate_policy(m: Manifest, bad) -> None:
+    p = m.policy_rollout
+    if m.source != "policy_rollout":
+        if p != PolicyRolloutConfig():
+            bad(f"[policy_rollout] given but source is {m.source!r}")
+        return
+    if not p.checkpoint:
+        bad("source 'policy_rollout' needs policy_rollout.checkpoint (a training run dir or a pretrained_model dir)")
+    if not Path(m.resolve(p.checkpoint)).exists():
+        bad(f"policy_rollout.checkpoint: not found: {m.resolve(p.checkpoint)}")
+    if m.splits.placement != "sampled":
+        bad("source 'policy_rollout' starts from sampled placements (splits.placement = 'sampled'), never from "
+            "official init states")
+    if p.rule not in POLICY_RULES:
+        bad(f"policy_rollout.rule {p.rule!r} is not one of {POLICY_RULES}")
+    if p.K < 1 or p.prefix_steps < 1:
+        bad("policy_rollout: K and prefix_steps must be >= 1")
+    if not p.noise_scale >= 0.0:
+        bad(f"policy_rollout.noise_scale {p.noise_scale} must be >= 0")
+    for c in p.cameras:
+        if c not in CAMERA_KEYS:
+            bad(f"policy_rollout.cameras: {c!r} is not one of {sorted(CAMERA_KEYS)}")
+    for t in p.handover_on:
+        if t not in HANDOVER_TRIGGERS:
+            bad(f"policy_rollout.handover_on: unknown trigger {t!r} (known: {HANDOVER_TRIGGERS})")
+    if p.handover_step < 0 or p.stall_steps < 1 or p.repair_prefix < 0:
+        bad("policy_rollout: handover_step and repair_prefix must be >= 0, stall_steps >= 1")
+    if not p.handover_step and not p.handover_on:
+        bad("policy_rollout: no hand-over: give handover_step and / or handover_on")
+    if p.handover_step >= m.episodes.max_steps:
+        bad(f"policy_rollout.handover_step {p.handover_step} leaves the expert nothing of episodes.max_steps "
+            f"{m.episodes.max_steps}")
 
 
 def load_manifest(path: str | Path) -> Manifest:
@@ -270,4 +337,5 @@ def load_manifest(path: str | Path) -> Manifest:
 
 
 __all__ = ["PLACEMENTS", "RETRY_SEED_STRIDE", "Manifest", "ManifestError", "TaskSelection", "Splits", "EpisodeConfig", "NegativeConfig",
-           "HDF5Config", "DeviationConfig", "load_manifest"]
+           "HDF5Config", "DeviationConfig", "PolicyRolloutConfig", "HANDOVER_TRIGGERS", "POLICY_RULES",
+           "load_manifest"]

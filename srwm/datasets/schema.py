@@ -33,7 +33,7 @@ ACTION_DIM = 7
 
 # simulator camera -> LeRobot LIBERO image key
 CAMERA_KEYS = {"agentview": "image", "robot0_eye_in_hand": "image2"}
-SOURCES = ("expert", "hdf5", "deviation")
+SOURCES = ("expert", "hdf5", "deviation", "policy_rollout")
 
 # Negative types (labeling.negatives)
 NEGATIVE_TYPES = ("segment_shuffle", "reversed_approach_grasp", "cross_trajectory", "release_timing",

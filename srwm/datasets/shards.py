@@ -95,6 +95,7 @@ class BuildPlan:
     logging_dir: str
     retries: int
     executor: dict  # what ran it, for the build summary
+    policy: object = None  # the policy driver of a policy_rollout manifest (pickled by reference to its class)
 
     @property
     def shards(self) -> list[Shard]:
@@ -145,7 +146,7 @@ class BuildPlan:
             if progress:
                 progress(len(job.episodes))
             return
-        build_generate.generate_task(self.m, job, self.cache, progress=progress)
+        build_generate.generate_task(self.m, job, self.cache, progress=progress, policy=self.policy)
         dim = build_write.sim_state_dim(self.cache, [job])
         atomic_write_text(self.shard_marker(shard), json.dumps(dict(shard.to_dict(), state_dim=dim)))
 

@@ -12,6 +12,11 @@ from the states afterwards, so a source never renders.
                actions re-simulated (T stored states -> T - 1 actions between them)
     deviation  expert prefix -> injected deviation -> re-planned repair suffix, one
                rollout cut into windows with pools expert / deviation / repair
+    policy_rollout
+               a trained policy until the hand-over -> the expert re-planned from the reached
+               state, cut into windows with pools deviation / repair; the policy is injected
+               (`PolicyRolloutSource.policy`: `srwm.eval.handover.PolicyDriver`, which the
+               command line passes down), since the rollout code lives in a layer above this one
 
 Sources here are thin adapters over `srwm.labeling.sources` (scripted expert, HDF5
 replay, deviations); the adapters only add the common interface.
@@ -27,6 +32,10 @@ import numpy as np
 from srwm.labeling.sim.env import unwrap_env
 from srwm.labeling.taskspec import TaskSpec
 from srwm.vocab import GRIPPER_OPEN as OPEN
+
+
+class SourceUnavailable(ValueError):
+    """A source the build cannot run as called (e.g. policy rollouts without a policy driver)."""
 
 
 @dataclass
@@ -291,8 +300,55 @@ class DeviationSource:
                                   "source_episode": src, "release_tail": tail, "log": list(ep.log)})
 
 
-def make_source(manifest, source: str | None = None) -> Source:
-    """The adapter of `source` (default the manifest's own source) with the manifest's settings."""
+@dataclass
+class PolicyRolloutSource:
+    """`srwm.labeling.sources.handover.run_handover` from the episode's sampled placement: `policy` drives
+    until the hand-over, the scripted expert finishes. `policy(env, spec, task, job, max_steps, stop)`
+    -> dict (`success`, ...) is injected by the caller of the build (the policy loop is `srwm.eval`'s);
+    `task` is the episode's TaskJob (suite, task id, benchmark language: what the policy is told)."""
+
+    policy: object
+    task: object = None
+    handover_step: int = 0
+    handover_on: tuple[str, ...] = ()
+    stall_steps: int = 40
+    repair_prefix: int = 10
+    max_steps: int = 600
+    release_tail: int = 20
+    name: str = "policy_rollout"
+    expert: dict = field(default_factory=dict)
+
+    def episodes(self, env, spec, init_state, job):
+        from srwm.labeling.sources.expert import ExpertConfig
+        from srwm.labeling.sources.handover import run_handover
+
+        scene = place(env, init_state, job)
+        src = f"episode{job.index}/seed{job.placement_seed}/rng{job.seed}/policy"
+        drive = lambda e, n, stop: self.policy(e, spec, self.task, job, n, stop)  # noqa: E731
+        ep = run_handover(env, spec, drive, handover_step=self.handover_step, triggers=self.handover_on,
+                          stall_steps=self.stall_steps, max_steps=self.max_steps,
+                          config=ExpertConfig.from_dict(self.expert), repair_prefix=self.repair_prefix,
+                          source_episode=src)
+        actions, states, tail = ep.actions, ep.states, False
+        ctrl, warm = ep.ctrl, ep.warmstart
+        if ep.success:
+            actions, states, ctrl, warm, tail = _with_tail(env, actions, states, ctrl, warm, self.release_tail)
+        T = len(actions)
+        windows = [SourceWindow(w.pool, w.source_episode, w.start, T if w.pool == "repair" else w.end,
+                                info=dict(violation_frame=w.violation_frame, suffix_start=w.suffix_start))
+                   for w in ep.windows]
+        handover = dict(step=int(ep.handover), reason=ep.reason, policy_success=bool(ep.policy_success),
+                        recovered=bool(ep.success and not ep.policy_success), failure=ep.failure)
+        yield SourceEpisode(actions=actions, states=states, success=bool(ep.success), pool="policy_rollout",
+                            windows=windows, gripper=ctrl[:, :2].copy(), scene=scene, ctrl=ctrl, warmstart=warm,
+                            info={"handover": handover, "policy": ep.policy_info, "source_episode": src,
+                                  "release_tail": tail, "failure": ep.failure, "log": list(ep.log)})
+
+
+def make_source(manifest, source: str | None = None, policy=None, task=None) -> Source:
+    """The adapter of `source` (default the manifest's own source) with the manifest's settings. `policy`:
+    the injected policy driver of `policy_rollout` (`srwm.eval.handover.PolicyDriver`); `task`: the TaskJob
+    the adapter runs in (what the policy is told)."""
     e = manifest.episodes
     source = source or manifest.source
     if source == "expert":
@@ -305,9 +361,17 @@ def make_source(manifest, source: str | None = None) -> Source:
         return DeviationSource(kinds=d.kinds, start=d.start, duration=d.duration, scale=d.scale,
                                repair_prefix=d.repair_prefix, max_steps=e.max_steps, release_tail=e.release_tail,
                                expert=dict(manifest.expert))
+    if source == "policy_rollout":
+        if policy is None:
+            raise SourceUnavailable(f"{manifest.path}: source 'policy_rollout' needs a policy driver: build it with "
+                                    "`srwm-label build` (which passes srwm.eval's) or pass policy= to build_dataset")
+        p = manifest.policy_rollout
+        return PolicyRolloutSource(policy, task, handover_step=p.handover_step, handover_on=p.handover_on,
+                                   stall_steps=p.stall_steps, repair_prefix=p.repair_prefix, max_steps=e.max_steps,
+                                   release_tail=e.release_tail, expert=dict(manifest.expert))
     # load_manifest already rejects unknown sources; this is SOURCES and make_source out of sync
     raise ValueError(f"{manifest.path}: source {manifest.source!r} has no adapter")
 
 
 __all__ = ["SourceEpisode", "SourceWindow", "Source", "ExpertSource", "HDF5Source", "DeviationSource",
-           "make_source", "place", "as_stored", "release_tail"]
+           "PolicyRolloutSource", "SourceUnavailable", "make_source", "place", "as_stored", "release_tail"]

@@ -67,16 +67,17 @@ def _prepare_stage(m: Manifest, stage: Path, logs: Path, tasks: int, resume: boo
 
 
 def build_dataset(m: Manifest, out: str | Path, workers: int = 1, resume: bool = False, log=print,
-                  executor: ExecutorSpec | None = None) -> Path | dict:
+                  executor: ExecutorSpec | None = None, policy=None) -> Path | dict:
     """Build `m` into `out` (see module docstring). Returns the output path; with Slurm (the stages are
     submitted, not run) the submission report instead. `workers`: local processes when no `executor` is
     given. Raises `ShardsIncomplete` naming the shards that failed (after their retries) or never finished;
-    nothing is merged then, and `resume=True` runs only those."""
+    nothing is merged then, and `resume=True` runs only those. `policy`: the policy driver a
+    `policy_rollout` manifest needs (``srwm.eval.handover.policy_driver(m)``; `srwm-label build` passes it)."""
     out = Path(out)
     if out.exists():
         raise BuildError(f"{out} already exists; remove it or pass another --out")
     spec = executor or ExecutorSpec(workers=workers)
-    jobs = plan_build(m)  # all validation before anything is written
+    jobs = plan_build(m, policy)  # all validation before anything is written
     n = len(plan_shards(jobs))
     # one local worker: one rank writes the whole dataset (no parts to merge); else one rank a shard
     tasks = spec.ranks(n) if spec.tasks or spec.kind != "local" or spec.workers > 1 else 1
@@ -84,7 +85,7 @@ def build_dataset(m: Manifest, out: str | Path, workers: int = 1, resume: bool =
     logs = Path(spec.logging_dir) if spec.logging_dir else logging_dir(out)
     _prepare_stage(m, stage, logs, tasks, resume, log)
     plan = BuildPlan(m, jobs, str(stage.resolve()), str(out.resolve()), tasks, str(logs.resolve()), spec.retries,
-                     dict(kind=spec.kind, workers=spec.workers))
+                     dict(kind=spec.kind, workers=spec.workers), policy)
     # locally the write stage runs its ranks in this process: writing is a small part of a build (7.5 of 243 s
     # on the two-task smoke build) and a spawned worker's imports cost more than a second writer saves
     write_workers = 1 if spec.kind == "local" else None

@@ -228,10 +228,15 @@ def _replan(task_env: TaskEnv, gen, rule: Rule, settings: RolloutSettings, repla
 
 
 def run_rollout(task_env: TaskEnv, gen, rule: Rule, init_state: np.ndarray | None, init_index: int, env_seed: int,
-                settings: RolloutSettings, input_hook=None, placement_seed: int | None = None) -> RolloutResult:
+                settings: RolloutSettings, input_hook=None, placement_seed: int | None = None, reset: bool = True,
+                stop=None) -> RolloutResult:
     """Run one rollout of `rule` from an official `init_state` (after a reset seeded with `env_seed`),
     or, with init_state None, from LIBERO's sampler under `placement_seed` (fixture poses included,
-    as the dataset builder samples them); `input_hook(ModelInputs)` sees every model input."""
+    as the dataset builder samples them); `input_hook(ModelInputs)` sees every model input.
+    `reset=False`: from the env's current state, already placed and settled by the caller (the dataset
+    builder's `sample_placement` is the same reset and the same no-op wait), so no reset and no wait steps.
+    `stop()`: checked after every executed control step; True ends the rollout there (a policy rollout's
+    hand-over to the expert, ``eval.handover``)."""
     t_start = time.perf_counter()
     env, cfg = task_env.env, gen.config
     if settings.prefix_steps > cfg.chunk_len:
@@ -247,17 +252,17 @@ def run_rollout(task_env: TaskEnv, gen, rule: Rule, init_state: np.ndarray | Non
     physics = 0.0
 
     t0 = time.perf_counter()
-    if init_state is None:
+    if reset and init_state is None:
         if placement_seed is None:
             raise ValueError("run_rollout needs an init_state or a placement_seed")
         reset_to(env, None, settle=0, reset=True, seed=placement_seed)  # = labeling.sim.env.sample_placement
-    else:
+    elif reset:
         reset_to(env, init_state, settle=0, reset=True, seed=env_seed)
     start_state = flat_state(env)
     physics += time.perf_counter() - t0
     if gen.replay is not None:  # a dataset replay: the episode built under this placement
         gen.replay.begin(task_env.suite, task_env.task, placement_seed)
-    for w in range(settings.wait_steps):  # the no-op wait (the dataset's episodes start after the same settle)
+    for w in range(settings.wait_steps if reset else 0):  # the no-op wait (the dataset's episodes start after the same settle)
         tp = time.perf_counter()
         env.step(NOOP_ACTION)
         physics += time.perf_counter() - tp
@@ -271,7 +276,8 @@ def run_rollout(task_env: TaskEnv, gen, rule: Rule, init_state: np.ndarray | Non
                                          for k in range(settings.K))
     model_s, step, success, replan_index = 0.0, 0, task_env.success(), 0
     render_mark, physics_mark = 0.0, 0.0
-    while step < settings.step_limit and not success:
+    stopped = False
+    while step < settings.step_limit and not success and not stopped:
         window, past = history.window(step)
         if window[-1].stale:
             safety.on_stale(step)
@@ -294,6 +300,9 @@ def run_rollout(task_env: TaskEnv, gen, rule: Rule, init_state: np.ndarray | Non
             states.append(flat_state(env))
             success = task_env.success()
             if success:
+                break
+            if stop is not None and stop():
+                stopped = True
                 break
             if step in need:
                 history.add_obs(observer.observe(step))

@@ -1,0 +1,89 @@
+"""The policy side of a `policy_rollout` build: a trained checkpoint driving the dataset builder's env.
+
+`PolicyDriver` is what `srwm-label build` hands down to the `policy_rollout` source
+(`srwm.datasets.sources.PolicyRolloutSource`; the datasets layer may not import this one): called on the
+builder's env, already placed on the episode's sampled placement and settled, it runs the closed loop of
+``rollout.run_rollout`` -- the evaluator's own observation, decision rule, safety layer and recorded noise
+seeds -- from that state (no second reset, no second wait) until the labeler's hand-over (`stop`) or its step
+budget, and reports what it did. Picklable (plain settings; the loaded generator is cached per process).
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+@dataclass
+class PolicyDriver:
+    checkpoint: str  # resolved path: a training run dir (its selection.json) or a pretrained_model dir
+    rule: str = "candidate0"
+    K: int = 1
+    prefix_steps: int = 8
+    noise_scale: float = 1.0
+    noise_seed: int = 0
+    flow_steps: int = 0
+    render_size: int = 0  # 0 = the checkpoint's training image size
+    cameras: tuple[str, ...] = ("agentview", "robot0_eye_in_hand")
+    _cache: dict = field(default_factory=dict, repr=False, compare=False)
+
+    def __getstate__(self):
+        d = dict(self.__dict__)
+        d["_cache"] = {}  # the model is loaded again in a worker, never pickled
+        return d
+
+    def generator(self):
+        if "gen" not in self._cache:
+            import torch
+
+            from srwm.eval.policy import load_generator
+            from srwm.eval.runner import _render_size_of
+
+            torch.set_num_threads(int(os.environ.get("SRWM_EVAL_THREADS", "1")))
+            gen = load_generator(self.checkpoint)
+            if self.prefix_steps > gen.config.chunk_len:
+                raise ValueError(f"policy_rollout.prefix_steps {self.prefix_steps} > the model's H={gen.config.chunk_len}")
+            self._cache["gen"] = gen
+            self._cache["size"] = self.render_size or _render_size_of(gen)
+        return self._cache["gen"]
+
+    def rule_of(self):
+        from srwm.eval.rules import Rule
+
+        if self.rule == "candidate0":
+            return Rule("candidate0", 0)
+        raise ValueError(f"policy rule {self.rule!r}: only candidate0 drives policy rollouts")
+
+    def __call__(self, env, spec, task, job, max_steps: int, stop) -> dict:
+        """Drive `env` from its current state for at most `max_steps` control steps (`stop()` after each);
+        `task`: the build's TaskJob (suite, task id, benchmark language), `job`: the EpisodeJob."""
+        from srwm.eval.observe import Observer
+        from srwm.eval.rollout import RolloutSettings, TaskEnv, run_rollout
+
+        gen = self.generator()
+        size = self._cache["size"]
+        observer = Observer(env, spec, self.cameras, size)
+        S = len(np.asarray(env.env.sim.get_state().flatten()))
+        te = TaskEnv(env, spec, task.suite or "", int(task.task_id or 0), task.language, spec.task_name,
+                     np.zeros((0, S)), observer)
+        st = RolloutSettings(K=self.K, prefix_steps=self.prefix_steps, step_limit=int(max_steps), wait_steps=0,
+                             flow_steps=self.flow_steps, noise_scale=self.noise_scale, noise_seed=self.noise_seed)
+        res = run_rollout(te, gen, self.rule_of(), None, int(job.placement_seed), int(job.seed), st,
+                          placement_seed=int(job.placement_seed), reset=False, stop=stop)
+        return dict(checkpoint=self.checkpoint, checkpoint_sha256=gen.sha256, variant=gen.variant, rule=self.rule,
+                    success=bool(res.success), steps=int(res.steps), replans=len(res.replans),
+                    generation_calls=int(res.generation_calls), render_size=int(size),
+                    noise_seed=self.noise_seed, noise_scale=self.noise_scale)
+
+
+def policy_driver(m) -> PolicyDriver:
+    """The driver of a `policy_rollout` manifest's [policy_rollout] table (checkpoint resolved like the
+    manifest's other files)."""
+    p = m.policy_rollout
+    return PolicyDriver(m.resolve(p.checkpoint), p.rule, p.K, p.prefix_steps, p.noise_scale, p.noise_seed,
+                        p.flow_steps, p.render_size, tuple(p.cameras))
+
+
+__all__ = ["PolicyDriver", "policy_driver"]
