@@ -4,8 +4,10 @@ roll it (`run_expert`, `solve_task`).
 It is a `Scene` (queries), a `Control` (moves, the action filter) and a `Fixtures` reader;
 its plan comes from `planner.plan_order`, and each step runs the skill of its kind
 (`skills/`). Every skill re-reads the scene each step, so an expert constructed on any state
--- e.g. after an injected deviation -- re-plans from there: satisfied leaves are skipped and
-a held object is carried on.
+-- after an injected deviation, at a policy's hand-over -- re-plans from there: satisfied leaves
+(and open fixtures) are skipped, and before the plan the hand is read (`_take_over_hand`): an
+object held where its leaf already holds is let go, one whose step may come now is carried on
+to its goal first, any other is set down on the table before the plan starts.
 """
 
 from __future__ import annotations
@@ -20,9 +22,9 @@ from srwm.labeling.sources.expert.config import CLOSE, OPEN, ExpertConfig
 from srwm.labeling.sources.expert.control import Control
 from srwm.labeling.sources.expert.errors import LeafFailed
 from srwm.labeling.sources.expert.fixtures import Fixtures
-from srwm.labeling.sources.expert.planner import Step, plan_order
+from srwm.labeling.sources.expert.planner import Step, dependencies, plan_order
 from srwm.labeling.sources.expert.scene import Scene
-from srwm.labeling.sources.expert.skills import fixture, pick_place
+from srwm.labeling.sources.expert.skills import fixture, pick_place, set_down
 from srwm.labeling.taskspec import TaskSpec
 
 SKILLS = {
@@ -121,11 +123,44 @@ class Expert(Scene, Control, Fixtures):
             out += [p for p in pre if p not in out] + [st]
         return out
 
+    def _take_over_hand(self, queue: list[Step]):
+        """An expert that starts with an object in the hand (someone else reached this state): let it go
+        in place when its leaf already holds; carry it on first when its step has nothing left to wait
+        for (`dependencies`, and the implicit opens planned right before it); else set it down on the
+        table. Returns the queue, the carried-on step first."""
+        name = set_down.held_object(self)
+        if name is None:
+            return queue
+        mine = [st for st in queue if st.kind == "pick_place" and st.target == name]
+        pending = [st for st in mine if not self.step_satisfied(st)]
+        try:
+            if mine and not pending:
+                self.log.append(f"holding {name} where its leaf holds: released in place")
+                yield from set_down.release_in_place(self)
+                return queue
+            if pending:
+                st = pending[0]
+                k = self.steps.index(st)
+                pre = [self.steps[j] for j in dependencies(self.spec, self.steps)[k]]
+                while k > 0 and self.steps[k - 1].implicit:
+                    k -= 1
+                    pre.append(self.steps[k])
+                if all(self.step_satisfied(p) for p in pre):
+                    self.log.append(f"holding {name}: carried on to {st.describe()} first")
+                    return [st] + [q for q in queue if q is not st]
+            yield from set_down.set_down(self, name)
+        except LeafFailed:
+            raise
+        except Exception as e:  # as in the plan's steps: one failure type
+            raise LeafFailed(f"taking over with {name} in the hand crashed: {type(e).__name__}: {e}") from e
+        return queue
+
     def _run(self):
         """The plan, step by step; after each step the earlier leaves are re-checked and one a
         later step undid is redone (at most `max_redos` times each)."""
         yield from self.wait_still()
         queue, done, redos = list(self.steps), [], {}
+        queue = yield from self._take_over_hand(queue)
 
         def redo(undone: list[Step], by: str) -> list[Step]:
             for u in undone:
