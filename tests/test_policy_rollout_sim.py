@@ -1,7 +1,9 @@
 """`source = "policy_rollout"` (issue 22 item 1): the committed libero_object checkpoint drives libero_object task 0
 from a sampled training placement, hands over to the scripted expert after a few steps, and the build writes a
 deviation episode (the policy's steps) and a repair episode whose `suffix_start` is the hand-over; the build
-summary and `srwm-label inspect` count the hand-over and the expert's recovery."""
+summary and `srwm-label inspect` count the hand-over and the expert's recovery; both episodes' stored actions
+replay to their stored states in their stored scene, and the repair suffix, executed open loop from the
+hand-over state, solves the task."""
 
 import json
 import os
@@ -35,7 +37,8 @@ max_steps = 400
 max_retries = 0
 
 [negatives]
-types = []
+anchors_per_episode = 1
+types = ["segment_shuffle"]
 
 [policy_rollout]
 checkpoint = "{CHECKPOINT}"
@@ -47,19 +50,16 @@ noise_seed = 21
 
 
 @pytest.mark.sim
-def test_policy_rollout_build_writes_deviation_and_repair_at_the_handover(tmp_path):
+def test_policy_rollout_build_writes_deviation_and_repair_at_the_handover(tmp_path, capsys):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    from srwm.datasets.inspect import summary
-    from srwm.datasets.manifest import load_manifest
-    from srwm.datasets.writer import build_dataset
-    from srwm.eval.handover import policy_driver
+    from srwm.cli.label import main
 
     p = tmp_path / "policy_tiny.toml"
     p.write_text(TINY)
-    m = load_manifest(p)
     out = tmp_path / "ds"
-    build_dataset(m, out, policy=policy_driver(m), log=lambda *a: None)
+    assert main(["build", str(p), "--out", str(out)]) == 0  # the command line passes srwm.eval's policy driver
+    capsys.readouterr()
 
     eps = [json.loads(line) for line in (out / "meta" / "srwm_episodes.jsonl").read_text().splitlines()]
     assert {e["pool"] for e in eps} == {"deviation", "repair"}, [e["pool"] for e in eps]
@@ -87,5 +87,38 @@ def test_policy_rollout_build_writes_deviation_and_repair_at_the_handover(tmp_pa
     assert (t["suite"], t["task_id"], t["attempts"], t["handovers"], t["failed"], t["kept"]) == \
         ("libero_object", 0, 1, 1, 0, 1)
     assert t["recovered"] + t["policy_solved"] == 1
-    text = summary(out)
+    assert main(["inspect", str(out)]) == 0
+    text = capsys.readouterr().out
     assert "handover  libero_object task 0: 1 policy rollouts, 1 handed over" in text, text
+
+    _replays(out, ds, dev, rep)
+
+
+def _replays(out, ds, dev, rep):
+    from srwm.labeling.sim.scene import REPLAY_TOL, load_episode_scene, make_scene_env, restore_frame
+
+    hf = ds.hf_dataset.with_format("numpy")
+    ep_idx = np.asarray(hf["episode_index"])
+    sub_all = np.stack(list(hf["action.substeps"]))
+    errs = []
+    for e in (dev, rep):
+        n = e["dataset_episode"]
+        scene = load_episode_scene(out, n)
+        sub = sub_all[ep_idx == n]
+        env = make_scene_env(out, scene)
+        nq = env.env.sim.model.nq
+        try:
+            for t in range(scene.frames):  # every stored transition from its stored state
+                restore_frame(env, scene, t, apply=False)
+                for a in sub[t]:
+                    env.step(a.astype(np.float64))
+                errs.append(np.abs(env.env.sim.get_state().flatten()[1:1 + nq] - scene.states[t + 1][1:1 + nq]).max())
+            if e is rep:  # the expert's suffix, open loop from the hand-over state, solves the task
+                restore_frame(env, scene, e["positive_frame_start"], apply=False)
+                for a in sub[e["positive_frame_start"]:].reshape(-1, 7):
+                    env.step(a.astype(np.float64))
+                assert env.env._check_success()
+        finally:
+            env.close()
+    errs = np.array(errs)
+    assert (errs <= REPLAY_TOL).mean() >= 0.99, (np.median(errs), errs.max())
