@@ -87,3 +87,32 @@ def test_only_the_asked_triggers_fire_and_the_first_is_kept():
 def test_unknown_trigger_is_refused():
     with pytest.raises(ValueError, match="unknown hand-over trigger 'wobble'"):
         HandoverTrigger(("wobble",), movable=[True])
+
+
+def test_build_summary_counts_handovers_recoveries_and_failures_per_task():
+    from srwm.datasets.build_summary import build_summary
+
+    def rec(index, task, handover=None, failures=(), kept=True, source="policy_rollout"):
+        r = dict(episode=dict(index=index, source=source), suite="libero_object", task_id=task, language=f"t{task}",
+                 retries=len(failures), success=kept, failures=list(failures),
+                 source_info={"handover": handover} if kept else {}, steps=200 if kept else 0)
+        if not kept:
+            r["dropped"] = failures[-1]["reason"]
+        return r
+
+    h = lambda reason, solved=False: dict(step=24, reason=reason, policy_success=solved, recovered=not solved)  # noqa: E731
+    failed = dict(attempt=0, placement_seed=3, init_index=None, reason="LeafFailed: could not grasp x",
+                  handover=dict(step=40, reason="dropped", policy_success=False, recovered=False))
+    records = [rec(0, 0, h("step")), rec(0, 0, h("step")),  # two windows of one source episode
+               rec(1, 0, h("stalled"), failures=[failed]),  # failed once, then recovered under the next seed
+               rec(2, 0, failures=[failed, failed], kept=False),  # never finished: dropped
+               rec(3, 1, h("policy_success", solved=True)),
+               rec(4, 2, source="expert")]
+    b = build_summary(records, {})
+    t0, t1 = b["handovers_by_task"]
+    assert (t0["task_id"], t0["episodes"], t0["kept"], t0["attempts"], t0["handovers"]) == (0, 3, 2, 5, 5)
+    assert t0["by_reason"] == {"dropped": 3, "stalled": 1, "step": 1}
+    assert (t0["recovered"], t0["policy_solved"], t0["failed"]) == (2, 0, 3)
+    assert t0["failure_reasons"] == ["LeafFailed: could not grasp x"]
+    assert (t1["task_id"], t1["policy_solved"], t1["recovered"], t1["failed"]) == (1, 1, 0, 0)
+    assert "handovers_by_task" not in build_summary([rec(4, 2, source="expert")], {})  # earlier builds: no entry

@@ -1,0 +1,67 @@
+"""`run_handover` in the real simulator with a scripted stand-in for the policy (no checkpoint): it grasps and
+lifts the target, then opens the hand in mid-air. The labeler's own signals see the drop, the rollout is handed
+over there, and the expert re-plans from the fallen object and finishes; with too few steps left it cannot, and
+the episode says why."""
+
+import os
+
+import numpy as np
+import pytest
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+
+def _dropper(spec, target):
+    """A "policy" that carries `target` 6 cm up with the expert's actions, then lets go in place."""
+    from srwm.labeling.sources.expert import Expert
+    from srwm.vocab import GRIPPER_OPEN
+
+    def drive(env, max_steps, stop):
+        ex = Expert(env, spec)
+        z0, lifted, n = ex.obj_pos(target)[2], False, 0
+        while n < max_steps and not stop():
+            if not lifted:
+                a = ex.act()
+                lifted = ex.holding(target) and ex.obj_pos(target)[2] > z0 + 0.06
+            else:
+                a = np.r_[np.zeros(6), GRIPPER_OPEN]
+            env.step(a)
+            n += 1
+        return {"success": False, "lifted": bool(lifted)}
+
+    return drive
+
+
+@pytest.mark.sim
+def test_a_drop_hands_over_and_the_expert_recovers_or_says_why_not():
+    from srwm.labeling.sim.env import sample_placement
+    from srwm.labeling.sources.env import make_env, task_bddl
+    from srwm.labeling.sources.expert import load_spec
+    from srwm.labeling.sources.handover import run_handover
+
+    path, _ = task_bddl("libero_object", 0)
+    spec = load_spec(path)
+    (leaf,) = spec.goal_leaves
+    env = make_env(path)
+    try:
+        sample_placement(env, 0)
+        ep = run_handover(env, spec, _dropper(spec, leaf.target), handover_step=250, triggers=("dropped", "stalled"),
+                          max_steps=600, source_episode="t")
+        assert ep.reason == "dropped" and ep.policy_info["lifted"], (ep.reason, ep.log[:3])
+        H = ep.handover
+        assert 0 < H < 250 and not ep.policy_success
+        assert np.all(ep.actions[H - 4:H, 6] == -1.0)  # the hand was open for the steps before the hand-over
+        assert ep.success and ep.failure is None, ep.log[-5:]
+        dev, rep = ep.windows
+        assert (dev.pool, dev.start, dev.end) == ("deviation", 0, H)
+        assert (rep.pool, rep.suffix_start, rep.end, rep.start) == ("repair", H, len(ep.actions), H - 10)
+        assert len(ep.states) == len(ep.ctrl) == len(ep.warmstart) == len(ep.actions) + 1
+        assert ep.actions.dtype == np.float64 and np.array_equal(ep.actions, ep.actions.astype(np.float32))
+
+        sample_placement(env, 0)
+        short = run_handover(env, spec, _dropper(spec, leaf.target), handover_step=250, triggers=("dropped",),
+                             max_steps=H + 30, source_episode="t")
+        assert short.handover == H  # the same placement, the same policy: the same hand-over
+        assert not short.success and short.failure.startswith("step limit: "), short.failure
+    finally:
+        env.close()
