@@ -22,7 +22,8 @@ TINY = f'''
 name = "policy_tiny"
 source = "policy_rollout"
 fps = 10
-image_size = 64
+image_size = 32  # the dataset's; the policy observes at its checkpoint's own 64
+use_videos = false
 
 [[tasks]]
 suite = "libero_object"
@@ -50,6 +51,7 @@ noise_seed = 21
 
 
 @pytest.mark.sim
+@pytest.mark.timeout(1800)  # about 1 CPU minute; a build in a spawned worker on a loaded 2-core machine takes longer
 def test_policy_rollout_build_writes_deviation_and_repair_at_the_handover(tmp_path, capsys):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
@@ -92,6 +94,17 @@ def test_policy_rollout_build_writes_deviation_and_repair_at_the_handover(tmp_pa
     assert "handover  libero_object task 0: 1 policy rollouts, 1 handed over" in text, text
 
     _replays(out, ds, dev, rep)
+
+    # training windows read the build as they read the deviation source's: repair positives, deviation none
+    from srwm.datasets.windows import TrainingWindows, WindowConfig
+    from srwm.model.config import cpu_config
+
+    w = TrainingWindows(out, WindowConfig.from_model_config(cpu_config(), cache_dir=str(tmp_path / "frames"),
+                                                            progress=False))
+    pools = w.anchor_table()["pool"]
+    assert len(w) and set(pools) <= {"deviation", "repair"} and "repair" in set(pools)
+    item = w[int(np.flatnonzero(pools == "repair")[-1])]
+    assert item["meta"]["pool"] == "repair" and float(item["labels"]["mask.action"].max()) == 1.0
 
 
 def _replays(out, ds, dev, rep):
