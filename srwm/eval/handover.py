@@ -61,11 +61,12 @@ class PolicyDriver:
         `task`: the build's TaskJob (suite, task id, benchmark language), `job`: the EpisodeJob."""
         from srwm.eval.observe import Observer
         from srwm.eval.rollout import RolloutSettings, TaskEnv, run_rollout
+        from srwm.labeling.sim.env import unwrap_env
 
         gen = self.generator()
         size = self._cache["size"]
         observer = Observer(env, spec, self.cameras, size)
-        S = len(np.asarray(env.env.sim.get_state().flatten()))
+        S = len(unwrap_env(env).sim.get_state().flatten())
         te = TaskEnv(env, spec, task.suite or "", int(task.task_id or 0), task.language, spec.task_name,
                      np.zeros((0, S)), observer)
         st = RolloutSettings(K=self.K, prefix_steps=self.prefix_steps, step_limit=int(max_steps), wait_steps=0,
