@@ -39,6 +39,10 @@ def test_lerobot_eval_runs_an_srwm_checkpoint(train_smoke, tmp_path):
     (task,) = info["per_task"]
     assert (task["task_group"], task["task_id"], len(task["metrics"]["successes"])) == ("libero_object", 0, 1)
     assert "at most 20 steps" in log  # the step limit reached LeRobot's env
+    from lerobot_policy_srwm.agreement import lerobot_successes
+
+    # the agreement check reads this real eval_info.json: episode 0 of task 0 is official init 0
+    assert lerobot_successes(out) == {("libero_object", 0, 0): bool(task["metrics"]["successes"][0])}
     # LeRobot's processor files were written beside srwm's config.json; srwm's loader still reads the folder
     assert (pm / "policy_preprocessor.json").is_file() and (pm / "policy_postprocessor.json").is_file()
     from srwm.eval.policy import load_generator
