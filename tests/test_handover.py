@@ -30,6 +30,7 @@ def test_a_carried_object_let_go_off_its_goal_is_dropped_after_drop_steps():
     lost = [sig(eef=(0.3 + 0.02 * i, 0, 1), z=0.95) for i in range(5)]
     out = feed(t, lost)
     assert out[:4] == [None] * 4 and out[4] == "dropped" and t.step == 15
+    assert t.onset == 11  # the first step out of the hand: where the rollout diverged (a near_miss anchor)
 
 
 def test_a_release_onto_the_goal_is_no_drop_and_a_grasp_on_the_table_never_carried_is_none():
@@ -58,7 +59,7 @@ def test_a_leaf_that_held_and_no_longer_does_is_undone():
     t = HandoverTrigger(("leaf_undone",), movable=[True], undone_steps=3)
     feed(t, moving(3, pred=True))
     out = feed(t, moving(3, start=1.0))
-    assert out == [None, None, "leaf_undone"]
+    assert out == [None, None, "leaf_undone"] and (t.step, t.onset) == (6, 4)  # undone from step 4 on
 
 
 def test_stalled_after_stall_steps_without_motion_or_change():
@@ -68,6 +69,7 @@ def test_stalled_after_stall_steps_without_motion_or_change():
     still = [sig(eef=(0.4 + 0.0005 * i, 0, 1)) for i in range(11)]
     out = feed(t, still)
     assert out[-2] is None and out[-1] == "stalled"
+    assert (t.step, t.onset) == (31, 21)  # the last step of progress: the arrival at x = 0.4
 
 
 def test_a_grasp_change_is_progress():

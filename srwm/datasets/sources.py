@@ -337,7 +337,7 @@ class PolicyRolloutSource:
         windows = [SourceWindow(w.pool, w.source_episode, w.start, T if w.pool == "repair" else w.end,
                                 info=dict(violation_frame=w.violation_frame, suffix_start=w.suffix_start))
                    for w in ep.windows]
-        handover = dict(step=int(ep.handover), reason=ep.reason, policy_success=bool(ep.policy_success),
+        handover = dict(step=int(ep.handover), reason=ep.reason, onset=ep.onset, policy_success=bool(ep.policy_success),
                         recovered=bool(ep.success and not ep.policy_success), failure=ep.failure)
         yield SourceEpisode(actions=actions, states=states, success=bool(ep.success), pool="policy_rollout",
                             windows=windows, gripper=ctrl[:, :2].copy(), scene=scene, ctrl=ctrl, warmstart=warm,

@@ -76,6 +76,9 @@ class PolicyDriver:
         return dict(checkpoint=self.checkpoint, checkpoint_sha256=gen.sha256, variant=gen.variant, rule=self.rule,
                     success=bool(res.success), steps=int(res.steps), replans=len(res.replans),
                     generation_calls=int(res.generation_calls), render_size=int(size),
+                    # the chunks it executed: first control step, steps executed, origin (k<i> | resample<i> |
+                    # repair<i> | fallback:<kind>, ``rollout.ReplanLog``): where a near_miss negative starts
+                    chunks=[dict(step=int(r.step), executed=int(r.executed), origin=r.origin) for r in res.replans],
                     noise_seed=self.noise_seed, noise_scale=self.noise_scale)
 
 

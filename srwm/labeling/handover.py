@@ -10,6 +10,9 @@ control step the policy executes, and names the first violation it sees:
     stalled      for `stall_steps` steps the hand moved less than `stall_dist` and no grasp or leaf changed
 
 Only the triggers asked for are reported; a step-based hand-over (`handover_step`) is the caller's count.
+Beside the step a violation fires at, the trigger keeps its `onset`: the step its condition began (the
+first step out of the hand, the first step the leaf no longer held, the last step of progress before the
+stall), where the rollout diverged from success (a `near_miss` negative is anchored there).
 """
 
 from __future__ import annotations
@@ -37,6 +40,7 @@ class HandoverTrigger:
     undone_steps: int = 3
     reason: str | None = None
     step: int | None = None  # steps seen when `reason` fired
+    onset: int | None = None  # steps seen when the fired violation's condition began (<= step)
     _n: int = 0
     _grasp_z: dict = field(default_factory=dict)  # leaf -> target z when the grasp began
     _carried: set = field(default_factory=set)  # leaves whose target was carried
@@ -58,7 +62,7 @@ class HandoverTrigger:
         held = np.asarray(sig.pad_left, bool) & np.asarray(sig.pad_right, bool)
         pred = np.asarray(sig.predicate, bool)
         z = np.asarray(sig.target_pos, np.float64)[:, 2]
-        found = []
+        found = []  # (violation, the step its condition began)
         for i in np.flatnonzero(self.movable):
             i = int(i)
             if held[i]:
@@ -74,7 +78,7 @@ class HandoverTrigger:
                         self._carried.discard(i)
                         self._out.pop(i)
                     elif self._out[i] >= self.drop_steps:
-                        found.append("dropped")
+                        found.append(("dropped", self._n - self._out[i] + 1))
         for i in range(len(pred)):
             if pred[i]:
                 self._held_once.add(i)
@@ -82,17 +86,17 @@ class HandoverTrigger:
             elif i in self._held_once:
                 self._false[i] = self._false.get(i, 0) + 1
                 if self._false[i] >= self.undone_steps:
-                    found.append("leaf_undone")
+                    found.append(("leaf_undone", self._n - self._false[i] + 1))
         eef = np.asarray(sig.eef_pos, np.float64)
         a = self._anchor
         if a is None or np.linalg.norm(eef - a[1]) > self.stall_dist or not np.array_equal(held, a[2]) \
                 or not np.array_equal(pred, a[3]):
             self._anchor = (self._n, eef.copy(), held.copy(), pred.copy())
         elif self._n - a[0] >= self.stall_steps:
-            found.append("stalled")
-        asked = [f for f in found if f in self.triggers]
+            found.append(("stalled", a[0]))
+        asked = [f for f in found if f[0] in self.triggers]
         if asked and self.reason is None:
-            self.reason, self.step = asked[0], self._n
+            (self.reason, self.onset), self.step = asked[0], self._n
         return self.reason
 
 

@@ -44,6 +44,7 @@ class HandoverEpisode:
     success: bool  # the task is solved at the end (by the policy or the expert)
     failure: str | None  # why the expert did not finish (None when it did)
     policy_info: dict = field(default_factory=dict)
+    onset: int | None = None  # a violation hand-over: the step its condition began (`HandoverTrigger.onset`)
     windows: list[Window] = field(default_factory=list)
     log: list[str] = field(default_factory=list)
 
@@ -108,8 +109,9 @@ def run_handover(env, spec: TaskSpec, policy: Callable, *, handover_step: int = 
     H = len(rec.actions)
     inner = unwrap_env(env)
     policy_success = bool(inner._check_success())
+    onset = None
     if trigger is not None and trigger.reason is not None:
-        reason = trigger.reason
+        reason, onset = trigger.reason, trigger.onset
     elif policy_success:
         reason = "policy_success"
     elif H >= limit:
@@ -145,7 +147,7 @@ def run_handover(env, spec: TaskSpec, policy: Callable, *, handover_step: int = 
                Window("repair", source_episode, max(0, H - repair_prefix), T, violation_frame=H, suffix_start=H)]
     return HandoverEpisode(source_episode, np.array(rec.actions).reshape(-1, 7), np.array(rec.states),
                            np.array(rec.ctrl), np.array(rec.warm), H, reason, policy_success, success,
-                           None if success else failure, info, windows, log)
+                           None if success else failure, info, onset, windows, log)
 
 
 __all__ = ["HandoverEpisode", "Recorder", "movable_leaves", "run_handover"]
