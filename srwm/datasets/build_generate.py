@@ -25,6 +25,7 @@ from srwm.datasets.manifest import RETRY_SEED_STRIDE, Manifest
 from srwm.datasets.sources import SourceWindow, make_source
 from srwm.labeling.events import EpisodeSignals, label_episode
 from srwm.labeling.negatives import make_task_negatives, write_table
+from srwm.labeling.negatives_nearmiss import near_miss_record
 from srwm.labeling.sim.env import set_state
 from srwm.labeling.sim.render import FrameRenderer, make_build_env
 from srwm.labeling.sim.scene import set_model_scene
@@ -248,7 +249,8 @@ def generate_task(m: Manifest, job: TaskJob, cache: Path, progress=None, policy=
                 with np.load(p) as z:
                     if "ctrl.states" not in z:
                         continue
-                    wins = json.loads(str(z["meta"]))["windows"]
+                    meta = json.loads(str(z["meta"]))
+                    wins = meta["windows"]
                     eps.append(dict(index=e.index, seed=e.seed, states=z["ctrl.states"], actions=z["ctrl.actions"],
                                     gripper=z["ctrl.gripper"] if "ctrl.gripper" in z else None,
                                     ctrl=z["ctrl.ctrl"] if "ctrl.ctrl" in z else None,
@@ -256,9 +258,12 @@ def generate_task(m: Manifest, job: TaskJob, cache: Path, progress=None, policy=
                                     scene=dict(body_pos=z["scene.body_pos"], body_quat=z["scene.body_quat"])
                                     if "scene.body_pos" in z else None,
                                     signals={k[4:]: z[k] for k in z.files if k.startswith("sig.")},
-                                    windows=_negative_windows(wins, m.stride)))
+                                    windows=_negative_windows(wins, m.stride),
+                                    near_miss=near_miss_record(meta, f"{p} (episode {e.index})")
+                                    if "near_miss" in m.negatives.types else None))
             rows = make_task_negatives(env, spec, eps, m.negatives, m.stride, m.seed + job.task_index,
-                                       reader=reader, expert_config=ExpertConfig.from_dict(m.expert)) \
+                                       reader=reader, expert_config=ExpertConfig.from_dict(m.expert),
+                                       max_steps=m.episodes.max_steps) \
                 if m.negatives.types and m.negatives.anchors_per_episode > 0 else []
             write_table(rows, neg_path)
     finally:

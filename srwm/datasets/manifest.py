@@ -255,6 +255,9 @@ def _validate(m: Manifest, file: str) -> None:
     for t in m.negatives.types:
         if t not in NEGATIVE_TYPES:
             bad(f"negatives.types: unknown type {t!r} (known: {NEGATIVE_TYPES})")
+    if "near_miss" in m.negatives.types and m.source != "policy_rollout":
+        bad(f"negatives.types: 'near_miss' is made from policy rollouts that failed (source 'policy_rollout'); "
+            f"this manifest's source is {m.source!r}")
     if m.negatives.segments < 1 or m.negatives.chunk < m.negatives.segments:
         bad("negatives: need 1 <= segments <= chunk")
     if m.negatives.chunk % m.negatives.segments:

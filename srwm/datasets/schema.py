@@ -35,9 +35,12 @@ ACTION_DIM = 7
 CAMERA_KEYS = {"agentview": "image", "robot0_eye_in_hand": "image2"}
 SOURCES = ("expert", "hdf5", "deviation", "policy_rollout")
 
-# Negative types (labeling.negatives)
+# Negative types (labeling.negatives; its docstring's table): the constructed four, the expert-driven
+# wrong_target / wrong_goal (labeling.negatives_expert), and near_miss (labeling.negatives_nearmiss: the
+# policy's own chunk where a policy_rollout episode diverged, beside the expert's from the same state; only
+# with source "policy_rollout"). Appended only: a type's index is the training windows' negative_type
 NEGATIVE_TYPES = ("segment_shuffle", "reversed_approach_grasp", "cross_trajectory", "release_timing",
-                  "wrong_target", "wrong_goal")
+                  "wrong_target", "wrong_goal", "near_miss")
 #: the types a manifest builds when it names none: the constructed four (builds registered before the
 #: expert-driven types keep their hashes; those are asked for by name)
 DEFAULT_NEGATIVE_TYPES = NEGATIVE_TYPES[:4]

@@ -19,6 +19,14 @@ chunk / segments`; anchors are frame-aligned):
                              object (at a grasp), or carrying the target toward another object (at
                              the carry's turn from the lift)
                              (``negatives_expert``): real kinematics, a different outcome
+    near_miss                source "policy_rollout" only (``negatives_nearmiss``): in an episode handed over on
+                             a violation (dropped, leaf_undone, stalled), at the start of the policy's last
+                             executed model chunk before the violation's onset, the policy's own executed chunk
+                             (it led to the violation); its positive is the scripted expert's chunk from the
+                             same stored state, kept only where that expert goes on to finish the task. One per
+                             such episode (anchors_per_episode does not apply); the row lies in the episode's
+                             deviation window, and its positive is ``positive_actions``, not the dataset's own
+                             chunk at the anchor (which is the policy's, the negative)
 
 With ``[negatives] match_kinematics`` (off in builds registered before it), no type keeps the kinematic
 seam a model-free scorer reads (``srwm.labeling.kinematic``): segment_shuffle reorders the arm's
@@ -31,7 +39,9 @@ Negatives keep the positive's units (raw LIBERO OSC deltas). Each negative and i
 positive are *executed* from the stored state at the anchor in the episode's own scene
 and controller state (`srwm.labeling.sim.scene`); a positive whose re-execution misses
 the stored state at the chunk's end by more than `REPLAY_TOL` (max abs qpos) marks the
-row `dropped` (the build counts and drops it: its outcome could not be trusted).
+row `dropped` (the build counts and drops it: its outcome could not be trusted). near_miss checks both
+chunks: the negative (the stored policy steps) against the stored state, the positive against the state
+the expert reached when it made the chunk.
 
 Columns of `negatives.parquet` (one row per negative; what the trainer reads):
 
@@ -66,6 +76,7 @@ from srwm.atomic import atomic_path
 from srwm.labeling.events import EpisodeSignals, label_episode
 from srwm.labeling.kinematic import match_kinematics
 from srwm.labeling.negatives_expert import EXPERT_TYPES, expert_negative
+from srwm.labeling.negatives_nearmiss import NEAR_MISS, near_miss
 from srwm.labeling.sim.env import NOOP_ACTION, unwrap_env
 from srwm.labeling.sim.scene import REPLAY_TOL, restore_state, set_model_scene
 from srwm.labeling.sim.signals import SignalReader
@@ -330,7 +341,7 @@ def _window_of(windows, a: int, H: int):
 
 def make_task_negatives(env, spec: TaskSpec, episodes: list[dict], cfg, stride: int, seed: int,
                         max_leaves: int = MAX_LEAVES, reader: SignalReader | None = None,
-                        expert_config=None) -> list[dict]:
+                        expert_config=None, max_steps: int = 600) -> list[dict]:
     """Negatives of every episode of one task.
 
     episodes: dicts with index, seed, states (T+1, S), actions (T, 7), signals (the
@@ -339,7 +350,9 @@ def make_task_negatives(env, spec: TaskSpec, episodes: list[dict], cfg, stride: 
     state (`srwm.labeling.sim.scene`; older caches: gripper (T+1, 2)), and windows
     [(window index, start step, end step)] where anchors may lie (default: the whole
     episode, window 0); a chunk must lie inside one window. cfg: manifest NegativeConfig.
-    expert_config: the manifest's ExpertConfig, for the expert-driven types.
+    expert_config: the manifest's ExpertConfig, for the expert-driven types; max_steps: the episodes'
+    step limit (near_miss: the expert from the anchor must finish within it). near_miss reads an episode's
+    ``near_miss`` entry (``negatives_nearmiss.NearMissRecord``; None or absent: no policy rollout).
     """
     H, J = cfg.chunk, cfg.segments
     bounds = TimeBase(H, J, CONTROL_HZ, stride).boundaries()
@@ -352,12 +365,17 @@ def make_task_negatives(env, spec: TaskSpec, episodes: list[dict], cfg, stride: 
         windows = [(0, 0, T)] if windows is None else windows
         frames_ok = [f * stride for f in range(T // stride + 1)
                      if f * stride + H <= T and _window_of(windows, f * stride, H)]
-        if not frames_ok:
-            continue
         if ep.get("scene") is not None:  # execute in this episode's own scene
             set_model_scene(env, ep["scene"]["body_pos"], ep["scene"]["body_quat"])
+        if NEAR_MISS in cfg.types and ep.get("near_miss") is not None:  # its anchor lies in the policy's part
+            rows += _near_miss_rows(env, spec, ep, cfg, stride, bounds, reader, L, max_leaves, expert_config,
+                                    max_steps)
+        if not frames_ok:
+            continue
         others = [o for o in episodes if o is not ep]
         for ti, kind in enumerate(cfg.types):
+            if kind == NEAR_MISS:
+                continue
             rng = np.random.default_rng([seed, ep["index"], ti])
             seen = set()
             fit = None
@@ -386,33 +404,61 @@ def make_task_negatives(env, spec: TaskSpec, episodes: list[dict], cfg, stride: 
                            actions=neg.astype(np.float32).reshape(-1).tolist(),
                            positive_actions=pos.astype(np.float32).reshape(-1).tolist(), executed=bool(cfg.execute))
                 if cfg.execute:
-                    c = ep["ctrl"][a] if ep.get("ctrl") is not None else None
-                    w = ep["warm"][a] if ep.get("warm") is not None else None
-                    if c is None and ep.get("gripper") is not None:  # older caches: the gripper ramp only
-                        _set_gripper(env, ep["gripper"][a])
-                    pf, ps = _execute(env, reader, ep["states"][a], pos, c, w)
-                    nq = reader.env.sim.model.nq
-                    # how exactly a stored state replays: qpos of the executed positive vs stored
-                    row["replay_error"] = float(np.abs(ps[-1][1:1 + nq] - ep["states"][a + H][1:1 + nq]).max())
-                    if row["replay_error"] > REPLAY_TOL:
-                        row["dropped"] = f"replay_error {row['replay_error']:.2e} > {REPLAY_TOL:g}"
-                        rows.append(row)
-                        continue
-                    if ep.get("gripper") is not None and c is None:
-                        _set_gripper(env, ep["gripper"][a])
-                    nf, _ = _execute(env, reader, ep["states"][a], neg, c, w)
-                    po = _outcome(spec, ep["signals"], pf, a, bounds)
-                    no = _outcome(spec, ep["signals"], nf, a, bounds)
-                    for tag, o in (("pos", po), ("neg", no)):
-                        for k, v in o.items():
-                            row[f"{tag}_{k}"] = _pad(v, L, max_leaves).reshape(-1).tolist()
-                    diff = compare_outcomes(po, no)
-                    row["same_outcome"] = not diff
-                    row["outcome_diff"] = ",".join(diff)
-                    row["neg_success"] = bool(no["conjunction"][-1] > 0)
-                    row["pos_success"] = bool(po["conjunction"][-1] > 0)
+                    _execute_pair(env, reader, spec, ep, a, pos, neg, ep["states"][a + H], None, row, bounds, L,
+                                  max_leaves)
                 rows.append(row)
     return rows
+
+
+def _execute_pair(env, reader, spec, ep: dict, a: int, pos, neg, pos_end, neg_end, row: dict, bounds, L: int,
+                  max_leaves: int) -> None:
+    """Execute the positive and the negative from the stored state at ``a`` and store their outcomes in ``row``.
+    ``pos_end`` / ``neg_end``: the state each chunk must replay to (None: not checked); the largest miss (max
+    abs qpos) is ``replay_error``, and above ``REPLAY_TOL`` the row is ``dropped`` (its outcome could not be
+    trusted)."""
+    c = ep["ctrl"][a] if ep.get("ctrl") is not None else None
+    w = ep["warm"][a] if ep.get("warm") is not None else None
+    nq = reader.env.sim.model.nq
+    runs, err = {}, 0.0
+    for tag, acts, end in (("pos", pos, pos_end), ("neg", neg, neg_end)):
+        if c is None and ep.get("gripper") is not None:  # older caches: the gripper ramp only
+            _set_gripper(env, ep["gripper"][a])
+        runs[tag], states = _execute(env, reader, ep["states"][a], acts, c, w)
+        if end is not None:  # how exactly a stored state replays: qpos of the executed chunk vs stored
+            err = max(err, float(np.abs(states[-1][1:1 + nq] - np.asarray(end)[1:1 + nq]).max()))
+            row["replay_error"] = err
+            if err > REPLAY_TOL:
+                row["dropped"] = f"replay_error {err:.2e} > {REPLAY_TOL:g}"
+                return
+    po = _outcome(spec, ep["signals"], runs["pos"], a, bounds)
+    no = _outcome(spec, ep["signals"], runs["neg"], a, bounds)
+    for tag, o in (("pos", po), ("neg", no)):
+        for k, v in o.items():
+            row[f"{tag}_{k}"] = _pad(v, L, max_leaves).reshape(-1).tolist()
+    diff = compare_outcomes(po, no)
+    row["same_outcome"] = not diff
+    row["outcome_diff"] = ",".join(diff)
+    row["neg_success"] = bool(no["conjunction"][-1] > 0)
+    row["pos_success"] = bool(po["conjunction"][-1] > 0)
+
+
+def _near_miss_rows(env, spec, ep: dict, cfg, stride: int, bounds, reader, L: int, max_leaves: int, expert_config,
+                    max_steps: int) -> list[dict]:
+    """The near_miss row of one policy_rollout episode (``negatives_nearmiss``; none where its hand-over is no
+    violation, no anchor fits, or the expert from the anchor does not finish): the policy's executed chunk must
+    replay to the stored state, the expert's to the state it reached."""
+    H, J = cfg.chunk, cfg.segments
+    got, _why = near_miss(env, spec, ep, ep["near_miss"], H, stride, expert_config, max_steps)
+    if got is None:
+        return []
+    a, neg, pos, pos_end, params = got
+    row = dict(episode=int(ep["index"]), window=int(ep["near_miss"].window), type=NEAR_MISS, anchor_step=int(a),
+               anchor_frame=int(a // stride), stride=int(stride), chunk=H, segments=J, boundaries=bounds,
+               params=json.dumps(params), actions=neg.astype(np.float32).reshape(-1).tolist(),
+               positive_actions=pos.astype(np.float32).reshape(-1).tolist(), executed=bool(cfg.execute))
+    if cfg.execute:
+        _execute_pair(env, reader, spec, ep, a, pos, neg, pos_end, ep["states"][a + H], row, bounds, L, max_leaves)
+    return [row]
 
 
 def _set_gripper(env, g) -> None:

@@ -41,6 +41,29 @@ def restore_anchor(env, ep: dict, a: int) -> None:
         unwrap_env(env).robots[0].gripper.current_action = np.array(ep["gripper"][a], dtype=np.float64)
 
 
+def drive_expert(env, ex: Expert, steps: int, keep: int, as_stored: bool = False):
+    """Step `env` with the expert's actions for at most `steps` control steps (until it is done) ->
+    (the first `keep` actions, the simulator state after each of them, steps run, failure or None).
+    `as_stored`: execute each action as a float32 table stores it, so that executing the stored chunk again
+    reproduces the states exactly."""
+    out, states, n = [], [], 0
+    try:
+        while n < steps:
+            act = np.array(ex.act(), dtype=np.float64)
+            if ex.done:
+                break
+            if as_stored:
+                act = act.astype(np.float32).astype(np.float64)
+            env.step(act)
+            n += 1
+            if len(out) < keep:
+                out.append(act)
+                states.append(unwrap_env(env).sim.get_state().flatten().copy())
+    except LeafFailed as e:
+        return out, states, n, f"LeafFailed: {e}"
+    return out, states, n, None
+
+
 def _swap(spec: TaskSpec, leaf_i: int, kind: str, ex: Expert, rng) -> tuple[TaskSpec, dict] | None:
     """A one-leaf spec whose target (wrong_target) or goal (wrong_goal) is another object, or None."""
     leaf = spec.goal_leaves[leaf_i]
@@ -92,17 +115,8 @@ def expert_negative(env, spec: TaskSpec, ep: dict, kind: str, hit, H: int, rng,
     swapped, params = got
     ex = Expert(env, swapped, cfg)
     ex.prev = np.array(acts[a - 1] if a > 0 else ex.prev, dtype=np.float64)
-    out = []
-    try:
-        while len(out) < H:
-            act = ex.act()
-            if ex.done:
-                break
-            env.step(act)
-            out.append(np.array(act))
-    except LeafFailed:
-        return None
-    if len(out) < H:
+    out, _, _, failure = drive_expert(env, ex, H, H)
+    if failure is not None or len(out) < H:
         return None
     neg = np.stack(out)
     if np.abs(neg - acts[a:a + H]).max() < MIN_ACTION_DIFF:
@@ -110,4 +124,4 @@ def expert_negative(env, spec: TaskSpec, ep: dict, kind: str, hit, H: int, rng,
     return a, neg, {**params, "event_step": int(event)}
 
 
-__all__ = ["EXPERT_TYPES", "expert_negative", "restore_anchor"]
+__all__ = ["EXPERT_TYPES", "expert_negative", "restore_anchor", "drive_expert"]
