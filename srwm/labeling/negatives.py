@@ -23,10 +23,11 @@ chunk / segments`; anchors are frame-aligned):
                              a violation (dropped, leaf_undone, stalled), at the start of the policy's last
                              executed model chunk before the violation's onset, the policy's own executed chunk
                              (it led to the violation); its positive is the scripted expert's chunk from the
-                             same stored state, kept only where that expert goes on to finish the task. One per
-                             such episode (anchors_per_episode does not apply); the row lies in the episode's
-                             deviation window, and its positive is ``positive_actions``, not the dataset's own
-                             chunk at the anchor (which is the policy's, the negative)
+                             same stored state, kept only where that expert goes on to finish the task. At most
+                             one per such episode (anchors_per_episode > 0 does not multiply it); the row lies
+                             in the episode's deviation window, and its positive is ``positive_actions``, not the
+                             dataset's own chunk at the anchor (which is the policy's, the negative): the training
+                             windows, whose positives are the dataset's chunks, do not use near_miss rows yet
 
 With ``[negatives] match_kinematics`` (off in builds registered before it), no type keeps the kinematic
 seam a model-free scorer reads (``srwm.labeling.kinematic``): segment_shuffle reorders the arm's
