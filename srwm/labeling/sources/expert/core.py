@@ -20,7 +20,7 @@ from srwm.labeling.sim.env import unwrap_env
 from srwm.labeling.sources import geometry as geo
 from srwm.labeling.sources.expert.config import CLOSE, OPEN, ExpertConfig
 from srwm.labeling.sources.expert.control import Control
-from srwm.labeling.sources.expert.errors import LeafFailed
+from srwm.labeling.sources.expert.errors import LeafFailed, one_failure_type
 from srwm.labeling.sources.expert.fixtures import Fixtures
 from srwm.labeling.sources.expert.planner import Step, dependencies, plan_order
 from srwm.labeling.sources.expert.scene import Scene
@@ -133,7 +133,7 @@ class Expert(Scene, Control, Fixtures):
             return queue
         mine = [st for st in queue if st.kind == "pick_place" and st.target == name]
         pending = [st for st in mine if not self.step_satisfied(st)]
-        try:
+        with one_failure_type(f"taking over with {name} in the hand"):
             if mine and not pending:
                 self.log.append(f"holding {name} where its leaf holds: released in place")
                 yield from set_down.release_in_place(self)
@@ -149,10 +149,6 @@ class Expert(Scene, Control, Fixtures):
                     self.log.append(f"holding {name}: carried on to {st.describe()} first")
                     return [st] + [q for q in queue if q is not st]
             yield from set_down.set_down(self, name)
-        except LeafFailed:
-            raise
-        except Exception as e:  # as in the plan's steps: one failure type
-            raise LeafFailed(f"taking over with {name} in the hand crashed: {type(e).__name__}: {e}") from e
         return queue
 
     def _run(self):
@@ -178,12 +174,8 @@ class Expert(Scene, Control, Fixtures):
             while queue:
                 st = queue.pop(0)
                 self.current = st
-                try:
+                with one_failure_type(st.describe()):
                     yield from self._achieve(st)
-                except LeafFailed:
-                    raise
-                except Exception as e:  # a bug or an odd scene inside a skill: still one failure type
-                    raise LeafFailed(f"{st.describe()} crashed: {type(e).__name__}: {e}") from e
                 done.append(st)
                 if st.implicit:  # a precondition of the next step may undo an earlier leaf on purpose
                     continue
