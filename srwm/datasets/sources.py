@@ -30,6 +30,7 @@ from typing import Iterator, Protocol
 import numpy as np
 
 from srwm.labeling.sim.env import unwrap_env
+from srwm.labeling.sim.scene import ReplayCapture, as_stored
 from srwm.labeling.taskspec import TaskSpec
 from srwm.vocab import GRIPPER_OPEN as OPEN
 
@@ -79,13 +80,6 @@ class Source(Protocol):
     def episodes(self, env, spec: TaskSpec, init_state: np.ndarray, job) -> Iterator[SourceEpisode]: ...
 
 
-def as_stored(action: np.ndarray) -> np.ndarray:
-    """The action rounded to float32 (the dataset's `action.substeps` dtype), as float64.
-    Sources execute exactly what is stored: a float64 action differs from its stored copy by
-    ~1e-8, enough to move a contact-rich replay by 1e-4."""
-    return np.asarray(action, dtype=np.float32).astype(np.float64)
-
-
 def place(env, init_state, job) -> dict:
     """Start the episode of `job`: a sampled placement under its seed, or an official init
     state after a reset seeded with the episode seed (the reset places the fixtures).
@@ -100,28 +94,21 @@ def place(env, init_state, job) -> dict:
     return capture_scene(env)
 
 
-class _ExecutedActions:
+class _ExecutedActions(ReplayCapture):
     """Env proxy for the expert: adds seeded Gaussian noise to each action it executes and
     keeps what was executed (the expert stays closed loop and corrects the noise), with
     the gripper controller state before each action."""
 
     def __init__(self, env, noise: float, rng: np.random.Generator):
-        self._env, self._noise, self._rng = env, noise, rng
+        super().__init__(env)
+        self._noise, self._rng = noise, rng
         self.executed: list[np.ndarray] = []
         self.gripper: list[np.ndarray] = []
-        self.ctrl: list[np.ndarray] = []
-        self.warm: list[np.ndarray] = []
 
-    def __getattr__(self, name):
-        return getattr(self._env, name)
-
-    def capture(self) -> None:
-        from srwm.labeling.sim.scene import capture_replay
-
-        c, w = capture_replay(self._env)
-        self.ctrl.append(c)
-        self.warm.append(w)
+    def capture(self) -> np.ndarray:
+        c = super().capture()
         self.gripper.append(c[:2].copy())
+        return c
 
     def step(self, action):
         a = np.asarray(action, dtype=np.float64).copy()
@@ -374,4 +361,4 @@ def make_source(manifest, source: str | None = None, policy=None, task=None) -> 
 
 
 __all__ = ["SourceEpisode", "SourceWindow", "Source", "ExpertSource", "HDF5Source", "DeviationSource",
-           "PolicyRolloutSource", "SourceUnavailable", "make_source", "place", "as_stored", "release_tail"]
+           "PolicyRolloutSource", "SourceUnavailable", "make_source", "place", "release_tail"]

@@ -23,7 +23,7 @@ import dataclasses
 import numpy as np
 
 from srwm.labeling.sim.env import unwrap_env
-from srwm.labeling.sim.scene import restore_state
+from srwm.labeling.sim.scene import as_stored as stored, restore_state
 from srwm.labeling.sources.expert import Expert, ExpertConfig
 from srwm.labeling.sources.expert.errors import LeafFailed
 from srwm.labeling.taskspec import GoalNode, TaskSpec
@@ -53,7 +53,7 @@ def drive_expert(env, ex: Expert, steps: int, keep: int, as_stored: bool = False
             if ex.done:
                 break
             if as_stored:
-                act = act.astype(np.float32).astype(np.float64)
+                act = stored(act)
             env.step(act)
             n += 1
             if len(out) < keep:

@@ -30,6 +30,7 @@ bit-exactness is not promised once contacts change.
     capture_scene(env) -> dict          model XML and body poses of the current reset
     body_poses_from_xml(env, xml)       the same from a demo's saved `model_file`
     capture_replay(env) -> (ctrl, warm) controller state + warm start before the next action
+    as_stored(action), ReplayCapture    an action as the dataset stores it; an env proxy that captures them
     save_scene / load_episode_scene(dataset_root, episode_index) -> Scene
     apply_scene(env, scene)             write the scene's model into env (same BDDL)
     restore_frame(env, scene, frame)    scene + state + controller state of a stored frame
@@ -94,6 +95,33 @@ def capture_replay(env) -> tuple[np.ndarray, np.ndarray]:
     ctrl = np.concatenate([g, np.asarray(c.goal_ori, np.float64).reshape(9),
                            np.asarray(c.initial_joint, np.float64).reshape(7)])
     return ctrl, np.array(inner.sim.data.qacc_warmstart, dtype=np.float64)
+
+
+def as_stored(action: np.ndarray) -> np.ndarray:
+    """The action rounded to float32 (the dataset's `action.substeps` dtype), as float64.
+    Sources execute exactly what is stored: a float64 action differs from its stored copy by
+    ~1e-8, enough to move a contact-rich replay by 1e-4."""
+    return np.asarray(action, dtype=np.float32).astype(np.float64)
+
+
+class ReplayCapture:
+    """Env proxy base for a source that steps the env: attribute access goes to the env, and `capture()`
+    keeps the controller state and warm start before the next action (`capture_replay`) in `ctrl` /
+    `warm`; with the actions executed `as_stored`, they replay the episode exactly."""
+
+    def __init__(self, env):
+        self._env = env
+        self.ctrl: list[np.ndarray] = []
+        self.warm: list[np.ndarray] = []
+
+    def __getattr__(self, name):
+        return getattr(self._env, name)
+
+    def capture(self) -> np.ndarray:
+        c, w = capture_replay(self._env)
+        self.ctrl.append(c)
+        self.warm.append(w)
+        return c
 
 
 def set_replay(env, ctrl: np.ndarray | None, warmstart: np.ndarray | None) -> None:
@@ -236,6 +264,6 @@ def make_scene_env(dataset_root: str | Path, scene: Scene, render: bool = False,
     return env
 
 
-__all__ = ["Scene", "REPLAY_TOL", "CTRL_LAYOUT", "CTRL_DIM", "capture_scene", "body_poses_from_xml", "capture_replay", "set_replay",
-           "set_model_scene", "apply_scene", "restore_state", "restore_frame", "scene_path", "save_scene",
-           "read_scene", "load_episode_scene", "make_scene_env"]
+__all__ = ["Scene", "REPLAY_TOL", "CTRL_LAYOUT", "CTRL_DIM", "capture_scene", "body_poses_from_xml", "capture_replay",
+           "as_stored", "ReplayCapture", "set_replay", "set_model_scene", "apply_scene", "restore_state",
+           "restore_frame", "scene_path", "save_scene", "read_scene", "load_episode_scene", "make_scene_env"]

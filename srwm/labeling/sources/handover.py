@@ -25,6 +25,7 @@ import numpy as np
 
 from srwm.labeling.handover import HandoverTrigger
 from srwm.labeling.sim.env import unwrap_env
+from srwm.labeling.sim.scene import ReplayCapture, as_stored
 from srwm.labeling.sources.deviation import Window
 from srwm.labeling.sources.expert import Expert, ExpertConfig
 from srwm.labeling.sources.expert.errors import LeafFailed
@@ -49,31 +50,23 @@ class HandoverEpisode:
     log: list[str] = field(default_factory=list)
 
 
-class Recorder:
+class Recorder(ReplayCapture):
     """Env proxy that executes each action as stored (float32), keeps it with the state, controller state
     and warm start before it, and feeds the labeler's signals after it to the hand-over trigger."""
 
     def __init__(self, env, reader=None, trigger: HandoverTrigger | None = None):
-        self._env, self._reader, self.trigger = env, reader, trigger
+        super().__init__(env)
+        self._reader, self.trigger = reader, trigger
         self.actions: list[np.ndarray] = []
         self.states: list[np.ndarray] = []
-        self.ctrl: list[np.ndarray] = []
-        self.warm: list[np.ndarray] = []
-
-    def __getattr__(self, name):
-        return getattr(self._env, name)
 
     def snapshot(self) -> None:
-        from srwm.labeling.sim.scene import capture_replay
-
-        c, w = capture_replay(self._env)
         self.states.append(unwrap_env(self._env).sim.get_state().flatten().copy())
-        self.ctrl.append(c)
-        self.warm.append(w)
+        self.capture()
 
     def step(self, action):
         self.snapshot()
-        a = np.asarray(action, dtype=np.float32).astype(np.float64)
+        a = as_stored(action)
         out = self._env.step(a)
         self.actions.append(a)
         if self.trigger is not None and self.trigger.reason is None:
