@@ -121,8 +121,10 @@ def main(argv=None) -> int:
         print(_success_table(out))
         return 0
     except ShardsIncomplete as e:
-        print(f"srwm-eval: run incomplete: {e}\nRerun the missing shards with: srwm-eval run {args.config} "
-              f"--out {args.out or 'DIR'} --resume", file=sys.stderr)
+        out = args.out or (f"outputs/eval/{cfg.name}" if args.command == "run" else "DIR")
+        named = f" (failed shards named in {Path(out) / 'run_manifest.json'})" if args.command == "run" else ""
+        print(f"srwm-eval: run incomplete{named}: {e}\nRerun the missing shards with: srwm-eval run {args.config} "
+              f"--out {out} --resume", file=sys.stderr)
         return 3
     except (RunConfigError, RecordError, ValueError, FileNotFoundError) as e:
         print(f"srwm-eval: {e}", file=sys.stderr)

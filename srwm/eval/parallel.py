@@ -3,7 +3,9 @@
 ``evaluate(cfg, out, workers, resume, video, executor=)`` writes the run manifest (JSON through
 ``records`` and an MCAP copy), runs every missing rollout in shards on the local, Slurm or Ray
 executor, then the derived best-fixed rows (a one-rank finishing stage, so that on Slurm it runs on
-the cluster after the rollouts). ``calibrate(cfg, out)`` runs the fixed streams and the selector on
+the cluster after the rollouts). A shard that fails on every attempt (or whose rank never finishes) is
+named in the run manifest's ``failed_shards`` (JSON and MCAP) before ``ShardsIncomplete`` is raised
+(``record_failed_shards``; srwm-eval exits 3, as a build with failed shards does). ``calibrate(cfg, out)`` runs the fixed streams and the selector on
 validation episodes from sampled placements and writes the calibration file a test run reads (best
 fixed ID, eta, call budget).
 """
@@ -27,6 +29,7 @@ from srwm.eval.sweep import run_sweep
 
 MCAP_NAME = "run_manifest.mcap"
 ROLLOUT_TOPIC = "/srwm/rollouts"
+FAILED_TOPIC = "/srwm/failed_shards"
 
 
 class RunDirError(ValueError):
@@ -34,10 +37,11 @@ class RunDirError(ValueError):
 
 
 def _execute(cfg, cal, jobs: list[Job], out: Path, workers: int, video: bool, stage: str, envs=None,
-             spec: ExecutorSpec | None = None, finish=None, inits_per_shard: int | None = None) -> dict:
+             spec: ExecutorSpec | None = None, finish=None, inits_per_shard: int | None = None,
+             on_incomplete=None) -> dict:
     """`jobs` in datatrove shards (``sweep.run_sweep``): `spec`'s executor, or `workers` local processes."""
     return run_sweep(cfg, cal, jobs, out, spec or ExecutorSpec(workers=workers), video, envs, stage,
-                     inits_per_shard, finish)
+                     inits_per_shard, finish, on_incomplete)
 
 
 def _todo(jobs: list[Job], out: Path) -> list[Job]:
@@ -57,7 +61,7 @@ def _check_run_dir(cfg: RunConfig, out: Path, resume: bool) -> None:
 
 def write_mcap_manifest(path: Path, cfg: RunConfig, manifest: R.RunManifest, rows: list[R.RolloutRecord]) -> None:
     """MCAP copy of the run manifest: run config TOML + manifest JSON attached, flat metadata, one
-    message per finished rollout (its record as JSON)."""
+    message per finished rollout (its record as JSON) and one per failed shard (``FAILED_TOPIC``)."""
     import dataclasses
 
     from mcap.writer import Writer
@@ -81,12 +85,18 @@ def write_mcap_manifest(path: Path, cfg: RunConfig, manifest: R.RunManifest, row
                 "step_limit": str(cfg.step_limit), "protocol": cfg.protocol_note(),
                 **{f"checkpoint.{k}": v for k, v in manifest.checkpoints.items()},
                 **{f"package.{k}": v for k, v in manifest.package_versions.items()}}
+        flat["failed_shards"] = str(len(manifest.failed_shards))
         w.add_metadata("srwm.eval", flat)
         sid = w.register_schema("srwm.RolloutRecord", "jsonschema", b'{"type":"object"}')
         ch = w.register_channel(ROLLOUT_TOPIC, "json", sid)
         for i, r in enumerate(rows):
             w.add_message(ch, log_time=i, publish_time=i, sequence=i,
                           data=json.dumps(dataclasses.asdict(r), default=str).encode())
+        if manifest.failed_shards:  # one message a shard that failed, as the JSON manifest names it
+            fid = w.register_schema("srwm.FailedShard", "jsonschema", b'{"type":"object"}')
+            fch = w.register_channel(FAILED_TOPIC, "json", fid)
+            for i, f in enumerate(manifest.failed_shards):
+                w.add_message(fch, log_time=i, publish_time=i, sequence=i, data=json.dumps(f, default=str).encode())
         w.finish()
 
 
@@ -130,8 +140,11 @@ def evaluate(cfg: RunConfig, out: Path, workers: int = 1, resume: bool = False, 
     manifest = run_manifest(cfg, cal, shas, variants)
     if (out / R.MANIFEST_NAME).exists():  # an earlier stage's generators stay named (same run config hash)
         old = R.read_manifest(out / R.MANIFEST_NAME)
+        # and so do the failed shards of the stages this launch does not run again
+        kept = tuple(f for f in old.failed_shards if not _in_stage(f, stage_rules, stage_cks))
         manifest = dataclasses.replace(manifest, checkpoints={**old.checkpoints, **manifest.checkpoints},
-                                       call_budget=manifest.call_budget if cal is not None else old.call_budget)
+                                       call_budget=manifest.call_budget if cal is not None else old.call_budget,
+                                       failed_shards=kept)
     out.mkdir(parents=True, exist_ok=True)
     R.write_manifest(out / R.MANIFEST_NAME, manifest)
     # without the calibration best_fixed's stream is unknown; it is one of the fixed streams when those are registered
@@ -142,7 +155,8 @@ def evaluate(cfg: RunConfig, out: Path, workers: int = 1, resume: bool = False, 
     todo = _todo(jobs, out)
     t0 = time.time()
     report = _execute(cfg, cal, jobs, out, workers, video or cfg.video, "rollouts", envs, executor,
-                      finish=(finish_run, (cfg, cal, str(out), manifest, derived)), inits_per_shard=inits_per_shard)
+                      finish=(finish_run, (cfg, cal, str(out), manifest, derived)), inits_per_shard=inits_per_shard,
+                      on_incomplete=(record_failed_shards, (cfg, str(out), manifest, variants)))
     rows = R.read_rollouts(sorted((out / RUNS_SUBDIR).glob(f"*{R.ROLLOUTS_SUFFIX}")))
     n_derived = sum(r.rule == R.BEST_FIXED for r in rows)
     return dict(jobs=len(jobs), registered=registered, ran=len(todo), skipped=len(jobs) - len(todo),
@@ -158,6 +172,25 @@ def finish_run(cfg: RunConfig, cal, out: str, manifest: R.RunManifest, derived) 
     rows = R.read_rollouts(sorted((out / RUNS_SUBDIR).glob(f"*{R.ROLLOUTS_SUFFIX}")))
     write_mcap_manifest(out / MCAP_NAME, cfg, manifest, rows)
     return n
+
+
+def _in_stage(failed: dict, rules: set[str], checkpoints: set[str]) -> bool:
+    """Whether a launch of these rules and checkpoints runs the failed shard again (a finishing step always)."""
+    if failed.get("checkpoint") is None:
+        return True
+    return failed["checkpoint"] in checkpoints and bool({r.split(":")[0] for r in failed.get("rules", ())} & rules)
+
+
+def record_failed_shards(cfg: RunConfig, out: str, manifest: R.RunManifest, variants: dict[str, str],
+                         failed: list[dict]) -> None:
+    """The run manifest (JSON and its MCAP copy, with the records written so far) naming the shards that did not
+    finish (``sweep.name_failed_shards``), beside those of other stages it already named."""
+    out = Path(out)
+    failed = [dict(f, variant=variants.get(f.get("checkpoint"))) for f in failed]
+    manifest = dataclasses.replace(manifest, failed_shards=tuple(manifest.failed_shards) + tuple(failed))
+    R.write_manifest(out / R.MANIFEST_NAME, manifest)
+    rows = R.read_rollouts(sorted((out / RUNS_SUBDIR).glob(f"*{R.ROLLOUTS_SUFFIX}")))
+    write_mcap_manifest(out / MCAP_NAME, cfg, manifest, rows)
 
 
 def calibrate(cfg: RunConfig, out: Path, workers: int = 1, envs: dict | None = None) -> Path:
@@ -221,4 +254,5 @@ def _min_distance(out: Path, jobs: list[Job]) -> float:
     return best
 
 
-__all__ = ["evaluate", "calibrate", "finish_run", "write_mcap_manifest", "RunDirError", "MCAP_NAME", "ROLLOUT_TOPIC"]
+__all__ = ["evaluate", "calibrate", "finish_run", "record_failed_shards", "write_mcap_manifest", "RunDirError",
+           "MCAP_NAME", "ROLLOUT_TOPIC", "FAILED_TOPIC"]

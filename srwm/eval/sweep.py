@@ -11,7 +11,9 @@ per rollout through ``srwm.records.outcomes`` exactly as before, so ``srwm-table
 Resume: a rank's datatrove completion marker (``RUN_DIR/datatrove/<stage>/completions``) is trusted only
 while every record of its block is on disk (``forget_ranks_missing_records``); a rank that runs skips the
 rollouts whose record exists. A shard that raises is retried ``retries`` times, then named in
-``datatrove/<stage>/failures/`` and in the error; nothing else of the run is lost.
+``datatrove/<stage>/failures/`` and in the error, and handed (``name_failed_shards``: checkpoint, task, init
+slice, rules, attempts, the exception text) to ``run_sweep``'s ``on_incomplete``, which srwm-eval uses to name
+it in the run manifest; nothing else of the run is lost. On Slurm the finishing stage hands them over.
 """
 
 from __future__ import annotations
@@ -23,8 +25,8 @@ from typing import Callable
 
 from datatrove.pipeline.base import PipelineStep
 
-from srwm.executors import (ExecutorSpec, Stage, completed_ranks, reset, run_shards, run_stages, shard_block,
-                            stage_dir)
+from srwm.executors import (FAILURES, ExecutorSpec, ShardsIncomplete, Stage, completed_ranks, reset, run_shards,
+                            run_stages, shard_block, stage_dir)
 from srwm.records import outcomes as R
 from srwm.eval.runner import RUNS_SUBDIR, Job, run_group
 
@@ -120,23 +122,55 @@ class EvalShards(PipelineStep):
 
 class CallOnce(PipelineStep):
     """A one-rank stage that calls ``fn(*args)`` (a module-level function: it is pickled by reference), after
-    checking that the stage before it finished."""
+    checking that the stage before it finished. When it did not, ``on_incomplete`` (a function and its
+    arguments) is called first with the named failures (``name_failed_shards`` of ``shards``): on Slurm this
+    stage is the first to see them."""
 
     type = "srwm eval"
     name = "finish run"
 
-    def __init__(self, fn: Callable, args: tuple, logging_dir: str, after: str, after_tasks: int, retries: int):
+    def __init__(self, fn: Callable, args: tuple, logging_dir: str, after: str, after_tasks: int, retries: int,
+                 shards: list[EvalShard] = (), on_incomplete: tuple[Callable, tuple] | None = None):
         super().__init__()
         self.fn, self.args = fn, args
         self.logging_dir, self.after, self.after_tasks, self.retries = logging_dir, after, after_tasks, retries
+        self.shards, self.on_incomplete = list(shards), on_incomplete
 
     def run(self, data=None, rank: int = 0, world_size: int = 1):
         from srwm.executors import require_complete
 
-        require_complete(self.logging_dir, self.after, self.after_tasks)
+        try:
+            require_complete(self.logging_dir, self.after, self.after_tasks)
+        except ShardsIncomplete as e:
+            if self.on_incomplete is not None:
+                fn, args = self.on_incomplete
+                fn(*args, name_failed_shards(e, self.shards, self.after_tasks, self.logging_dir))
+            raise
         run_shards(self.logging_dir, "finish", rank, [self.fn.__name__], lambda _: self.fn(*self.args),
                    self.retries, log=print)
         return iter(())
+
+
+def name_failed_shards(e: ShardsIncomplete, shards: list[EvalShard], tasks: int, logging_dir: str | Path) -> list[dict]:
+    """What a ShardsIncomplete names, one entry a shard as the run manifest records it: the stage, the shard's
+    plan entry (index, checkpoint, task, init slice, rules, rollouts), its rank, ``attempts`` and ``retries``
+    (spent after the first), ``reason`` (the exception text) and ``failure_file`` (with the traceback). The
+    shards of a rank that never finished (killed) are named with ``attempts`` None; a failure of the finishing
+    step has no plan entry (``shard`` is its step's name)."""
+    by_name = {s.name: s for s in shards}
+    out = []
+    for f in e.failures:
+        s = by_name.get(f["shard"])
+        out.append(dict(s.to_dict() if s else {"shard": f["shard"]}, stage=e.stage, rank=f["rank"],
+                        attempts=f["attempts"], retries=f["attempts"] - 1, reason=f["reason"],
+                        failure_file=str(stage_dir(logging_dir, e.stage) / FAILURES / f"{f['rank']:05d}.json")))
+    failed = {f["rank"] for f in e.failures}
+    for rank in (r for r in e.incomplete if r not in failed):
+        why = f"rank {rank} did not finish (killed, or lost with its node); no failure was recorded"
+        block = [shards[i].to_dict() for i in shard_block(len(shards), tasks, rank)] if e.stage != "finish" else []
+        for d in block or [{"shard": e.stage}]:
+            out.append(dict(d, stage=e.stage, rank=rank, attempts=None, retries=None, reason=why, failure_file=None))
+    return out
 
 
 def forget_ranks_missing_records(logging_dir: Path, stage: str, step: EvalShards) -> list[int]:
@@ -152,9 +186,13 @@ def forget_ranks_missing_records(logging_dir: Path, stage: str, step: EvalShards
 
 def run_sweep(cfg, cal, jobs: list[Job], out: Path, spec: ExecutorSpec, video: bool = False,
               envs: dict | None = None, stage: str = "rollouts", inits_per_shard: int | None = None,
-              finish: tuple[Callable, tuple] | None = None) -> dict:
+              finish: tuple[Callable, tuple] | None = None,
+              on_incomplete: tuple[Callable, tuple] | None = None) -> dict:
     """Run every job of ``jobs`` that has no record in ``out`` through datatrove, then ``finish`` (a function
-    and its arguments) as a one-rank stage. -> ``run_stages``' report, plus the shard plan."""
+    and its arguments) as a one-rank stage. -> ``run_stages``' report, plus the shard plan.
+
+    A stage that does not finish raises ``ShardsIncomplete``; before that, ``on_incomplete`` (a module-level
+    function and its first arguments) is called with the failures ``name_failed_shards`` names."""
     out = Path(out)
     shards = plan_shards(jobs, inits_per_shard)
     # one local worker: one rank, in this process (it may hold the caller's envs); else one rank a shard
@@ -174,9 +212,15 @@ def run_sweep(cfg, cal, jobs: list[Job], out: Path, spec: ExecutorSpec, video: b
     if finish is not None:
         (stage_dir(logs, "finish") / "completions" / "00000").unlink(missing_ok=True)  # finishing is redone
         stages.append(Stage("finish", [CallOnce(finish[0], finish[1], str(logs.resolve()), stage, tasks,
-                                                spec.retries)], 1, workers=1, gpus=False))
-    report = run_stages(spec, stages, logs)
+                                                spec.retries, shards, on_incomplete)], 1, workers=1, gpus=False))
+    try:
+        report = run_stages(spec, stages, logs)
+    except ShardsIncomplete as e:
+        if on_incomplete is not None:
+            fn, args = on_incomplete
+            fn(*args, name_failed_shards(e, shards, tasks, logs))
+        raise
     return {**report, "shards": len(shards), "tasks": tasks, "logging_dir": str(logs)}
 
 
-__all__ = ["EvalShard", "EvalShards", "CallOnce", "plan_shards", "run_sweep", "LOGGING_SUBDIR"]
+__all__ = ["EvalShard", "EvalShards", "CallOnce", "plan_shards", "run_sweep", "name_failed_shards", "LOGGING_SUBDIR"]

@@ -40,6 +40,7 @@ ROLLOUTS_SUFFIX = ".rollouts.parquet"
 VALIDATION_SUFFIX = ".validation.parquet"
 COST_SUFFIX = ".cost.parquet"
 MANIFEST_NAME = "run_manifest.json"
+FAILED_SHARD_KEYS = ("stage", "shard", "reason", "attempts")  # what every RunManifest.failed_shards entry names
 
 # Decision rules (paper Table 1, "Candidate Accounting"). Oracle@K is not a rule that runs: srwm-tables derives it
 # per init as the max over the fixed-stream outcomes k < K (stream 0 is Candidate 0).
@@ -215,6 +216,11 @@ class RunManifest:
     (variant -> sha256; records carrying another hash are refused), ``init_indices`` (test rollouts on an init
     not registered here are refused), and, for ``table1_for_runs``, ``suite``, ``tasks``, ``env_seeds``,
     ``rules``, ``K`` and ``mask_conditions``, which become that table's expectation.
+
+    ``failed_shards``: the evaluation shards that raised on every attempt (or whose rank never finished) in the
+    last launch, as srwm-eval names them (stage, shard, checkpoint, variant, task, inits, rules, rank, attempts,
+    retries spent, the exception text, the failure file); srwm-tables reports each as a missing-record reason.
+    Empty for a run whose every shard finished; a relaunch that finishes them rewrites it empty.
     """
 
     run_id: str
@@ -237,6 +243,7 @@ class RunManifest:
     git_commit: str = ""
     hardware: str = ""
     created_utc: str = ""
+    failed_shards: tuple[dict[str, Any], ...] = ()
     record_schema_version: int = RECORD_SCHEMA_VERSION
 
     def check(self) -> None:
@@ -244,6 +251,10 @@ class RunManifest:
         for r in self.rules:
             if r not in RULES:
                 raise RecordError(f"rules: unknown rule {r!r} (known: {', '.join(RULES)})")
+        for i, f in enumerate(self.failed_shards):
+            lacking = [k for k in FAILED_SHARD_KEYS if k not in f]
+            if lacking:
+                raise RecordError(f"failed_shards[{i}]: lacks {', '.join(lacking)}")
 
 
 # ----------------------------------------------------------------------------------------------- validation
@@ -449,7 +460,10 @@ def write_manifest(path: Path | str, manifest: RunManifest) -> Path:
         manifest.check()
     except RecordError as e:
         raise RecordError(f"{path}: {e}") from None
-    text = json.dumps(dataclasses.asdict(manifest), indent=2, sort_keys=True, default=_json_default)
+    data = dataclasses.asdict(manifest)
+    if not data["failed_shards"]:  # a run without failures writes the manifest it wrote before the field
+        del data["failed_shards"]
+    text = json.dumps(data, indent=2, sort_keys=True, default=_json_default)
     return _atomic_write(path, lambda tmp: tmp.write_text(text + "\n"))
 
 
@@ -536,7 +550,7 @@ def latency_summary(samples_ms: Sequence[float]) -> dict[str, float | None]:
 
 
 __all__ = [
-    "RECORD_SCHEMA_VERSION", "ROLLOUTS_SUFFIX", "VALIDATION_SUFFIX", "COST_SUFFIX", "MANIFEST_NAME",
+    "RECORD_SCHEMA_VERSION", "ROLLOUTS_SUFFIX", "VALIDATION_SUFFIX", "COST_SUFFIX", "MANIFEST_NAME", "FAILED_SHARD_KEYS",
     "CANDIDATE0", "FIXED", "BEST_FIXED", "RANDOM", "SELECTOR", "FULL_RESAMPLING", "SUFFIX_REPAIR", "RULES",
     "INIT_KINDS", "SPLITS", "MASK_CONDITIONS", "SUITES", "RecordError",
     "RolloutRecord", "ValidationRecord", "TrainCostRecord", "RunManifest", "RecordFiles",

@@ -2,8 +2,8 @@
 
 Every check that can refuse a cell is here, as a ``Problem`` naming table, cell and run:
 
-- ``missing``      an expected run, rollout, stream, repeat or metric has no record (only this kind may be shown
-                   as a marked gap with ``--partial``);
+- ``missing``      an expected run, rollout, stream, repeat or metric has no record, or the run's manifest names a
+                   failed shard of the cell (only this kind may be shown as a marked gap with ``--partial``);
 - ``duplicated``   a run whose manifest, rollouts, validation rows or cost repeats appear more than once;
 - ``test-selected`` a checkpoint, threshold or fixed id chosen on test inits (or a best fixed id whose
                    selection split is not recorded);
@@ -175,6 +175,28 @@ def _check_rollout_rows(cell: Cell, store: RecordStore, sel: Selection, rows: pd
                                                   f"{_units_text(unreg)}")
 
 
+_STREAMS = (R.CANDIDATE0, R.FIXED)  # what Oracle@K and the derived best fixed rows are read from
+
+
+def failed_shards(cell: Cell, man: R.RunManifest, sel: Selection) -> None:
+    """A ``missing`` problem for each shard the run's manifest names as failed that holds rollouts of this cell
+    (its variant, a task of the cell's suite, one of its rules; a failed finishing step: every cell): srwm-eval
+    gave up on it, so the cell's records are incomplete until a relaunch (``srwm-eval run --resume``) finishes it."""
+    want = {sel.rule} | (set(_STREAMS) if sel.rule in (ORACLE, R.BEST_FIXED) else set())
+    for f in man.failed_shards:
+        rules = {r.split(":")[0] for r in f.get("rules", ())}
+        if f.get("checkpoint") is not None and not (
+                (sel.variant is None or f.get("variant") in (None, sel.variant))
+                and man.suite in sel.suites and f.get("task") in sel.tasks.get(man.suite, ())
+                and (not rules or rules & want)):
+            continue
+        what = (f"{f['checkpoint']} task {f['task']} inits {f['inits'][0]}-{f['inits'][-1]}, "
+                if f.get("checkpoint") is not None else "")
+        tries = f"after {f['attempts']} attempt(s)" if f["attempts"] is not None else "never finished"
+        cell.problem(man.run_id, "missing", f"the run's manifest names failed shard {f['shard']} ({what}{f['stage']} "
+                                            f"stage), {tries}: {f['reason']}; rerun it with srwm-eval run --resume")
+
+
 def rollout_cell(cell: Cell, store: RecordStore, sel: Selection) -> None:
     """Fill ``cell.outcomes`` (unit -> success) from the rollouts of ``sel``; problems for whatever is wrong."""
     cell.variant, cell.rule = sel.variant, sel.rule
@@ -189,6 +211,8 @@ def rollout_cell(cell: Cell, store: RecordStore, sel: Selection) -> None:
     runs = check_runs(cell, store, sel.runs, need_manifest=True)
     if not runs or cell.problems:
         return
+    for run in runs:
+        failed_shards(cell, store.manifests[run][0], sel)
     df = store.rollouts
     rows = select_rows(df, sel, runs) if len(df) else df
     for run in runs:
