@@ -90,6 +90,38 @@ def _typed_data_files(schema):
             pa.register_extension_type(t(tuple(range(1, nd + 1)), "int64"))  # as `datasets` does at import
 
 
+def read_episodes(root: Path):
+    """LeRobot's ``io_utils.load_episodes`` (meta/episodes without its ``stats/`` columns, as a ``datasets.Dataset``)
+    read with pyarrow into memory: the same rows, columns and features (``Features.from_arrow_schema`` of the
+    parquet schema, as HF's parquet builder infers them). LeRobot's own reads every column through HF's
+    parquet builder, which converts all of them (610 ``stats/`` columns of 627 in a smoke build) into an Arrow
+    cache under ~/.cache/huggingface before dropping them: CPU seconds a part that the merge spent once for
+    every part (``aggregate_datasets`` loads each part's metadata)."""
+    import datasets
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    paths = sorted((Path(root) / "meta" / "episodes").glob("*/*.parquet"))
+    if not paths:
+        raise FileNotFoundError(f"Provided directory does not contain any parquet file: {Path(root) / 'meta' / 'episodes'}")
+    cols = [n for n in pq.read_schema(paths[0]).names if not n.startswith("stats/")]
+    table = pa.concat_tables([pq.read_table(p, columns=cols) for p in paths])
+    return datasets.Dataset(datasets.table.InMemoryTable(table))
+
+
+@contextmanager
+def _episodes_in_memory():
+    """While aggregating, LeRobot's metadata reads each part's episodes with ``read_episodes``."""
+    import lerobot.datasets.dataset_metadata as dm
+
+    orig = dm.load_episodes
+    dm.load_episodes = read_episodes
+    try:
+        yield
+    finally:
+        dm.load_episodes = orig
+
+
 def recompute_stats(root: Path) -> None:
     """meta/stats.json from meta/episodes' per-episode statistics, folded in episode order the way
     ``LeRobotDatasetMetadata.save_episode`` folds them. Equal to the recording writer's to float32 round-off
@@ -148,7 +180,7 @@ def merge_parts(plan) -> Path:
     import pyarrow.parquet as pq
 
     schema = pq.read_schema(next((roots[0] / "data").rglob("*.parquet")))
-    with _typed_data_files(schema):
+    with _typed_data_files(schema), _episodes_in_memory():
         aggregate_datasets([plan.repo_id] * len(roots), plan.repo_id, roots=roots, aggr_root=merged)
     for src, base, recs in sources:
         _copy_scenes(src, merged, recs, base)
@@ -170,4 +202,4 @@ def merge_parts(plan) -> Path:
     return out
 
 
-__all__ = ["merge_parts", "recompute_stats"]
+__all__ = ["merge_parts", "read_episodes", "recompute_stats"]

@@ -218,7 +218,7 @@ def run_sweep(cfg, cal, jobs: list[Job], out: Path, spec: ExecutorSpec, video: b
     except ShardsIncomplete as e:
         if on_incomplete is not None:
             fn, args = on_incomplete
-            fn(*args, name_failed_shards(e, shards, tasks, logs))
+            fn(*args, name_failed_shards(e, shards, tasks, logs.resolve()))
         raise
     return {**report, "shards": len(shards), "tasks": tasks, "logging_dir": str(logs)}
 
