@@ -273,3 +273,13 @@ def _json_default(o):
     raise TypeError(f"not JSON serialisable: {type(o).__name__}")
 
 
+def sim_state_dim(cache: Path, jobs: list[TaskJob]) -> int | None:
+    """The widest simulator state among the cached episodes of `jobs` (None: every one dropped): the
+    padded width of `observation.sim_state`."""
+    dims = []
+    for job in jobs:
+        for e in job.episodes:
+            with np.load(cache / f"episode_{e.index:06d}.npz") as z:
+                if "ctrl.states" in z:
+                    dims.append(z["ctrl.states"].shape[1])
+    return max(dims) if dims else None

@@ -22,7 +22,7 @@ from tqdm import tqdm
 
 from srwm.atomic import atomic_write_text
 from srwm.datasets import schema
-from srwm.datasets.build_generate import MIN_WINDOW_FRAMES
+from srwm.datasets.build_generate import MIN_WINDOW_FRAMES, sim_state_dim
 from srwm.datasets.build_plan import BuildError, TaskJob
 from srwm.datasets.manifest import Manifest
 from srwm.labeling.sim.scene import REPLAY_TOL, save_scene, scene_path
@@ -91,18 +91,6 @@ def quiet_libav() -> None:
     concatenation stay out of a build's output."""
     av.logging.set_level(av.logging.ERROR)
     av.logging.set_libav_level(av.logging.ERROR)
-
-
-def sim_state_dim(cache: Path, jobs: list[TaskJob]) -> int | None:
-    """The widest simulator state among the cached episodes of `jobs` (None: every one dropped): the
-    padded width of `observation.sim_state`."""
-    dims = []
-    for job in jobs:
-        for e in job.episodes:
-            with np.load(cache / f"episode_{e.index:06d}.npz") as z:
-                if "ctrl.states" in z:
-                    dims.append(z["ctrl.states"].shape[1])
-    return max(dims) if dims else None
 
 
 def write_dataset(m: Manifest, jobs: list[TaskJob], cache: Path, root: Path, repo_id: str,

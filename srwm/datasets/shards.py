@@ -23,6 +23,10 @@ Stages, all under the staging folder ``.<name>.partial/`` beside the output:
 Every part and the merge are written in a temporary folder and renamed, so a killed rank leaves only
 complete files; datatrove's completion markers (``LOGGING_DIR/<stage>/completions``) make a relaunch run
 only the ranks that did not finish, and a rank redoes only what its shards' files do not hold.
+
+``build_write`` is imported where the write stage uses it, not here: it imports LeRobot and torch, which a
+spawned generate worker never uses (importing this module with it took 7.2 CPU seconds, 5.5 of them LeRobot's;
+without it this module, build_generate and LIBERO's envs take 1.1).
 """
 
 from __future__ import annotations
@@ -36,7 +40,7 @@ from pathlib import Path
 from datatrove.pipeline.base import PipelineStep
 
 from srwm.atomic import atomic_write_text
-from srwm.datasets import build_generate, build_write
+from srwm.datasets import build_generate
 from srwm.datasets.build_plan import BuildError, TaskJob
 from srwm.datasets.build_summary import build_summary, input_hashes
 from srwm.datasets.manifest import Manifest
@@ -119,6 +123,8 @@ class BuildPlan:
 
     def parts(self) -> list[tuple[str, list[TaskJob]]]:
         """(part name, its TaskJobs restricted to the part's episodes), in merge order."""
+        from srwm.datasets import build_write
+
         if self.tasks == 1:
             return [("all_00000", self.jobs)]
         out = []
@@ -147,7 +153,7 @@ class BuildPlan:
                 progress(len(job.episodes))
             return
         build_generate.generate_task(self.m, job, self.cache, progress=progress, policy=self.policy)
-        dim = build_write.sim_state_dim(self.cache, [job])
+        dim = build_generate.sim_state_dim(self.cache, [job])
         atomic_write_text(self.shard_marker(shard), json.dumps(dict(shard.to_dict(), state_dim=dim)))
 
     # -- stage 2 ------------------------------------------------------------------------------------
@@ -169,6 +175,8 @@ class BuildPlan:
     def write_part(self, name: str, jobs: list[TaskJob], state_dim: int) -> Path:
         """One complete dataset of `jobs`' episodes at parts/<name>/dataset (+ records.json), via a
         temporary folder renamed into place. A part whose episodes were all dropped has records only."""
+        from srwm.datasets import build_write
+
         tmp = self.parts_dir / f".{name}.tmp"
         shutil.rmtree(tmp, ignore_errors=True)
         root = tmp / "dataset"
