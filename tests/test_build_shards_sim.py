@@ -1,5 +1,6 @@
-"""A sharded build (datatrove's local executor, one rank a task) equals the single-process build of the same
-two-task manifest, and a shard killed mid-build is the only one a relaunch runs, merging to the same dataset.
+"""A sharded build (datatrove's local executor, one rank a task; and on a one-machine Ray) equals the
+single-process build of the same two-task manifest, and a shard killed mid-build is the only one a relaunch
+runs, merging to the same dataset.
 
 The manifest is smoke.toml with libero_spatial tasks 0 and 1 (one sampled placement each, 64x64)."""
 
@@ -54,6 +55,24 @@ def test_sharded_build_equals_the_single_process_build(single, two_tasks, tmp_pa
     for stage, ranks in (("generate", 2), ("write", 2), ("merge", 1)):  # datatrove's markers, one a rank
         assert sorted(p.name for p in (logs / stage / "completions").iterdir()) == [f"{r:05d}" for r in range(ranks)]
     assert not staging_dir(out).exists()
+
+
+def test_ray_build_equals_the_single_process_build(single, two_tasks, tmp_path):
+    """The same two shards on a one-machine Ray (``ray.init(num_cpus=2)``: the executor's default with no
+    RAY_ADDRESS) merge to the same dataset as the single-process build."""
+    import ray
+
+    out = tmp_path / "ray"
+    try:
+        assert main(["build", str(two_tasks), "--out", str(out), "--executor", "ray", "--tasks", "2", "--workers", "2",
+                     "--logging-dir", str(tmp_path / "logs")]) == 0
+        assert ray.is_initialized() and ray.cluster_resources().get("CPU") == 2
+    finally:
+        ray.shutdown()
+    assert differences(single, out) == []
+    build = json.loads((out / "meta" / "srwm.json").read_text())["build"]
+    assert build["executor"] == dict(kind="ray", workers=2, tasks=2, retries=2)
+    assert sorted(read_provenance(out / "provenance.mcap")["metadata"]["srwm.shards"]) == ["0000", "0001"]
 
 
 def _wait_for(path: Path, proc, timeout: float) -> None:
