@@ -240,6 +240,21 @@ class HDF5Source:
                                   "source_episode": str(ep.attrs.get("source_episode", f"{path}:{demo}"))})
 
 
+def _windowed(env, ep, release_tail: int):
+    """A windowed rollout (``run_deviation``'s or ``run_handover``'s: actions, states, ctrl, warmstart,
+    success, windows) -> (actions, states, ctrl, warm, tail, SourceWindows), with the release tail added to a
+    success; the tail belongs to the repair suffix, so a repair window runs to the end."""
+    actions, states, tail = np.asarray(ep.actions, np.float64), np.asarray(ep.states, np.float64), False
+    ctrl, warm = np.asarray(ep.ctrl, np.float64), np.asarray(ep.warmstart, np.float64)
+    if ep.success:
+        actions, states, ctrl, warm, tail = _with_tail(env, actions, states, ctrl, warm, release_tail)
+    T = len(actions)
+    windows = [SourceWindow(w.pool, w.source_episode, w.start, T if w.pool == "repair" else w.end,
+                            info=dict(violation_frame=w.violation_frame, suffix_start=w.suffix_start))
+               for w in ep.windows]
+    return actions, states, ctrl, warm, tail, windows
+
+
 @dataclass
 class DeviationSource:
     """`srwm.labeling.sources.deviation.run_deviation` from the official init state; the
@@ -267,16 +282,7 @@ class DeviationSource:
         ep = run_deviation(env, spec, dev, source_episode=src, rng=np.random.default_rng(job.seed),
                            config=ExpertConfig.from_dict(self.expert), max_steps=self.max_steps,
                            repair_prefix=self.repair_prefix)
-        actions, states, tail = np.asarray(ep.actions, np.float64), np.asarray(ep.states, np.float64), False
-        ctrl, warm = np.asarray(ep.ctrl, np.float64), np.asarray(ep.warmstart, np.float64)
-        if ep.success:
-            actions, states, ctrl, warm, tail = _with_tail(env, actions, states, ctrl, warm, self.release_tail)
-        T = len(actions)
-        windows = []
-        for w in ep.windows:
-            end = T if w.pool == "repair" else w.end  # the tail belongs to the repair suffix
-            windows.append(SourceWindow(w.pool, w.source_episode, w.start, end, info=dict(
-                violation_frame=w.violation_frame, suffix_start=w.suffix_start)))
+        actions, states, ctrl, warm, tail, windows = _windowed(env, ep, self.release_tail)
         yield SourceEpisode(actions=actions, states=states, success=bool(ep.success),
                             pool="deviation", windows=windows, gripper=ctrl[:, :2].copy(), scene=scene, ctrl=ctrl,
                             warmstart=warm,
@@ -316,14 +322,7 @@ class PolicyRolloutSource:
                           stall_steps=self.stall_steps, max_steps=self.max_steps,
                           config=ExpertConfig.from_dict(self.expert), repair_prefix=self.repair_prefix,
                           source_episode=src)
-        actions, states, tail = ep.actions, ep.states, False
-        ctrl, warm = ep.ctrl, ep.warmstart
-        if ep.success:
-            actions, states, ctrl, warm, tail = _with_tail(env, actions, states, ctrl, warm, self.release_tail)
-        T = len(actions)
-        windows = [SourceWindow(w.pool, w.source_episode, w.start, T if w.pool == "repair" else w.end,
-                                info=dict(violation_frame=w.violation_frame, suffix_start=w.suffix_start))
-                   for w in ep.windows]
+        actions, states, ctrl, warm, tail, windows = _windowed(env, ep, self.release_tail)
         handover = dict(step=int(ep.handover), reason=ep.reason, onset=ep.onset, policy_success=bool(ep.policy_success),
                         recovered=bool(ep.success and not ep.policy_success), failure=ep.failure)
         yield SourceEpisode(actions=actions, states=states, success=bool(ep.success), pool="policy_rollout",
