@@ -50,3 +50,34 @@ def train_smoke(smoke_dataset):
         return run_dir
 
     return run
+
+
+#: small LeRobot policies for 2-step trainings on the smoke build (CPU, no pretrained backbone: nothing is downloaded)
+LEROBOT_POLICY_ARGS = {
+    "diffusion": ["--policy.down_dims=[32,64]", "--policy.horizon=16", "--policy.n_action_steps=8"],
+    "act": ["--policy.dim_model=64", "--policy.dim_feedforward=128", "--policy.n_encoder_layers=1",
+            "--policy.n_decoder_layers=1", "--policy.chunk_size=8", "--policy.n_action_steps=8"],
+}
+
+
+@pytest.fixture(scope="session")
+def lerobot_trained(smoke_dataset, tmp_path_factory):
+    """`lerobot_trained(policy_type)` -> (output dir, its CompletedProcess): `lerobot-train` itself, 2 steps of
+    LeRobot's own policy on the smoke build with documented flags only, once per type and test session."""
+    import subprocess
+
+    done = {}
+
+    def run(policy_type: str):
+        if policy_type not in done:
+            out = tmp_path_factory.mktemp(f"lerobot_{policy_type}") / "train"
+            args = [str(Path(sys.executable).parent / "lerobot-train"), f"--dataset.root={smoke_dataset}",
+                    "--dataset.repo_id=srwm/smoke", f"--policy.type={policy_type}",
+                    "--policy.pretrained_backbone_weights=null", "--policy.push_to_hub=false", "--policy.device=cpu",
+                    *LEROBOT_POLICY_ARGS[policy_type], "--steps=2", "--batch_size=2", "--num_workers=0",
+                    "--save_freq=2", "--log_freq=1", "--wandb.enable=false", f"--output_dir={out}"]
+            env = {**os.environ, "HF_HUB_OFFLINE": "1"}
+            done[policy_type] = (out, subprocess.run(args, capture_output=True, text=True, env=env, timeout=900))
+        return done[policy_type]
+
+    return run

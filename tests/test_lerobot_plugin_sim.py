@@ -50,13 +50,8 @@ def test_lerobot_eval_runs_an_srwm_checkpoint(train_smoke, tmp_path):
     assert load_generator(str(pm)).variant == "srwm"
 
 
-def test_lerobot_train_diffusion_on_the_smoke_build(smoke_dataset, tmp_path):
-    out = tmp_path / "diffusion"
-    r = run(["lerobot-train", f"--dataset.root={smoke_dataset}", "--dataset.repo_id=srwm/smoke",
-             "--policy.type=diffusion", "--policy.pretrained_backbone_weights=null", "--policy.push_to_hub=false",
-             "--policy.device=cpu", "--policy.down_dims=[32,64]", "--policy.horizon=16", "--policy.n_action_steps=8",
-             "--steps=2", "--batch_size=2", "--num_workers=0", "--save_freq=2", "--log_freq=1",
-             "--wandb.enable=false", f"--output_dir={out}"])
+def test_lerobot_train_diffusion_on_the_smoke_build(lerobot_trained):
+    out, r = lerobot_trained("diffusion")  # conftest: lerobot-train, 2 steps, documented flags only
     log = r.stdout + r.stderr
     assert r.returncode == 0, log[-4000:]
     ck = out / "checkpoints" / "000002" / "pretrained_model"

@@ -21,8 +21,8 @@ import numpy as np
 
 from srwm.executors import ExecutorSpec
 from srwm.records import outcomes as R
-from srwm.eval.protocol import (CALIBRATED_RULES, Calibration, GeneratorCalibration, RunConfig, load_calibration,
-                                write_calibration)
+from srwm.eval.protocol import (CALIBRATED_RULES, Calibration, GeneratorCalibration, RunConfig, RunConfigError,
+                                load_calibration, write_calibration)
 from srwm.eval.rules import Rule, best_fixed_from_validation, eta_from_validation
 from srwm.eval.runner import LOGS_SUBDIR, RUNS_SUBDIR, Job, derived_records, plan_jobs, run_manifest
 from srwm.eval.sweep import run_sweep
@@ -102,11 +102,16 @@ def write_mcap_manifest(path: Path, cfg: RunConfig, manifest: R.RunManifest, row
 
 def _generator_ids(cfg: RunConfig, names=None) -> tuple[dict[str, str], dict[str, str]]:
     """checkpoint name -> sha256, variant (loads each generator once in this process); `names`: only these."""
-    from srwm.eval.policy import load_generator
+    from srwm.eval.runner import load_entry
 
     shas, variants = {}, {}
     for ck in (c for c in cfg.checkpoints if names is None or c.name in names):
-        g = load_generator(cfg.resolve(ck.path))
+        g = load_entry(cfg, ck.name)
+        other = [r for r in cfg.decision.rules if r != "candidate0"]
+        if g.prefix_steps is not None and other:  # a LeRobot policy (eval.lerobot_policy)
+            raise RunConfigError(f"{cfg.path}: checkpoint {ck.name!r} is a LeRobot policy ({g.variant}) with no "
+                                 f"world model to score candidates, so only rule 'candidate0' runs it; the run "
+                                 f"registers {other}: give it a run config of its own with rules = ['candidate0']")
         shas[ck.name], variants[ck.name] = g.sha256, g.variant
     return shas, variants
 

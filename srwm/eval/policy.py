@@ -6,7 +6,9 @@ statistics and an ``info`` dict with the checkpoint's sha256 and how it was sele
 ``random:<variant>[:<config>]`` builds a freshly initialised model (seeded) for
 pipeline checks and benches; its records say so (``checkpoint_sha256`` =
 ``random-init:<variant>:<config>:<seed>``, selection split ``None``). ``replay:<dataset dir>``
-executes a built dataset's own actions through the evaluator's path (``eval.replay``).
+executes a built dataset's own actions through the evaluator's path (``eval.replay``); a checkpoint
+`lerobot-train` wrote (LeRobot's Diffusion Policy, ACT, ...) runs as Candidate 0 of that policy
+(``eval.lerobot_policy``).
 """
 
 from __future__ import annotations
@@ -28,6 +30,13 @@ class Generator:
     @property
     def sha256(self) -> str:
         return str(self.info.get("checkpoint_sha256") or self.info.get("sha256") or "")
+
+    @property
+    def prefix_steps(self) -> int | None:
+        """Control steps a replan executes when the generator fixes them (a LeRobot policy's
+        n_action_steps x stride); None = the run's decision.prefix_steps."""
+        p = self.info.get("prefix_steps")
+        return None if p is None else int(p)
 
     @property
     def selection_split(self) -> str | None:
@@ -55,8 +64,10 @@ def random_generator(variant: str = "srwm", config: str = "cpu", seed: int = 0) 
                      {"checkpoint_sha256": tag, "selection": {"split": None}, "source": tag})
 
 
-def load_generator(path: str, device: str = "cpu") -> Generator:
-    """A run config's checkpoint path -> Generator (see module docstring)."""
+def load_generator(path: str, device: str = "cpu", cameras: tuple[str, ...] = ("agentview", "robot0_eye_in_hand"),
+                   fps: int = 0) -> Generator:
+    """A run config's checkpoint path -> Generator (see module docstring). `cameras` (the run's) and `fps`
+    (0 = its training dataset's) are read for a LeRobot policy checkpoint only (``eval.lerobot_policy``)."""
     if path.startswith("replay:"):
         from srwm.datasets.windows import libero_vocabulary
         from srwm.eval.replay import open_replay
@@ -71,6 +82,13 @@ def load_generator(path: str, device: str = "cpu") -> Generator:
         config = parts[1] if len(parts) > 1 else "cpu"
         seed = int(parts[2]) if len(parts) > 2 else 0
         return random_generator(variant, config, seed)
+    from srwm.eval.lerobot_policy import lerobot_config, open_lerobot
+
+    if lerobot_config(path) is not None:  # lerobot-train's output: Candidate 0 of that policy
+        from srwm.datasets.windows import libero_vocabulary
+
+        model, cfg, variant, info = open_lerobot(path, cameras, fps, device)
+        return Generator(model, cfg, variant, libero_vocabulary(), None, info)
     from srwm.model.pretrained import load_policy  # contract 3
 
     lp = load_policy(path)

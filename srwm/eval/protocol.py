@@ -44,13 +44,17 @@ class RunConfigError(ValueError):
 
 @dataclass(frozen=True)
 class CheckpointEntry:
-    """One generator: `path` is a training run dir or a `pretrained_model` dir (contract 3),
-    or `random:<variant>` for a freshly initialised `cpu` model (pipeline checks only)."""
+    """One generator: `path` is a training run dir or a `pretrained_model` dir (contract 3), a checkpoint
+    `lerobot-train` wrote (Candidate 0 of that LeRobot policy, ``eval.lerobot_policy``), or
+    `random:<variant>` for a freshly initialised `cpu` model (pipeline checks only)."""
 
     name: str
     path: str
     calibration: str = ""  # key in the calibration file; default: `name`
     min_step: int = 0  # `srwm-eval select` only: the earliest kept checkpoint it considers (0 = every one)
+    #: a LeRobot policy checkpoint only (eval.lerobot_policy): its training dataset's fps (0 = read the dataset
+    #: its train_config.json names)
+    fps: int = 0
 
 
 @dataclass(frozen=True)

@@ -121,12 +121,17 @@ class ReplayModel:
         return self.generate(enc, num_candidates)
 
     def score(self, enc, actions, leaf_mask=None):
-        k = actions.shape[1]
-        z = torch.zeros(1, k)
-        sel = Selection(z, z.clone(), torch.full((1, k), self.J, dtype=torch.long), torch.zeros(1, dtype=torch.long))
-        heads = {key: torch.zeros(1, k, self.J) for key in HEAD_KEYS}
-        heads["phase"] = torch.zeros(1, k, self.J, 1)
-        return sel, heads, None
+        return unscored(actions.shape[1], self.J)
+
+
+def unscored(k: int, J: int):
+    """What a stand-in with no world model "scores" its k candidates: (Selection with score 0 and no predicted
+    violation (J), heads of zeros, None), the shapes the rollout's log reads."""
+    z = torch.zeros(1, k)
+    sel = Selection(z, z.clone(), torch.full((1, k), J, dtype=torch.long), torch.zeros(1, dtype=torch.long))
+    heads = {key: torch.zeros(1, k, J) for key in HEAD_KEYS}
+    heads["phase"] = torch.zeros(1, k, J, 1)
+    return sel, heads, None
 
 
 def open_replay(root: str) -> tuple[ReplayModel, object, int, str]:
@@ -148,4 +153,4 @@ def open_replay(root: str) -> tuple[ReplayModel, object, int, str]:
     return ReplayModel(path, H, J), cfg, size, f"replay:{path.resolve()}"
 
 
-__all__ = ["ReplayModel", "ReplayEpisode", "ReplayError", "read_episodes", "open_replay"]
+__all__ = ["ReplayModel", "ReplayEpisode", "ReplayError", "read_episodes", "open_replay", "unscored"]

@@ -262,6 +262,8 @@ def run_rollout(task_env: TaskEnv, gen, rule: Rule, init_state: np.ndarray | Non
     physics += time.perf_counter() - t0
     if gen.replay is not None:  # a dataset replay: the episode built under this placement
         gen.replay.begin(task_env.suite, task_env.task, placement_seed)
+    if hasattr(replanner.model, "language"):  # a LeRobot policy reads the task language as its `task`
+        replanner.model.language = task_env.language
     for w in range(settings.wait_steps if reset else 0):  # the no-op wait (the dataset's episodes start after the same settle)
         tp = time.perf_counter()
         env.step(NOOP_ACTION)

@@ -135,11 +135,9 @@ def run_group(args) -> list[str]:
     import torch
 
     torch.set_num_threads(int(os.environ.get("SRWM_EVAL_THREADS", "1")))
-    from srwm.eval.policy import load_generator
     from srwm.eval.rollout import RolloutSettings, TaskEnv, run_rollout
 
-    ck = next(c for c in cfg.checkpoints if c.name == ck_name)
-    gen = load_generator(cfg.resolve(ck.path))
+    gen = load_entry(cfg, ck_name)
     _check_generator(cfg, gen)
     p = cfg.protocol
     size = p.render_size or _render_size_of(gen)
@@ -154,7 +152,7 @@ def run_group(args) -> list[str]:
     done = []
     try:
         for job in jobs:
-            st = RolloutSettings(K=d.K, prefix_steps=d.prefix_steps, step_limit=cfg.step_limit,
+            st = RolloutSettings(K=d.K, prefix_steps=gen.prefix_steps or d.prefix_steps, step_limit=cfg.step_limit,
                                  wait_steps=p.wait_steps, flow_steps=d.flow_steps, noise_seed=d.noise_seed,
                                  noise_scale=d.noise_scale,
                                  eta=s["eta"] if job.rule.name in REPLAN_RULES else float("-inf"),
@@ -192,9 +190,17 @@ def _render_size_of(gen) -> int:
     return int(gen.config.backbone.image_size)
 
 
+def load_entry(cfg: RunConfig, ck_name: str):
+    """The Generator of the run's checkpoint entry `ck_name` (``eval.policy.load_generator``)."""
+    from srwm.eval.policy import load_generator
+
+    ck = next(c for c in cfg.checkpoints if c.name == ck_name)
+    return load_generator(cfg.resolve(ck.path), cameras=tuple(cfg.protocol.cameras), fps=ck.fps)
+
+
 def _check_generator(cfg: RunConfig, gen) -> None:
     H, J = gen.config.chunk_len, gen.config.num_segments
-    if cfg.decision.prefix_steps > H:
+    if gen.prefix_steps is None and cfg.decision.prefix_steps > H:  # else the generator's own cadence
         raise ValueError(f"{cfg.path}: decision.prefix_steps {cfg.decision.prefix_steps} > the model's H={H}")
     if H % J:
         raise ValueError(f"model H={H} not divisible by J={J}")
@@ -243,5 +249,5 @@ def run_manifest(cfg: RunConfig, cal, gens: dict[str, str], variants: dict[str, 
         git_commit=git_commit(), hardware=hardware(), created_utc=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()))
 
 
-__all__ = ["Job", "plan_jobs", "run_group", "rollout_record", "derived_records", "run_manifest", "hardware",
-           "RUNS_SUBDIR", "LOGS_SUBDIR", "VIDEOS_SUBDIR", "load_calibration"]
+__all__ = ["Job", "plan_jobs", "run_group", "load_entry", "rollout_record", "derived_records", "run_manifest",
+           "hardware", "RUNS_SUBDIR", "LOGS_SUBDIR", "VIDEOS_SUBDIR", "load_calibration"]

@@ -14,7 +14,8 @@ from srwm.records import outcomes as R
 from srwm.eval.tables.specs import ORACLE, TableSpec, table_spec_from_dict
 
 GENERATORS = {"srwm": "SR-WM role-conditioned FM", "lewm_fm": "LeWM latent + FM",
-              "instance_slots_fm": "Instance slots + FM"}
+              "instance_slots_fm": "Instance slots + FM", "lerobot_diffusion": "LeRobot Diffusion Policy",
+              "lerobot_act": "LeRobot ACT"}
 RULE_LABELS = {R.CANDIDATE0: "Candidate 0", R.RANDOM: "Random@{K}", R.BEST_FIXED: "Best fixed ID (validation)",
                R.SELECTOR: "Semantic selector", R.FULL_RESAMPLING: "+ full resampling",
                R.SUFFIX_REPAIR: "+ suffix repair", ORACLE: "Oracle@{K}"}
