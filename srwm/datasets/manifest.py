@@ -127,6 +127,8 @@ class PolicyRolloutConfig:
     handover_step: int = 0  # the policy drives at most this many control steps (0: until a violation)
     handover_on: tuple[str, ...] = ()  # HANDOVER_TRIGGERS that hand over as soon as they are seen
     stall_steps: int = 40  # "stalled": the hand moved less than 1 cm and no grasp / leaf changed for this long
+    phase_backward_steps: int = 10  # "phase_backward": the labeler's phase stayed below the one it left this long
+    wrong_contact_steps: int = 5  # "wrong_contact": both pads on an object no due leaf names, this long
     repair_prefix: int = 10  # policy steps kept before the hand-over in the repair window (context)
 
 
@@ -166,6 +168,10 @@ class Manifest:
             d["negatives"].pop("match_kinematics")
         if self.policy_rollout == PolicyRolloutConfig():  # likewise manifests from before policy rollouts
             d.pop("policy_rollout")
+        else:  # and policy_rollout tables from before the phase_backward / wrong_contact triggers
+            for k in ("phase_backward_steps", "wrong_contact_steps"):
+                if d["policy_rollout"][k] == getattr(PolicyRolloutConfig(), k):
+                    d["policy_rollout"].pop(k)
         return d
 
     def resolve(self, p: str | None) -> str | None:
@@ -318,6 +324,8 @@ def _validate_policy(m: Manifest, bad) -> None:
             bad(f"policy_rollout.handover_on: unknown trigger {t!r} (known: {HANDOVER_TRIGGERS})")
     if p.handover_step < 0 or p.stall_steps < 1 or p.repair_prefix < 0:
         bad("policy_rollout: handover_step and repair_prefix must be >= 0, stall_steps >= 1")
+    if p.phase_backward_steps < 1 or p.wrong_contact_steps < 1:
+        bad("policy_rollout: phase_backward_steps and wrong_contact_steps must be >= 1")
     if not p.handover_step and not p.handover_on:
         bad("policy_rollout: no hand-over: give handover_step and / or handover_on")
     if p.handover_step >= m.episodes.max_steps:

@@ -305,6 +305,8 @@ class PolicyRolloutSource:
     handover_step: int = 0
     handover_on: tuple[str, ...] = ()
     stall_steps: int = 40
+    phase_backward_steps: int = 10
+    wrong_contact_steps: int = 5
     repair_prefix: int = 10
     max_steps: int = 600
     release_tail: int = 20
@@ -319,7 +321,8 @@ class PolicyRolloutSource:
         src = f"episode{job.index}/seed{job.placement_seed}/rng{job.seed}/policy"
         drive = lambda e, n, stop: self.policy(e, spec, self.task, job, n, stop)  # noqa: E731
         ep = run_handover(env, spec, drive, handover_step=self.handover_step, triggers=self.handover_on,
-                          stall_steps=self.stall_steps, max_steps=self.max_steps,
+                          stall_steps=self.stall_steps, backward_steps=self.phase_backward_steps,
+                          wrong_steps=self.wrong_contact_steps, max_steps=self.max_steps,
                           config=ExpertConfig.from_dict(self.expert), repair_prefix=self.repair_prefix,
                           source_episode=src)
         actions, states, ctrl, warm, tail, windows = _windowed(env, ep, self.release_tail)
@@ -353,7 +356,9 @@ def make_source(manifest, source: str | None = None, policy=None, task=None) -> 
                                     "`srwm-label build` (which passes srwm.eval's) or pass policy= to build_dataset")
         p = manifest.policy_rollout
         return PolicyRolloutSource(policy, task, handover_step=p.handover_step, handover_on=p.handover_on,
-                                   stall_steps=p.stall_steps, repair_prefix=p.repair_prefix, max_steps=e.max_steps,
+                                   stall_steps=p.stall_steps, phase_backward_steps=p.phase_backward_steps,
+                                   wrong_contact_steps=p.wrong_contact_steps, repair_prefix=p.repair_prefix,
+                                   max_steps=e.max_steps,
                                    release_tail=e.release_tail, expert=dict(manifest.expert))
     # load_manifest already rejects unknown sources; this is SOURCES and make_source out of sync
     raise ValueError(f"{manifest.path}: source {manifest.source!r} has no adapter")

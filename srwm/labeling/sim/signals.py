@@ -9,7 +9,9 @@ state into a `FrameSignals` record: plain numpy values, no simulator objects.
   articulated joint moves, so touching the cabinet frame is not touching the drawer); contacts deeper than `max_penetration`
   are flagged invalid and masked.
 - finger pads: left/right pad contact with the target, the raw input of stable grasp
-  (the temporal window lives in `labeling.grasp`, pure numpy).
+  (the temporal window lives in `labeling.events.stable_grasp`, pure numpy); `object_pads`:
+  both pads on each of the task's objects (`SignalReader.objects`: the BDDL objects, not the
+  fixtures), a leaf's target or not, so a grasp of a distractor is seen too.
 - predicate: LIBERO's own predicate functions on `env.object_states_dict`, exactly
   what `env._eval_predicate` calls, so truth agrees with `_check_success` per frame.
 - fixture: the articulated joint(s) the leaf reads (TaskSpec FixtureRef), their
@@ -50,6 +52,8 @@ class FrameSignals:
     fixture_state: (L,) int8  1 = desired-side state holds (open / on), 0 = the
                    other (closed / off), -1 = neither (masked); -2 = not a fixture leaf
     eef_pos: (3,), gripper_qpos: (2,), success: bool (native `_check_success`)
+    object_pads: (O,) bool, O = len(SignalReader.objects): both finger pads touch object o,
+                 every such contact within `max_penetration` (a valid contact)
     """
 
     contact: np.ndarray
@@ -67,6 +71,7 @@ class FrameSignals:
     gripper_qpos: np.ndarray
     success: bool
     fixture_rest: np.ndarray | None = None  # (L,) bool: closed / off only by FIXTURE_REST_TOL
+    object_pads: np.ndarray | None = None  # (O,) bool: both pads on each of `SignalReader.objects`
 
 
 def _body_subtree_geoms(model, root_body: int) -> np.ndarray:
@@ -156,24 +161,31 @@ class SignalReader:
             else:
                 self._goal_kind.append(None); self._goal_ref.append(None)
         self._leaves = spec.goal_leaves
+        # every object of the task (not the fixtures), a leaf's target or a distractor
+        self.objects = tuple(o for o in spec.objects if o in env.obj_body_id)
+        self._object_geoms = np.zeros((len(self.objects), m.ngeom), dtype=bool)
+        for k, o in enumerate(self.objects):
+            self._object_geoms[k, _body_subtree_geoms(m, env.obj_body_id[o])] = True
         self._pred_mask = np.array([lf.supported for lf in spec.goal_leaves], dtype=bool)
 
     def _contacts(self, L: int):
+        """-> contact, valid, pad_l, pad_r (L,) per leaf target, object_pads (O,) per task object."""
         d = self._d
         n = d.ncon
         contact = np.zeros(L, dtype=bool)
         valid = np.ones(L, dtype=bool)
         pad_l = np.zeros(L, dtype=bool)
         pad_r = np.zeros(L, dtype=bool)
+        obj_pads = np.zeros(len(self.objects), dtype=bool)
         if n == 0:
-            return contact, valid, pad_l, pad_r
+            return contact, valid, pad_l, pad_r, obj_pads
         geom = d.contact.geom[:n]
         dist = d.contact.dist[:n]
         g1, g2 = geom[:, 0], geom[:, 1]
         grip1, grip2 = self._grip[g1], self._grip[g2]
         sel = grip1 | grip2
         if not sel.any():
-            return contact, valid, pad_l, pad_r
+            return contact, valid, pad_l, pad_r, obj_pads
         g1, g2, grip1, dist = g1[sel], g2[sel], grip1[sel], dist[sel]
         other = np.where(grip1, g2, g1)
         mine = np.where(grip1, g1, g2)
@@ -184,12 +196,17 @@ class SignalReader:
                 valid[i] = bool((dist[hit] > -self.max_penetration).all())
                 pad_l[i] = bool(self._pad_l[mine[hit]].any())
                 pad_r[i] = bool(self._pad_r[mine[hit]].any())
-        return contact, valid, pad_l, pad_r
+        for k, omask in enumerate(self._object_geoms):
+            hit = omask[other]
+            if hit.any():
+                obj_pads[k] = bool(self._pad_l[mine[hit]].any() and self._pad_r[mine[hit]].any()
+                                   and (dist[hit] > -self.max_penetration).all())
+        return contact, valid, pad_l, pad_r, obj_pads
 
     def read(self) -> FrameSignals:
         d = self._d
         L = len(self._leaves)
-        contact, valid, pad_l, pad_r = self._contacts(L)
+        contact, valid, pad_l, pad_r, obj_pads = self._contacts(L)
         pred = np.array([bool(fn(*args)) for fn, args in self._predicates], dtype=bool)
         desired = np.array([lf.desired for lf in self._leaves], dtype=bool)
         xpos = d.xpos
@@ -217,7 +234,7 @@ class SignalReader:
             eef_pos=d.site_xpos[self.env.robots[0].eef_site_id].copy(),
             gripper_qpos=qpos[self.env.robots[0]._ref_gripper_joint_pos_indexes].copy(),
             success=bool(self._pred_mask.all()) and self.spec.goal.evaluate(list(pred == desired)),
-            fixture_rest=fix_rest,
+            fixture_rest=fix_rest, object_pads=obj_pads,
         )
 
     def _at_rest(self, i: int, predicate: str, qpos) -> bool:

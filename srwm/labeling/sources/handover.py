@@ -23,7 +23,7 @@ from typing import Callable
 
 import numpy as np
 
-from srwm.labeling.handover import HandoverTrigger
+from srwm.labeling.handover import HandoverTrigger, object_roles
 from srwm.labeling.sim.env import unwrap_env
 from srwm.labeling.sim.scene import ReplayCapture, as_stored
 from srwm.labeling.sources.deviation import Window
@@ -80,19 +80,46 @@ def movable_leaves(spec: TaskSpec, env) -> np.ndarray:
     return np.array([lf.kind == "relation" and lf.target in bodies for lf in spec.goal_leaves], bool)
 
 
+def leaf_prerequisites(spec: TaskSpec) -> np.ndarray:
+    """(L, L) bool: `[i, j]`, goal leaf i waits for leaf j (the expert planner's `dependencies`: a container
+    opened before something goes in, an object in before its container is shut, a stack bottom up); none
+    where the planner has no skill for a leaf."""
+    from srwm.labeling.sources.expert.planner import dependencies, steps_of
+
+    out = np.zeros((spec.n_leaves, spec.n_leaves), bool)
+    try:
+        steps = steps_of(spec)  # one step per goal leaf, in leaf order
+    except LeafFailed:
+        return out
+    for i, js in dependencies(spec, steps).items():
+        out[i, sorted(js)] = True
+    return out
+
+
+def make_trigger(spec: TaskSpec, env, reader, triggers: tuple[str, ...], stall_steps: int = 40,
+                 backward_steps: int = 10, wrong_steps: int = 5) -> HandoverTrigger:
+    """The `HandoverTrigger` of `triggers` on this task and scene (`reader`: the `SignalReader` it reads)."""
+    target, goal = object_roles(spec, reader.objects)
+    return HandoverTrigger(tuple(triggers), movable_leaves(spec, env), stall_steps=stall_steps,
+                           backward_steps=backward_steps, wrong_steps=wrong_steps, spec=spec, object_target=target,
+                           object_goal=goal, before=leaf_prerequisites(spec))
+
+
 def run_handover(env, spec: TaskSpec, policy: Callable, *, handover_step: int = 0, triggers: tuple[str, ...] = (),
-                 stall_steps: int = 40, max_steps: int = 600, config: ExpertConfig | None = None,
-                 repair_prefix: int = 10, source_episode: str = "ep0", reader=None) -> HandoverEpisode:
+                 stall_steps: int = 40, backward_steps: int = 10, wrong_steps: int = 5, max_steps: int = 600,
+                 config: ExpertConfig | None = None, repair_prefix: int = 10, source_episode: str = "ep0",
+                 reader=None) -> HandoverEpisode:
     """Policy from the env's current state until the hand-over, then the expert (module docstring).
 
     `policy(env, max_steps, stop) -> dict` drives `env` (steps it through `env.step`) for at most
     `max_steps` control steps, checking `stop()` after each, and returns what it reports about itself
-    (`success` at least). `reader`: the labeler's `SignalReader` on `env` (made here when None)."""
+    (`success` at least). `reader`: the labeler's `SignalReader` on `env` (made here when None).
+    `stall_steps`, `backward_steps`, `wrong_steps`: the `HandoverTrigger`'s (`labeling.handover`)."""
     from srwm.labeling.sim.signals import SignalReader
 
     if reader is None and triggers:
         reader = SignalReader(env, spec)
-    trigger = HandoverTrigger(tuple(triggers), movable_leaves(spec, env), stall_steps=stall_steps) \
+    trigger = make_trigger(spec, env, reader, triggers, stall_steps, backward_steps, wrong_steps) \
         if triggers else None
     rec = Recorder(env, reader, trigger)
     limit = handover_step if handover_step > 0 else max_steps - 1
@@ -143,4 +170,4 @@ def run_handover(env, spec: TaskSpec, policy: Callable, *, handover_step: int = 
                            None if success else failure, info, onset, windows, log)
 
 
-__all__ = ["HandoverEpisode", "Recorder", "movable_leaves", "run_handover"]
+__all__ = ["HandoverEpisode", "Recorder", "leaf_prerequisites", "make_trigger", "movable_leaves", "run_handover"]
