@@ -31,7 +31,9 @@ regression during which its leaf's target was out of the hand after being carrie
 fires `phase_backward`, asked for or not (ask for all three to hand over on any). What is left for it: a
 grasp let go of or lost before the target was carried `lift` up (grasp or a short transport back to
 approach, e.g. a grasp lost as the policy starts to lift), a target carried away from its goal while still
-held (align back to transport), a release the hand closes on again away from where its leaf holds.
+held (align back to transport), a release the hand closes on again away from where its leaf holds. The
+labeler reads a target let go of where it lies as set down there (release: its resting spot is "near"), so
+such a regression begins where that release ends (release back to approach), or at the regrasp.
 
 wrong_contact needs `object_pads` (the reader's `objects`) and the roles of each object: `object_target`,
 `object_goal` (O, L) (`object_roles`) and `before` (L, L), the leaves each leaf waits for (the expert
