@@ -5,6 +5,15 @@
 anchor (negatives.parquet) as Nn padded slots with their counterfactual outcome labels;
 `_positive_frames`: the frames whose actions may be a positive. `cfg` is the window's
 `srwm.datasets.windows.WindowConfig` (this module sits below it and does not import it).
+
+A reversed type (`REVERSED_TYPES`: near_miss) is anchored where the dataset's own chunk is the NEGATIVE: in
+a policy_rollout episode's deviation window the chunk at the anchor is the policy's executed one, and the
+row's positive is the scripted expert's chunk from the same stored state (`positive_actions`). Its slot
+holds that positive with the positive's executed outcomes (`pos_*`), and the pair is read the other way
+round: the window's chunk is the negative, the slot the positive (`srwm.train.metrics.ranking_pairs`). Such
+a row is used only at an anchor that is no positive (its window's chunk is never imitated, `mask.action`
+0), and only where the window's chunk is the row's negative (`actions`); every other type only at positive
+anchors, as before.
 """
 
 from __future__ import annotations
@@ -20,6 +29,9 @@ from srwm.datasets.window_meta import WindowError
 #: counterfactual outcome keys of every negative slot, (J,) or (J, L) each
 NEG_SCALAR = ("contact", "grasp", "conjunction", "phase", "phase_valid")
 NEG_LEAF = ("predicate", "establish", "preserve", "fixture_state", "fixture_joint")
+#: negative types whose slot holds the row's positive and whose negative is the window's own chunk (module docstring)
+REVERSED_TYPES = ("near_miss",)
+assert set(REVERSED_TYPES) <= set(NEGATIVE_TYPES)
 
 
 def boxes_to_patch_distribution(boxes: torch.Tensor, valid: torch.Tensor, grid: int) -> torch.Tensor:
@@ -76,7 +88,10 @@ def boundary_labels(c: dict, fut: np.ndarray, seg: np.ndarray) -> dict[str, torc
 
 
 def read_negatives(root: Path, cfg, episodes: list[int]) -> dict:
-    """(episode, anchor frame) -> [negative]: actions (H, 7), rank (outcome differs), executed, outcomes."""
+    """(episode, anchor frame) -> [negative]: actions (H, 7), rank (outcome differs), executed, outcomes.
+
+    A reversed type's (`REVERSED_TYPES`) actions and outcomes are its row's positive (`positive_actions`,
+    `pos_*`); its `negative_actions` (H, 7) are the row's negative, which the anchor's window chunk must be."""
     path = root / "negatives.parquet"
     if not path.exists():
         raise WindowError(f"{root}: no negatives.parquet")
@@ -92,14 +107,28 @@ def read_negatives(root: Path, cfg, episodes: list[int]) -> dict:
         if list(r["boundaries"]) != bounds:
             raise WindowError(f"{path}: negative boundaries {r['boundaries']} != the model's {bounds}")
         executed = bool(r.get("executed"))
-        neg = dict(type=r["type"], actions=np.asarray(r["actions"], np.float32).reshape(H, -1), executed=executed,
+        rev = r["type"] in REVERSED_TYPES
+        if rev and r.get("positive_actions") is None:
+            raise WindowError(f"{path}: {r['type']} row at episode {r['episode_index']} frame {r['anchor_frame']} "
+                              "has no positive_actions")
+        slot, tag = ("positive_actions", "pos") if rev else ("actions", "neg")  # what the slot holds
+        neg = dict(type=r["type"], actions=np.asarray(r[slot], np.float32).reshape(H, -1), executed=executed,
                    rank=executed and r.get("same_outcome") is False, outcome={})
+        if rev:
+            neg["negative_actions"] = np.asarray(r["actions"], np.float32).reshape(H, -1)
         for k in NEG_SCALAR + NEG_LEAF:
-            if executed and r.get(f"neg_{k}") is not None and r.get(f"neg_{k}_mask") is not None:
+            if executed and r.get(f"{tag}_{k}") is not None and r.get(f"{tag}_{k}_mask") is not None:
                 shape = (J, L) if k in NEG_LEAF else (J,)
-                neg["outcome"][k] = (np.asarray(r[f"neg_{k}"]).reshape(shape), np.asarray(r[f"neg_{k}_mask"]).reshape(shape))
+                neg["outcome"][k] = (np.asarray(r[f"{tag}_{k}"]).reshape(shape),
+                                     np.asarray(r[f"{tag}_{k}_mask"]).reshape(shape))
         out.setdefault((r["episode_index"], r["anchor_frame"]), []).append(neg)
     return out
+
+
+def anchor_negatives(negs: dict, episode: int, frame: int, positive: bool) -> list[dict]:
+    """The negatives used at an anchor: every type but the reversed ones where the anchor's chunk is a positive,
+    only the reversed ones (whose negative is that chunk) where it is not."""
+    return [n for n in negs.get((episode, frame), []) if (n.get("type") in REVERSED_TYPES) != positive]
 
 
 def negative_slots(negs: dict, episode: int, frame: int, positive: bool, c: dict, t: int, cfg):
@@ -107,7 +136,8 @@ def negative_slots(negs: dict, episode: int, frame: int, positive: bool, c: dict
 
     establish / preserve of a negative are read from its predicate truth at the boundaries
     (with the anchor frame's as boundary 0): established = false -> true between two
-    boundaries; preserved = still true where true at the previous boundary.
+    boundaries; preserved = still true where true at the previous boundary. A reversed type's slot
+    holds its row's positive and that positive's outcomes (module docstring).
     """
     n, J, L = cfg.num_negatives, cfg.num_segments, cfg.max_leaves
     acts = np.zeros((n, cfg.chunk_len, cfg.action_dim), np.float32)
@@ -118,7 +148,7 @@ def negative_slots(negs: dict, episode: int, frame: int, positive: bool, c: dict
         shape = (n, J, L) if k in NEG_LEAF else (n, J)
         lab[f"negative.{k}"] = np.zeros(shape, np.int64 if k == "phase" else np.float32)
         lab[f"mask.negative.{k}"] = np.zeros(shape, np.float32)
-    rows = negs.get((episode, frame), []) if positive else []
+    rows = anchor_negatives(negs, episode, frame, positive)
     for s, neg in enumerate(rows[:n]):
         acts[s] = neg["actions"]
         lab["mask.negative"][s] = float(neg["rank"])

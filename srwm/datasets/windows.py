@@ -25,10 +25,12 @@ establishment in the segment; phase_valid: no illegal transition in it; preserve
 defined frame still holds. Role binding is the ACTIVE leaf's at t: its target / goal boxes
 per camera as patch distributions (`boxes_to_patch_distribution`) and normalised centres.
 
-Pools (meta/srwm_episodes.jsonl): `deviation` windows (injected off-demo actions) and the
-steps of a `repair` window before its `suffix_start` are never positives: their rows carry
-`mask.action` = 0 (the training loop multiplies the flow-matching masks by it) and no
-ranking negative; their states, frames and labels still train the world model and heads.
+Pools (meta/srwm_episodes.jsonl): `deviation` windows (injected off-demo actions, and a policy_rollout
+episode's policy-driven steps) and the steps of a `repair` window before its `suffix_start` are never
+positives: their rows carry `mask.action` = 0 (the training loop multiplies the flow-matching masks by it)
+and no ranking negative but a reversed one (near_miss, `window_labels.REVERSED_TYPES`: the window's chunk
+is the policy's, the negative; the slot holds the scripted expert's chunk from the same state, the
+positive); their states, frames and labels still train the world model and heads.
 
 Why one module of this size: it is the window contract (what an item holds and how its indices map
 to stored frames); its labels, negatives and metadata already live in window_labels / window_meta.
@@ -48,8 +50,8 @@ from srwm.datasets.frame_cache import open_frame_cache
 # boundary labels and negatives, metadata / splits / statistics: their own modules, re-exported
 # here (every importer reads them from `srwm.datasets.windows`)
 from srwm.datasets.window_labels import (  # noqa: F401
-    NEG_LEAF, NEG_SCALAR, _positive_frames, aggregate_segments, boundary_labels, boxes_to_patch_distribution,
-    negative_slots, read_negatives,
+    NEG_LEAF, NEG_SCALAR, REVERSED_TYPES, _positive_frames, aggregate_segments, anchor_negatives, boundary_labels,
+    boxes_to_patch_distribution, negative_slots, read_negatives,
 )
 from srwm.datasets.window_meta import (  # noqa: F401
     LEAF_LABELS, SCALAR_LABELS, WindowError, _ranges, aggregate_norm_stats, check_time_base, episode_stats,
@@ -164,6 +166,7 @@ def anchors(root: Path, cfg: WindowConfig, part, ep_rows: dict) -> dict[str, np.
         for k in range(b - a):
             tl.setdefault(fs + k, a + k)
     rollout_ids = {r: i for i, r in enumerate(timeline)}
+    used: set = set()  # anchors of reversed pairs that have a window
     cols = {k: [] for k in ("row", "episode", "frame", "pool", "positive", "stratum", "has_negative", "leaf_mask",
                             "span", "rollout", "source_frame", "pre_start")}
     for e, rec, pool, a, b, rollout, fs in eps:
@@ -189,13 +192,21 @@ def anchors(root: Path, cfg: WindowConfig, part, ep_rows: dict) -> dict[str, np.
             leaf = int(c["label.active_leaf"][t]) if c["mask.active_leaf"][t] > 0.5 else -1
             pred = leaves[leaf] if 0 <= leaf < len(leaves) else "none"
             phase = int(c["label.phase"][t]) if c["mask.phase"][t] > 0.5 else -1
-            negs = part.negatives.get((e, f), []) if positive else []
+            negs = anchor_negatives(part.negatives, e, f, positive)
+            if not positive and negs:  # a reversed pair: its negative must be this window's own chunk
+                _check_reversed(root, e, f, negs, c["action.substeps"][chunk].reshape(cfg.chunk_len, -1))
+                used.add((e, f))
             for k, v in (("row", t), ("episode", e), ("frame", f), ("pool", pool), ("positive", positive),
                          ("stratum", f"{rec.get('language', '')}|{pred}|{phase}|{event}"),
                          ("has_negative", any(n["rank"] for n in negs[:cfg.num_negatives])), ("leaf_mask", leaf_mask),
                          ("span", span), ("rollout", rollout_ids[rollout]), ("source_frame", fs + f),
                          ("pre_start", pre_start)):
                 cols[k].append(v)
+    lost = sorted(k for k, negs in part.negatives.items()
+                  if k not in used and any(n.get("type") in REVERSED_TYPES for n in negs))
+    if lost:
+        log.warning("%s: %d reversed (near_miss) pair(s) at (episode, frame) %s have no window with a full history "
+                    "and future there: not trained", root, len(lost), lost[:5])
     out = {k: np.array(v) for k, v in cols.items()}
     out["leaf_mask"] = out["leaf_mask"].reshape(-1, cfg.max_leaves).astype(np.float32)
     out["span"] = out["span"].reshape(-1, len(d)).astype(np.int64)
@@ -204,6 +215,15 @@ def anchors(root: Path, cfg: WindowConfig, part, ep_rows: dict) -> dict[str, np.
     out["positive"] = out["positive"].astype(bool)
     out["has_negative"] = out["has_negative"].astype(bool)
     return out
+
+
+def _check_reversed(root: Path, e: int, f: int, negs: list[dict], chunk: np.ndarray) -> None:
+    """A reversed pair reads the window's chunk as its negative: refuse a row whose negative is another chunk."""
+    for n in negs:
+        err = float(np.abs(np.asarray(n["negative_actions"], np.float32) - chunk).max())
+        if err > 1e-5:
+            raise WindowError(f"{root}: the {n['type']} row at episode {e} frame {f} has a negative that is not the "
+                              f"dataset's chunk there (max abs difference {err:.3g}): its pair cannot be trained")
 
 
 def first_demos(episodes: list[int], records: dict, n: int) -> list[int]:
