@@ -36,7 +36,7 @@ from .data import RunData, data_manifest_hashes, load_data
 from .logs import RunLog
 from .records_io import write_validation_row
 from .sigreg_dist import GlobalSigReg
-from .validate import apply_action_mask, batch_inputs, float_outputs, validate
+from .validate import apply_action_mask, batch_inputs, float_outputs, ranking_view, validate
 
 #: config fields that may change when a run is resumed (stopping criteria and where it runs)
 RESUMABLE_CHANGES = ("max_steps", "max_minutes", "epochs", "device", "num_workers", "precision", "keep_every",
@@ -246,7 +246,8 @@ class Trainer:
         with self.acc.autocast():
             out = self.model(batch_inputs(batch, cfg.blind_images), repair_prob=cfg.repair_prob)
         out = apply_action_mask(float_outputs(out), batch.labels)
-        total, terms = srwm_objective(out, batch.labels, self.weights, self.role_names, sigreg_fn=self.sig)
+        total, terms = srwm_objective(*ranking_view(out, batch.labels), self.weights, self.role_names,
+                                      sigreg_fn=self.sig)
         bad = [k for k, v in terms.items() if not bool(torch.isfinite(v.detach()))]
         if bad or not bool(torch.isfinite(total.detach())):
             named = [k for k in bad if "." not in k] or bad or ["total"]  # the terms, not their group sums

@@ -3,7 +3,9 @@
 * RankAcc = mean 1[S(A+) > S(A-)], ShuffleGap = mean S(A+) - S(A-) over registered pairs
   (``mask.negative`` = 1: real negatives whose executed outcome differs from the positive); per
   negative type too, beside the model-free kinematic scorer's RankAcc on the same pairs
-  (``labeling.kinematic``: 1 / 0.5 / 0 per pair; near 0.5 = the type needs more than kinematics);
+  (``labeling.kinematic``: 1 / 0.5 / 0 per pair; near 0.5 = the type needs more than kinematics).
+  A pair is (window chunk, slot) but for a reversed type (near_miss, ``ranking_pairs``): there the
+  slot holds the positive (the scripted expert's chunk) and the window's chunk (the policy's) the negative;
 * binding accuracy: the role's most-attended patch (at t) lies inside the task-defined
   target / goal footprint (``target_patch`` / ``goal_patch`` > 0), over defined labels;
 * role error: mean Euclidean distance (normalised image coordinates) between the role's
@@ -31,7 +33,32 @@ from einops import rearrange
 from scipy.stats import rankdata
 
 from srwm.datasets.schema import NEGATIVE_TYPES
+from srwm.datasets.window_labels import REVERSED_TYPES
 from srwm.model.config import PHASES
+
+_REVERSED = tuple(NEGATIVE_TYPES.index(t) for t in REVERSED_TYPES)
+
+
+def reversed_slots(negative_type: torch.Tensor | None) -> torch.Tensor | None:
+    """negative_type (B, Nn) -> (B, Nn) bool, True where the slot's pair is reversed (the slot holds the
+    positive, the window's chunk is the negative: ``windows.REVERSED_TYPES``); None where no slot is."""
+    if negative_type is None or not negative_type.numel():
+        return None
+    rev = torch.zeros_like(negative_type, dtype=torch.bool)
+    for i in _REVERSED:
+        rev |= negative_type == i
+    return rev if bool(rev.any()) else None
+
+
+def ranking_pairs(score_pos: torch.Tensor, score_neg: torch.Tensor, negative_type: torch.Tensor | None = None):
+    """The selector's scores of the window's chunk (B,) and of the slots (B, Nn) -> per slot the score of
+    its pair's positive and of its negative, (B, Nn) each: (window, slot), or (slot, window) where the slot's
+    type is reversed (near_miss: the slot is the expert's chunk, the window's chunk the policy's)."""
+    sp = score_pos[:, None].expand_as(score_neg)
+    rev = reversed_slots(negative_type)
+    if rev is None:
+        return sp, score_neg
+    return torch.where(rev, score_neg, sp), torch.where(rev, sp, score_neg)
 
 
 def auroc(scores: np.ndarray, labels: np.ndarray) -> float | None:
@@ -84,17 +111,18 @@ class MetricAccumulator:
     @torch.no_grad()
     def add(self, out: dict, labels: dict, fm_sample: torch.Tensor | None, fm_target: torch.Tensor | None,
             episodes=(), terms: dict | None = None, kinematic: torch.Tensor | None = None) -> None:
-        """kinematic: (B, Nn) the kinematic scorer's preference for the positive over each negative slot."""
+        """kinematic: (B, Nn) the kinematic scorer's preference for each slot's pair's positive over its negative
+        (``ranking_pairs``' orientation)."""
         b = out["score_pos"].shape[0]
         self.n_windows += b
         self.episodes.update(episodes)
         # ranking pairs
         if out["score_neg"].numel() and "mask.negative" in labels:
             m = labels["mask.negative"].bool()
-            sp = out["score_pos"][:, None].expand_as(out["score_neg"])
-            self.pos.append(sp[m].float().cpu())
-            self.neg.append(out["score_neg"][m].float().cpu())
             types = labels.get("negative_type")
+            sp, sn = ranking_pairs(out["score_pos"], out["score_neg"], types)
+            self.pos.append(sp[m].float().cpu())
+            self.neg.append(sn[m].float().cpu())
             self.pair_type.append((types[m] if types is not None else torch.full((int(m.sum()),), -1)).long().cpu())
             self.pair_kin.append((kinematic[m] if kinematic is not None else torch.full((int(m.sum()),), float("nan"))).float().cpu())
         # binding and role error at t
