@@ -85,3 +85,31 @@ def test_near_miss_needs_a_policy_rollout_manifest_and_is_off_unless_listed(tmp_
     with pytest.raises(ManifestError, match=f"{p}: negatives.types: 'near_miss' is made from policy rollouts .* "
                                             "source is 'expert'"):
         load_manifest(p)
+
+
+def test_the_census_counts_per_task_why_policy_rollouts_got_no_near_miss():
+    """Dataset records (one per window, as meta/srwm_episodes.jsonl holds them) of five policy rollouts of one
+    task and one of another: a near_miss row, no violation, no anchor, an anchor but no row, a record from before
+    near_miss; an expert episode is not counted."""
+    from srwm.labeling.negatives_nearmiss import near_miss_census
+
+    def records(index, task, m, first_dataset_episode):
+        m["episode"]["index"] = index
+        return [dict(episode=m["episode"], source_info=m["source_info"], suite="libero_object", task_id=task,
+                     language=f"task {task}", window_index=i, window=w, pool=w["pool"],
+                     dataset_episode=first_dataset_episode + i) for i, w in enumerate(m["windows"])]
+
+    no_onset = meta()
+    no_onset["source_info"]["handover"].pop("onset")
+    recs = (records(0, 0, meta(), 0) + records(1, 0, meta("step", onset=None), 2)
+            + records(2, 0, meta(step=12, onset=10, chunk_list=chunks([0, 8])), 4) + records(3, 0, meta(), 6)
+            + records(4, 0, no_onset, 8) + records(5, 1, meta("policy_success", onset=None), 10)
+            + [dict(episode=dict(index=6, source="expert"), suite="libero_object", task_id=0, window_index=0,
+                    window=dict(pool="expert"), pool="expert", dataset_episode=12)])
+    recs += [{**r, "dataset_episode": None, "dropped": "window of 1 frame(s) < 8"} for r in records(7, 0, meta(), 0)]
+    rows = [dict(type="near_miss", episode_index=0), dict(type="segment_shuffle", episode_index=6)]
+    t0, t1 = near_miss_census(recs, rows, H=16, stride=2)  # episode 7: none of its windows is in the dataset
+    assert (t0["task_id"], t0["episodes"], t0["near_miss"]) == (0, 5, 1)
+    assert (t0["no violation"], t0["no anchor"], t0["expert did not finish or replay dropped"], t0["no record"]) \
+        == (1, 1, 1, 1)
+    assert (t1["task_id"], t1["episodes"], t1["near_miss"], t1["no violation"]) == (1, 1, 0, 1)

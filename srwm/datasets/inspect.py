@@ -112,7 +112,34 @@ def summary(root: str | Path) -> str:
             lines.append(f"  {k:<24} {by.get(k, 0):5d}   outcome differs {diff}/{len(ex)} = {frac}   "
                          f"same outcome as positive: {len(ex) - diff}   dropped {dropped.get(k, 0)}   "
                          f"kinematic RankAcc {ka}")
+        if "near_miss" in _negative_types(root):
+            lines += _near_miss_lines(eps, rows, tb.chunk, int(meta["stride"]), dropped.get("near_miss", 0))
     return "\n".join(lines)
+
+
+def _negative_types(root: Path) -> list[str]:
+    """The build manifest's `[negatives] types` (its provenance attachment); [] where it cannot be read."""
+    from srwm.datasets.provenance import read_provenance
+
+    try:
+        m = json.loads(read_provenance(root / "provenance.mcap")["attachments"]["manifest.json"])
+        return list((m.get("negatives") or {}).get("types") or [])
+    except (OSError, KeyError, ValueError):
+        return []
+
+
+def _near_miss_lines(eps: list[dict], rows: list[dict], H: int, stride: int, dropped: int) -> list[str]:
+    """Per task: how many policy rollouts got a near_miss row, and why the others did not (``near_miss_census``)."""
+    from srwm.labeling.negatives_nearmiss import NO_NEAR_MISS, near_miss_census
+
+    out = []
+    for t in near_miss_census(eps, rows, H, stride):
+        why = ", ".join(f"{k} {t[k]}" for k in NO_NEAR_MISS if t[k]) or "-"
+        out.append(f"near_miss {t['suite']} task {t['task_id']}: {t['near_miss']}/{t['episodes']} policy rollouts with "
+                   f"a near_miss row; without: {why}  {t['language']}")
+    if out and dropped:
+        out.append(f"  near_miss rows dropped for replay error (all tasks): {dropped}")
+    return out
 
 
 def plot_episode(root: str | Path, episode: int, out: str | Path, n_strip: int = 8) -> Path:

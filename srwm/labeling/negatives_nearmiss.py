@@ -134,4 +134,51 @@ def near_miss(env, spec, ep: dict, rec: NearMissRecord, H: int, stride: int, con
     return (a, np.asarray(acts[a:a + H], np.float64).copy(), np.stack(out), states[-1], params), "ok"
 
 
-__all__ = ["NEAR_MISS", "NearMissError", "NearMissRecord", "near_miss_record", "near_miss_anchor", "near_miss"]
+#: why a kept policy_rollout episode has no near_miss row, as ``near_miss_census`` counts it
+NO_NEAR_MISS = ("no violation", "no anchor", "expert did not finish or replay dropped", "no record")
+
+
+def near_miss_census(records: list[dict], rows: list[dict], H: int, stride: int) -> list[dict]:
+    """Per suite task: how many kept policy_rollout episodes got a near_miss row and why the others did not.
+
+    records: a dataset's meta/srwm_episodes.jsonl (one per window; a source episode's windows share its
+    ``episode`` and ``source_info``); rows: its negatives.parquet rows. Read from the stored records alone:
+    `no violation` (the hand-over was the step limit, the policy's success or stop), `no anchor` (no model
+    chunk on the frame grid before the onset with H policy steps before the hand-over), `no record` (built
+    before near_miss: no onset or executed chunks stored); a violation with an anchor and no row is `expert
+    did not finish or replay dropped` -- the build drops both without a per-episode record (the replay drops
+    are counted per type in the build summary), so the two are not told apart here.
+    -> [{suite, task_id, language, episodes, near_miss, <each of NO_NEAR_MISS>: n}] (tasks with policy rollouts)."""
+    have = {int(r["episode_index"]) for r in rows if r.get("type") == NEAR_MISS}
+    src: dict = {}
+    for r in records:
+        # every window of a source (one too short for the dataset too: its windows are the hand-over's record)
+        if (r.get("episode") or {}).get("source") == "policy_rollout" and r.get("window") is not None:
+            src.setdefault(r["episode"]["index"], []).append(r)
+    out: dict = {}
+    for wins in src.values():
+        if all(w.get("dataset_episode") is None for w in wins):
+            continue  # nothing of it is in the dataset
+        wins = sorted(wins, key=lambda w: w.get("window_index", 0))
+        r0 = wins[0]
+        t = out.setdefault((r0["suite"], r0["task_id"]), dict(suite=r0["suite"], task_id=r0["task_id"],
+                                                                language=r0.get("language", ""), episodes=0,
+                                                                near_miss=0, **{k: 0 for k in NO_NEAR_MISS}))
+        t["episodes"] += 1
+        dev = [w.get("dataset_episode") for w in wins if w.get("pool") == "deviation"]
+        if any(d in have for d in dev):
+            t["near_miss"] += 1
+            continue
+        meta = dict(episode=r0["episode"], source_info=r0.get("source_info"), windows=[w["window"] for w in wins])
+        try:
+            rec = near_miss_record(meta, f"episode {r0['episode'].get('index')}")
+            why = "no violation" if not rec.violation else \
+                "no anchor" if near_miss_anchor(rec, H, stride)[0] is None else NO_NEAR_MISS[2]
+        except NearMissError:
+            why = "no record"
+        t[why] += 1
+    return [t for _, t in sorted(out.items())]
+
+
+__all__ = ["NEAR_MISS", "NO_NEAR_MISS", "NearMissError", "NearMissRecord", "near_miss_record", "near_miss_anchor",
+           "near_miss", "near_miss_census"]
