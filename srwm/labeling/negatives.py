@@ -27,7 +27,7 @@ chunk / segments`; anchors are frame-aligned):
                              one per such episode (anchors_per_episode > 0 does not multiply it); the row lies
                              in the episode's deviation window, and its positive is ``positive_actions``, not the
                              dataset's own chunk at the anchor (which is the policy's, the negative): the training
-                             windows, whose positives are the dataset's chunks, do not use near_miss rows yet
+                             windows read the pair reversed (``srwm.datasets.window_labels.REVERSED_TYPES``)
 
 With ``[negatives] match_kinematics`` (off in builds registered before it), no type keeps the kinematic
 seam a model-free scorer reads (``srwm.labeling.kinematic``): segment_shuffle reorders the arm's
