@@ -32,17 +32,23 @@ def _dropper(spec, target):
     return drive
 
 
-@pytest.mark.sim
-def test_a_drop_hands_over_and_the_expert_recovers_or_says_why_not():
-    from srwm.labeling.sim.env import sample_placement
+def _object_task0():
+    """libero_object task 0: (its TaskSpec, its one goal leaf, a fresh env of it); the caller closes the env."""
     from srwm.labeling.sources.env import make_env, task_bddl
     from srwm.labeling.sources.expert import load_spec
-    from srwm.labeling.sources.handover import run_handover
 
     path, _ = task_bddl("libero_object", 0)
     spec = load_spec(path)
     (leaf,) = spec.goal_leaves
-    env = make_env(path)
+    return spec, leaf, make_env(path)
+
+
+@pytest.mark.sim
+def test_a_drop_hands_over_and_the_expert_recovers_or_says_why_not():
+    from srwm.labeling.sim.env import sample_placement
+    from srwm.labeling.sources.handover import run_handover
+
+    spec, leaf, env = _object_task0()
     try:
         sample_placement(env, 0)
         ep = run_handover(env, spec, _dropper(spec, leaf.target), handover_step=250, triggers=("dropped", "stalled"),
@@ -100,14 +106,9 @@ def _expert_on(spec, target=None):
 @pytest.mark.timeout(1800)  # about 18 CPU s; a niced run beside a 2-core build took 16 min of wall clock
 def test_a_wrong_object_grasp_fires_wrong_contact_and_the_expert_itself_fires_neither_new_trigger():
     from srwm.labeling.sim.env import sample_placement
-    from srwm.labeling.sources.env import make_env, task_bddl
-    from srwm.labeling.sources.expert import load_spec
     from srwm.labeling.sources.handover import run_handover
 
-    path, _ = task_bddl("libero_object", 0)
-    spec = load_spec(path)
-    (leaf,) = spec.goal_leaves
-    env = make_env(path)
+    spec, leaf, env = _object_task0()
     try:
         # the expert as the policy: a clean pick and place, with all five triggers watching, fires none
         sample_placement(env, 0)
