@@ -89,6 +89,7 @@ def child(args) -> dict:
     from srwm.model.factory import build_model
     from srwm.inputs import random_inputs
     from srwm.model.losses import srwm_objective
+    from srwm.train.validate import ranking_view
     from srwm.train.config import TrainConfig
     from srwm.train.loop import make_optimizer
 
@@ -114,7 +115,7 @@ def child(args) -> dict:
         with amp:
             out = model(inputs)
         out = {k: (v.float() if torch.is_tensor(v) and v.is_floating_point() else v) for k, v in out.items()}
-        total, _ = srwm_objective(out, labels, role_names=role_names)
+        total, _ = srwm_objective(*ranking_view(out, labels), role_names=role_names)  # as srwm-train calls it
         opt.zero_grad(set_to_none=True)
         total.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), tcfg.grad_clip)

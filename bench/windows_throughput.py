@@ -50,6 +50,7 @@ def main(argv=None) -> int:
     from srwm.model.config import cpu_config
     from srwm.model.factory import build_model
     from srwm.model.losses import srwm_objective
+    from srwm.train.validate import ranking_view
 
     with tempfile.TemporaryDirectory(prefix="windows-bench-") as tmp:
         root = _dataset(args.data, tmp)
@@ -87,7 +88,7 @@ def main(argv=None) -> int:
 
         def step():
             out = model(batch.inputs)
-            loss, _ = srwm_objective(out, batch.labels, role_names=model.role_names)
+            loss, _ = srwm_objective(*ranking_view(out, batch.labels), role_names=model.role_names)  # as srwm-train
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
