@@ -347,8 +347,9 @@ def _val_line(v: dict) -> str:
 
 
 def _prune(run_dir: Path, keep_last: int, accept: Acceptance, keep_every: int = 0) -> None:
-    """Delete old checkpoints beyond the last ``keep_last``, never the selected one, ``last``, or a
-    step that is a multiple of ``keep_every``."""
+    """Delete old checkpoints beyond the last ``keep_last``, never the selected one, ``last``, or the first
+    checkpoint at or past each multiple of ``keep_every`` (validations fall every epoch, whose length need not
+    divide it: a 619-step epoch never lands on a multiple of 2,000)."""
     if keep_last <= 0:
         return
     root = run_dir / ck.CHECKPOINTS
@@ -356,7 +357,7 @@ def _prune(run_dir: Path, keep_last: int, accept: Acceptance, keep_every: int = 
     sel = accept.selected()
     keep = set(steps[-keep_last:]) | ({sel.step} if sel else set())
     if keep_every > 0:
-        keep |= {s for s in steps if s % keep_every == 0}
+        keep |= {s for p, s in zip([0] + steps, steps) if s // keep_every > p // keep_every}
     import shutil
 
     for s in steps:
