@@ -122,9 +122,10 @@ class LeRobotModel:
         return unscored(actions.shape[1], self.n_action)
 
 
-def open_lerobot(path: str | Path, cameras: tuple[str, ...], fps: int = 0, device: str = "cpu"):
-    """A LeRobot checkpoint -> (LeRobotModel, a `cpu` config carrying its observation settings, the image size
-    to render at, info); ``eval.policy.load_generator`` wraps them in a Generator."""
+def open_lerobot(pdir: Path, selection: dict, cameras: tuple[str, ...], fps: int = 0, device: str = "cpu"):
+    """A LeRobot checkpoint's pretrained_model dir and selection info (``lerobot_config``) -> (LeRobotModel, a
+    `cpu` config carrying its observation settings, the records' variant, info); ``eval.policy.load_generator``
+    wraps them in a Generator."""
     from lerobot.configs.policies import PreTrainedConfig
     from lerobot.policies import make_pre_post_processors
     from lerobot.policies.factory import get_policy_class
@@ -134,10 +135,6 @@ def open_lerobot(path: str | Path, cameras: tuple[str, ...], fps: int = 0, devic
     from srwm.records.checkpoint import WEIGHTS_NAME
     from srwm.timebase import CONTROL_HZ, TimeBase
 
-    found = lerobot_config(path)
-    if found is None:
-        raise CheckpointError(f"{path}: not a LeRobot policy checkpoint (no config.json with a policy 'type')")
-    pdir, meta, selection = found
     fps = int(fps) or training_fps(pdir)
     if fps <= 0 or CONTROL_HZ % fps:
         raise CheckpointError(f"{pdir}: dataset fps {fps} does not divide LIBERO's {CONTROL_HZ} Hz control rate")

@@ -105,9 +105,9 @@ def _generator_ids(cfg: RunConfig, names=None) -> tuple[dict[str, str], dict[str
     from srwm.eval.runner import load_entry
 
     shas, variants = {}, {}
+    other = [r for r in cfg.decision.rules if r != "candidate0"]
     for ck in (c for c in cfg.checkpoints if names is None or c.name in names):
         g = load_entry(cfg, ck.name)
-        other = [r for r in cfg.decision.rules if r != "candidate0"]
         if g.prefix_steps is not None and other:  # a LeRobot policy (eval.lerobot_policy)
             raise RunConfigError(f"{cfg.path}: checkpoint {ck.name!r} is a LeRobot policy ({g.variant}) with no "
                                  f"world model to score candidates, so only rule 'candidate0' runs it; the run "

@@ -84,10 +84,12 @@ def load_generator(path: str, device: str = "cpu", cameras: tuple[str, ...] = ("
         return random_generator(variant, config, seed)
     from srwm.eval.lerobot_policy import lerobot_config, open_lerobot
 
-    if lerobot_config(path) is not None:  # lerobot-train's output: Candidate 0 of that policy
+    found = lerobot_config(path)
+    if found is not None:  # lerobot-train's output: Candidate 0 of that policy
         from srwm.datasets.windows import libero_vocabulary
 
-        model, cfg, variant, info = open_lerobot(path, cameras, fps, device)
+        pdir, _, selection = found
+        model, cfg, variant, info = open_lerobot(pdir, selection, cameras, fps, device)
         return Generator(model, cfg, variant, libero_vocabulary(), None, info)
     from srwm.model.pretrained import load_policy  # contract 3
 
