@@ -10,6 +10,11 @@ build's records). Writes OUT.md and OUT.csv (one row per run and step: demonstra
 success, rollouts, the validation run config) and OUT.png (success against steps, one line per run;
 success against demonstrations per task at each step all runs share). Refuses a run whose selection
 was not made by closed-loop validation.
+
+`--records RUN=EVAL_DIR` adds points from an `srwm-eval run` on the same validation set without a
+selection (a run's checkpoints before its selection's `min_step`, e.g. `runs/libero_object50_curve_d50.toml`):
+each rollout is matched to RUN's checkpoint by its weights' sha256, and must be Candidate 0 on a sampled
+validation placement.
 """
 
 from __future__ import annotations
@@ -57,6 +62,39 @@ def read_run(run: Path, demos: int | None = None) -> list[dict]:
     return [dict(run=run.name, variant=cfg.get("variant"), demos_per_task=demos, step=int(s),
                  success=float(c["success"]), n=int(c["n"]), validation=sel["validation"]["run_config"])
             for s, c in sorted(sel["candidates"].items(), key=lambda kv: int(kv[0]))]
+
+
+def read_records(run: Path, eval_dir: Path, demos: int | None = None) -> list[dict]:
+    """Rows for `run` (a training run directory) from the validation rollouts in `eval_dir` whose checkpoint is
+    one of `run`'s, matched by the weights' sha256 as `srwm-eval select` matches them."""
+    from srwm.eval.policy import weights_sha256
+    from srwm.records import outcomes as R
+
+    try:
+        cfg = json.loads((run / "train_config.json").read_text())["config"]
+    except FileNotFoundError as e:
+        raise SystemExit(f"{run}: {e.filename} missing (not an srwm-train run directory)") from None
+    files = sorted((eval_dir / "rollouts").glob(f"*{R.ROLLOUTS_SUFFIX}"))
+    if not files:
+        raise SystemExit(f"{eval_dir}: no rollout records (rollouts/*{R.ROLLOUTS_SUFFIX}); run srwm-eval run first")
+    manifest = R.read_manifest(eval_dir / "run_manifest.json")
+    steps = {weights_sha256(str(d / "pretrained_model")): int(d.name)
+             for d in sorted((run / "checkpoints").glob("[0-9]*")) if (d / "pretrained_model").is_dir()}
+    cells: dict[int, list] = {}
+    for r in R.read_rollouts(files):
+        if r.checkpoint_sha256 not in steps:
+            continue
+        if (r.init_kind, r.split, r.rule) != ("sampled", "val", "candidate0"):
+            raise SystemExit(f"{eval_dir}: rollout {r.task_index}/{r.init_index} of {run.name} is {r.rule} on "
+                             f"{r.init_kind} {r.split} starts; the curve reads Candidate 0 on sampled validation "
+                             "placements only")
+        cells.setdefault(steps[r.checkpoint_sha256], []).append(r.success)
+    if not cells:
+        raise SystemExit(f"{eval_dir}: no rollout of a checkpoint of {run}")
+    demos = _demos(run, cfg, demos)
+    return [dict(run=run.name, variant=cfg.get("variant"), demos_per_task=demos, step=s,
+                 success=sum(v) / len(v), n=len(v), validation=manifest.run_config_path)
+            for s, v in sorted(cells.items())]
 
 
 def write(rows: list[dict], out: Path) -> None:
@@ -121,6 +159,8 @@ def main(argv=None) -> int:
     p.add_argument("--demos", action="append", default=[], metavar="RUN=N",
                    help="demonstrations per task of a run trained on all of a build that is not on this machine "
                         "(RUN: the run directory's name; the count is the build manifest's train split)")
+    p.add_argument("--records", action="append", default=[], metavar="RUN=EVAL_DIR",
+                   help="also the validation rollouts of RUN's checkpoints in EVAL_DIR (an srwm-eval run directory)")
     args = p.parse_args(argv)
     given = {}
     for item in args.demos:
@@ -129,6 +169,17 @@ def main(argv=None) -> int:
             p.error(f"--demos {item!r}: expected RUN=N")
         given[name] = int(n)
     rows = [r for run in args.runs for r in read_run(Path(run), given.get(Path(run).name))]
+    for item in args.records:
+        run, _, eval_dir = item.partition("=")
+        if not eval_dir:
+            p.error(f"--records {item!r}: expected RUN=EVAL_DIR")
+        rows += read_records(Path(run), Path(eval_dir), given.get(Path(run).name))
+    seen = set()
+    for r in rows:
+        if (r["run"], r["step"]) in seen:
+            p.error(f"{r['run']} step {r['step']}: measured twice (in a selection and in --records)")
+        seen.add((r["run"], r["step"]))
+    rows.sort(key=lambda r: (r["run"], r["step"]))
     write(rows, Path(args.out))
     print(Path(args.out).with_suffix(".md").read_text())
     print(f"wrote {Path(args.out).with_suffix('.csv')}, .md, .png")

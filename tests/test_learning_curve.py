@@ -30,3 +30,21 @@ def test_a_committed_run_without_its_build_needs_and_takes_the_demonstrations_co
     assert (tmp_path / "c.png").stat().st_size > 1000 and (tmp_path / "c.csv").read_text().count("\n") >= 2
     with pytest.raises(SystemExit):
         lc.main([str(run), "--demos", "libero_object50_srwm_cpu", "--out", str(tmp_path / "d")])
+
+
+def test_records_of_an_eval_run_give_the_same_points_as_the_selection_that_ran_them(tmp_path, monkeypatch, capsys):
+    """--records reads the rollouts themselves: on the committed selection's own rollouts it must give each
+    checkpoint's selection.json figure, and it refuses test-init rollouts and a step measured twice."""
+    lc = _script()
+    run = ROOT / "checkpoints" / "libero_object50_srwm_cpu"
+    monkeypatch.chdir(tmp_path)
+    by_sel = {r["step"]: (r["success"], r["n"]) for r in lc.read_run(run, 50)}
+    by_rec = {r["step"]: (r["success"], r["n"]) for r in
+              lc.read_records(run, ROOT / "bench" / "records" / "libero_object50_select" / "srwm", 50)}
+    assert by_rec == by_sel and by_rec[22500] == (0.85, 20)
+    with pytest.raises(SystemExit, match="official test"):
+        lc.read_records(run, ROOT / "bench" / "records" / "libero_object50_test", 50)
+    with pytest.raises(SystemExit):
+        lc.main([str(run), "--demos", "libero_object50_srwm_cpu=50", "--out", str(tmp_path / "c"),
+                 "--records", f"{run}={ROOT / 'bench' / 'records' / 'libero_object50_select' / 'srwm'}"])
+    assert "step 15000: measured twice" in capsys.readouterr().err and not (tmp_path / "c.md").exists()
