@@ -8,6 +8,8 @@ from srwm.datasets.manifest import ManifestError, load_manifest
 
 ROOT = Path(__file__).resolve().parents[1]
 CHECKPOINT = ROOT / "checkpoints" / "libero_object50_srwm_cpu"
+CALIBRATION = ROOT / "bench" / "records" / "libero_object50_test_calibration" / "calibration.json"  # K = 4
+REPAIR = f'handover_step = 40\nrule = "suffix_repair"\nK = 4\ncalibration = "{CALIBRATION}"\ncalibration_generator = "srwm"'
 
 BASE = f'''
 name = "p"
@@ -47,7 +49,16 @@ def test_registered_manifests_hash_without_the_policy_table(path):
     (("handover_step = 40", "handover_step = 40\nhandover_on = [\"wobble\"]"), "unknown trigger 'wobble'"),
     (("handover_step = 40", "handover_step = 0"), "no hand-over"),
     (("handover_step = 40", "handover_step = 600"), "leaves the expert nothing"),
-    (("handover_step = 40", "handover_step = 40\nrule = \"selector\""), "rule 'selector' is not one of"),
+    (("handover_step = 40", "handover_step = 40\nrule = \"oracle\""), "rule 'oracle' is not one of"),
+    (("handover_step = 40", "handover_step = 40\nrule = \"selector\""), "K must be >= 2, got 1"),
+    (("handover_step = 40", "handover_step = 40\nrule = \"suffix_repair\"\nK = 4"), "needs policy_rollout.calibration"),
+    (("handover_step = 40", f"handover_step = 40\ncalibration = \"{CALIBRATION}\""), "not by rule 'candidate0'"),
+    (("handover_step = 40", REPAIR.replace("K = 4", "K = 2")), "calibrated with K=4, the policy rollout has K=2"),
+    (("handover_step = 40", REPAIR.replace('= "srwm"', '= "nope"')), "'nope' is not in"),
+    (("handover_step = 40", REPAIR.replace(str(CALIBRATION), "no/such.json")), "calibration: not found"),
+    (("handover_step = 40", REPAIR.replace("libero_object50_test_calibration/calibration.json",
+                                           "libero_object50_test/run_manifest.json")), "split=None"),
+    (("libero_object\"", "libero_spatial\""), None),
     (("handover_step = 40", "handover_step = 40\nhandover = 3"), r"unknown key 'handover' in \[policy_rollout\]"),
     (("handover_step = 40", "handover_step = 40\nphase_backward_steps = 0"), "phase_backward_steps and wrong_contact"),
     (("handover_step = 40", "handover_step = 40\nwrong_contact_steps = 0"), "phase_backward_steps and wrong_contact"),
@@ -56,8 +67,36 @@ def test_registered_manifests_hash_without_the_policy_table(path):
     (('source = "policy_rollout"', 'source = "expert"'), r"\[policy_rollout\] given but source is 'expert'"),
 ])
 def test_bad_policy_rollout_manifests_are_refused(tmp_path, edit, msg):
+    if msg is None:  # a calibration of another suite: the repair manifest on libero_spatial
+        text, msg = BASE.replace("handover_step = 40", REPAIR).replace(*edit), "of suite 'libero_object'"
+    else:
+        text = BASE.replace(*edit)
     with pytest.raises(ManifestError, match=msg):
-        _load(tmp_path, BASE.replace(*edit))
+        _load(tmp_path, text)
+
+
+def test_a_repair_rule_drives_with_the_calibrated_eta_and_budget_of_its_own_checkpoint(tmp_path):
+    """issue 22: the policy side of a DAgger round may deploy what the test run deploys (selector, suffix repair);
+    the repair rules take eta and the call budget from a validation calibration of the same checkpoint."""
+    import json
+
+    from srwm.eval.handover import policy_driver
+    from srwm.eval.rules import Rule
+
+    m = _load(tmp_path, BASE.replace("handover_step = 40", REPAIR))
+    assert m.policy_rollout.rule == "suffix_repair" and m.hash() != _load(tmp_path, BASE).hash()
+    assert "calibration" in m.to_dict()["policy_rollout"]
+    assert "calibration" not in _load(tmp_path, BASE).to_dict()["policy_rollout"]  # earlier tables hash as they did
+    g = json.loads(CALIBRATION.read_text())["generators"]["srwm"]
+    d = policy_driver(m)
+    assert (d.eta, d.max_calls, d.calibrated_sha256) == (g["eta"], g["max_generation_calls"], g["checkpoint_sha256"])
+    assert d.rule_of() == Rule("suffix_repair") and d.generator().sha256 == g["checkpoint_sha256"]
+    sel = policy_driver(_load(tmp_path, BASE.replace("handover_step = 40", 'handover_step = 40\nrule = "selector"\nK = 2')))
+    assert sel.rule_of() == Rule("selector") and sel.eta == float("-inf") and not sel.calibration
+    # the LeWM generator's calibration does not calibrate the SR-WM checkpoint
+    other = policy_driver(_load(tmp_path, BASE.replace("handover_step = 40", REPAIR.replace('"srwm"', '"lewm_fm"'))))
+    with pytest.raises(ValueError, match="calibrated for checkpoint 0b81b8309c39"):
+        other.generator()
 
 
 def test_handover_on_alone_is_a_hand_over(tmp_path):

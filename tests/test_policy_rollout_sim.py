@@ -135,3 +135,33 @@ def _replays(out, ds, dev, rep):
             env.close()
     errs = np.array(errs)
     assert (errs <= REPLAY_TOL).mean() >= 0.99, (np.median(errs), errs.max())
+
+
+CALIBRATION = ROOT / "bench" / "records" / "libero_object50_test_calibration" / "calibration.json"
+
+
+@pytest.mark.sim
+@pytest.mark.timeout(1800)
+def test_a_policy_rollout_deploys_suffix_repair_with_its_calibration(tmp_path, capsys):
+    """issue 22: the deviation pool from the rule the test run deploys, not only Candidate 0: K = 4 candidates a
+    replan, eta and the call budget from the committed checkpoint's validation calibration."""
+    from srwm.cli.label import main
+
+    text = TINY.replace(f"handover_step = {HANDOVER}", "handover_step = 16").replace(
+        "noise_seed = 21", f'noise_seed = 21\nrule = "suffix_repair"\nK = 4\ncalibration = "{CALIBRATION}"\n'
+                           'calibration_generator = "srwm"').replace('types = ["segment_shuffle"]', "types = []")
+    p = tmp_path / "policy_repair.toml"
+    p.write_text(text)
+    out = tmp_path / "ds"
+    assert main(["build", str(p), "--out", str(out)]) == 0
+    capsys.readouterr()
+    eps = [json.loads(line) for line in (out / "meta" / "srwm_episodes.jsonl").read_text().splitlines()]
+    rep = next(e for e in eps if e["pool"] == "repair")
+    pol, h = rep["source_info"]["policy"], rep["source_info"]["handover"]
+    cal = json.loads(CALIBRATION.read_text())["generators"]["srwm"]
+    assert (pol["rule"], pol["K"], pol["eta"], pol["max_calls"]) == ("suffix_repair", 4, cal["eta"],
+                                                                     cal["max_generation_calls"])
+    assert pol["checkpoint_sha256"] == cal["checkpoint_sha256"] and pol["steps"] == h["step"] <= 16
+    # every replan scored its K first-pass candidates, and no replan spent more than the calibrated budget
+    assert pol["replans"] >= 2 and 4 * pol["replans"] <= pol["generation_calls"] <= 6 * pol["replans"]
+    assert rep["window"]["suffix_start"] == h["step"] and rep["success"]

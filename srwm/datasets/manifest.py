@@ -9,6 +9,7 @@ default. `Manifest.hash()` is the sha256 of the canonical JSON of the parsed val
 from __future__ import annotations
 
 import dataclasses
+import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -102,8 +103,10 @@ class DeviationConfig:
     split: str = "train"
 
 
-#: decision rules a policy rollout may drive with: the ones that read no calibration file
-POLICY_RULES = ("candidate0",)
+#: decision rules a policy rollout may drive with (`srwm.eval.rules`); the repair rules read eta and the call
+#: budget from a calibration that `srwm-eval calibrate` made on sampled validation placements
+POLICY_RULES = ("candidate0", "random", "selector", "full_resampling", "suffix_repair")
+POLICY_CALIBRATED_RULES = ("full_resampling", "suffix_repair")
 
 
 @dataclass(frozen=True)
@@ -130,6 +133,11 @@ class PolicyRolloutConfig:
     phase_backward_steps: int = 10  # "phase_backward": the labeler's phase stayed below the one it left this long
     wrong_contact_steps: int = 5  # "wrong_contact": both pads on an object no due leaf names, this long
     repair_prefix: int = 10  # policy steps kept before the hand-over in the repair window (context)
+    # full_resampling / suffix_repair: the calibration JSON (`srwm-eval calibrate`) and the generator name in it
+    # whose eta and call budget they use; its checkpoint must be this one (checked when the driver loads it).
+    # A chunk that still fails acceptance safe-stops (the evaluator's default): the `stalled` trigger hands over
+    calibration: str = ""
+    calibration_generator: str = ""
 
 
 @dataclass(frozen=True)
@@ -169,7 +177,7 @@ class Manifest:
         if self.policy_rollout == PolicyRolloutConfig():  # likewise manifests from before policy rollouts
             d.pop("policy_rollout")
         else:  # and policy_rollout tables from before the phase_backward / wrong_contact triggers
-            for k in ("phase_backward_steps", "wrong_contact_steps"):
+            for k in ("phase_backward_steps", "wrong_contact_steps", "calibration", "calibration_generator"):
                 if d["policy_rollout"][k] == getattr(PolicyRolloutConfig(), k):
                     d["policy_rollout"].pop(k)
         return d
@@ -312,6 +320,12 @@ def _validate_policy(m: Manifest, bad) -> None:
             "official init states")
     if p.rule not in POLICY_RULES:
         bad(f"policy_rollout.rule {p.rule!r} is not one of {POLICY_RULES}")
+    if p.rule in ("random", "selector", *POLICY_CALIBRATED_RULES) and p.K < 2:
+        bad(f"policy_rollout.rule {p.rule!r} chooses among K candidates: K must be >= 2, got {p.K}")
+    if p.rule in POLICY_CALIBRATED_RULES:
+        _validate_policy_calibration(m, p, bad)
+    elif p.calibration or p.calibration_generator:
+        bad(f"policy_rollout.calibration is read by {POLICY_CALIBRATED_RULES} only, not by rule {p.rule!r}")
     if p.K < 1 or p.prefix_steps < 1:
         bad("policy_rollout: K and prefix_steps must be >= 1")
     if not p.noise_scale >= 0.0:
@@ -331,6 +345,36 @@ def _validate_policy(m: Manifest, bad) -> None:
     if p.handover_step >= m.episodes.max_steps:
         bad(f"policy_rollout.handover_step {p.handover_step} leaves the expert nothing of episodes.max_steps "
             f"{m.episodes.max_steps}")
+
+
+def _validate_policy_calibration(m: Manifest, p: PolicyRolloutConfig, bad) -> None:
+    """The calibration a repair rule reads: made on sampled validation placements of this suite, with this K,
+    naming the generator (its checkpoint hash is compared with the driver's checkpoint when it loads)."""
+    if not p.calibration or not p.calibration_generator:
+        bad(f"policy_rollout.rule {p.rule!r} needs policy_rollout.calibration (a calibration JSON from "
+            "`srwm-eval calibrate`) and policy_rollout.calibration_generator (the generator name in it)")
+        return
+    path = Path(m.resolve(p.calibration))
+    try:
+        cal = json.loads(path.read_text())
+    except FileNotFoundError:
+        bad(f"policy_rollout.calibration: not found: {path}")
+        return
+    except json.JSONDecodeError as e:
+        bad(f"policy_rollout.calibration: {path} is not valid JSON: {e}")
+        return
+    if (cal.get("split"), cal.get("placement")) != ("val", "sampled"):
+        bad(f"policy_rollout.calibration: {path} was made on split={cal.get('split')!r} "
+            f"placement={cal.get('placement')!r}; only sampled validation placements calibrate")
+    if cal.get("K") != p.K:
+        bad(f"policy_rollout.calibration: {path} was calibrated with K={cal.get('K')}, the policy rollout has K={p.K}")
+    suites = {t.suite for t in m.tasks}
+    if cal.get("suite") not in suites:
+        bad(f"policy_rollout.calibration: {path} is of suite {cal.get('suite')!r}, the manifest's tasks are "
+            f"{sorted(suites)}")
+    if p.calibration_generator not in cal.get("generators", {}):
+        bad(f"policy_rollout.calibration_generator {p.calibration_generator!r} is not in {path} "
+            f"(it has {sorted(cal.get('generators', {}))})")
 
 
 def load_manifest(path: str | Path) -> Manifest:

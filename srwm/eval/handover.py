@@ -27,6 +27,12 @@ class PolicyDriver:
     flow_steps: int = 0
     render_size: int = 0  # 0 = the checkpoint's training image size
     cameras: tuple[str, ...] = ("agentview", "robot0_eye_in_hand")
+    # the repair rules' acceptance threshold and calls per replan, from a validation calibration made for the
+    # checkpoint whose weights hash `calibrated_sha256` names (checked when the model loads)
+    eta: float = float("-inf")
+    max_calls: int = 0
+    calibrated_sha256: str = ""
+    calibration: str = ""  # the file they came from (error messages, the build's records)
     _cache: dict = field(default_factory=dict, repr=False, compare=False)
 
     def __getstate__(self):
@@ -43,6 +49,10 @@ class PolicyDriver:
 
             torch.set_num_threads(int(os.environ.get("SRWM_EVAL_THREADS", "1")))
             gen = load_generator(self.checkpoint)
+            if self.calibrated_sha256 and gen.sha256 != self.calibrated_sha256:
+                raise ValueError(f"policy_rollout.calibration {self.calibration}: calibrated for checkpoint "
+                                 f"{self.calibrated_sha256[:12]}..., the policy is {self.checkpoint} "
+                                 f"({gen.sha256[:12]}...)")
             if self.prefix_steps > gen.config.chunk_len:
                 raise ValueError(f"policy_rollout.prefix_steps {self.prefix_steps} > the model's H={gen.config.chunk_len}")
             self._cache["gen"] = gen
@@ -50,11 +60,13 @@ class PolicyDriver:
         return self._cache["gen"]
 
     def rule_of(self):
-        from srwm.eval.rules import Rule
+        from srwm.eval.rules import REPLAN_RULES, Rule
 
         if self.rule == "candidate0":
             return Rule("candidate0", 0)
-        raise ValueError(f"policy rule {self.rule!r}: only candidate0 drives policy rollouts")
+        if self.rule in ("random", *REPLAN_RULES):
+            return Rule(self.rule)
+        raise ValueError(f"policy rule {self.rule!r}: one of candidate0, random, {', '.join(REPLAN_RULES)}")
 
     def __call__(self, env, spec, task, job, max_steps: int, stop) -> dict:
         """Drive `env` from its current state for at most `max_steps` control steps (`stop()` after each);
@@ -69,8 +81,12 @@ class PolicyDriver:
         S = len(unwrap_env(env).sim.get_state().flatten())
         te = TaskEnv(env, spec, task.suite or "", int(task.task_id or 0), task.language, spec.task_name,
                      np.zeros((0, S)), observer)
+        from srwm.eval.rules import REPLAN_RULES
+
         st = RolloutSettings(K=self.K, prefix_steps=self.prefix_steps, step_limit=int(max_steps), wait_steps=0,
-                             flow_steps=self.flow_steps, noise_scale=self.noise_scale, noise_seed=self.noise_seed)
+                             flow_steps=self.flow_steps, noise_scale=self.noise_scale, noise_seed=self.noise_seed,
+                             eta=self.eta if self.rule in REPLAN_RULES else float("-inf"),
+                             max_calls=self.max_calls)
         res = run_rollout(te, gen, self.rule_of(), None, int(job.placement_seed), int(job.seed), st,
                           placement_seed=int(job.placement_seed), reset=False, stop=stop)
         return dict(checkpoint=self.checkpoint, checkpoint_sha256=gen.sha256, variant=gen.variant, rule=self.rule,
@@ -79,15 +95,24 @@ class PolicyDriver:
                     # the chunks it executed: first control step, steps executed, origin (k<i> | resample<i> |
                     # repair<i> | fallback:<kind>, ``rollout.ReplanLog``): where a near_miss negative starts
                     chunks=[dict(step=int(r.step), executed=int(r.executed), origin=r.origin) for r in res.replans],
-                    noise_seed=self.noise_seed, noise_scale=self.noise_scale)
+                    noise_seed=self.noise_seed, noise_scale=self.noise_scale, K=self.K,
+                    **(dict(eta=self.eta, max_calls=self.max_calls, calibration=self.calibration)
+                       if self.calibration else {}))
 
 
 def policy_driver(m) -> PolicyDriver:
     """The driver of a `policy_rollout` manifest's [policy_rollout] table (checkpoint resolved like the
     manifest's other files)."""
     p = m.policy_rollout
+    cal = {}
+    if p.calibration:  # the repair rules' (the manifest refuses it for the others)
+        from srwm.eval.protocol import load_calibration
+
+        path = m.resolve(p.calibration)
+        g = load_calibration(path).generators[p.calibration_generator]
+        cal = dict(eta=g.eta, max_calls=g.max_generation_calls, calibrated_sha256=g.checkpoint_sha256, calibration=path)
     return PolicyDriver(m.resolve(p.checkpoint), p.rule, p.K, p.prefix_steps, p.noise_scale, p.noise_seed,
-                        p.flow_steps, p.render_size, tuple(p.cameras))
+                        p.flow_steps, p.render_size, tuple(p.cameras), **cal)
 
 
 __all__ = ["PolicyDriver", "policy_driver"]
