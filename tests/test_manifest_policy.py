@@ -63,7 +63,7 @@ def test_registered_manifests_hash_without_the_policy_table(path):
     (("handover_step = 40", "handover_step = 40\nphase_backward_steps = 0"), "phase_backward_steps and wrong_contact"),
     (("handover_step = 40", "handover_step = 40\nwrong_contact_steps = 0"), "phase_backward_steps and wrong_contact"),
     ((f'checkpoint = "{CHECKPOINT}"', 'checkpoint = "no/such/run"'), "policy_rollout.checkpoint: not found"),
-    ((f'checkpoint = "{CHECKPOINT}"\n', ""), "needs policy_rollout.checkpoint"),
+    ((f'checkpoint = "{CHECKPOINT}"\n', ""), "needs one of policy_rollout.checkpoint"),
     (('source = "policy_rollout"', 'source = "expert"'), r"\[policy_rollout\] given but source is 'expert'"),
 ])
 def test_bad_policy_rollout_manifests_are_refused(tmp_path, edit, msg):
@@ -125,3 +125,44 @@ def test_a_build_without_a_policy_driver_is_refused_before_anything_runs(tmp_pat
 
     with pytest.raises(BuildError, match="needs a policy driver"):
         plan_build(_load(tmp_path, BASE))
+
+
+def _records(tmp_path, step="022500"):
+    """One checkpoint's committed validation rollouts (sampled placements 100, 101 of every libero_object task)."""
+    import shutil
+
+    src = ROOT / "bench" / "records" / "libero_object50_select" / "srwm"
+    dst = tmp_path / "ev"
+    (dst / "rollouts").mkdir(parents=True)
+    for f in (src / "rollouts").glob(f"srwm@{step}__*"):
+        shutil.copy(f, dst / "rollouts" / f.name)
+    return dst
+
+
+RECORDS = BASE.replace(f'checkpoint = "{CHECKPOINT}"', 'records = "{}"')
+
+
+@pytest.mark.parametrize("splits, msg", [
+    ("train = []\nval = [100, 101]", None),
+    ("train = [100]", "is of split 'val', the manifest has that placement in 'train'"),
+    ("train = []\nval = [100, 102]", "no candidate0 rollout of libero_object task 0 from sampled placement 102"),
+])
+def test_a_policy_rollout_from_records_needs_one_rollout_of_each_placement_in_its_split(tmp_path, splits, msg):
+    text = RECORDS.format(_records(tmp_path)).replace("train = [0, 1]", splits)
+    if msg is None:
+        m = _load(tmp_path, text)
+        assert m.policy_rollout.records and "records" in m.to_dict()["policy_rollout"]
+        return
+    with pytest.raises(ManifestError, match=msg):
+        _load(tmp_path, text)
+
+
+def test_records_of_test_inits_or_of_several_checkpoints_never_drive_a_build(tmp_path):
+    val = "train = []\nval = [100, 101]"
+    with pytest.raises(ManifestError, match="rollouts from official init states"):
+        _load(tmp_path, RECORDS.format(ROOT / "bench" / "records" / "libero_object50_test").replace("train = [0, 1]", val))
+    with pytest.raises(ManifestError, match="candidate0 rollouts of 7 checkpoints"):
+        _load(tmp_path, RECORDS.format(ROOT / "bench" / "records" / "libero_object50_select" / "srwm")
+              .replace("train = [0, 1]", val))
+    with pytest.raises(ManifestError, match="needs one of"):
+        _load(tmp_path, BASE.replace("handover_step = 40", f'handover_step = 40\nrecords = "{_records(tmp_path)}"'))

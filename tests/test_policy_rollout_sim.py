@@ -165,3 +165,60 @@ def test_a_policy_rollout_deploys_suffix_repair_with_its_calibration(tmp_path, c
     # every replan scored its K first-pass candidates, and no replan spent more than the calibrated budget
     assert pol["replans"] >= 2 and 4 * pol["replans"] <= pol["generation_calls"] <= 6 * pol["replans"]
     assert rep["window"]["suffix_start"] == h["step"] and rep["success"]
+
+
+EVAL_RUN = f'''
+name = "records_for_a_build"
+suite = "libero_object"
+tasks = [0]
+placement = "sampled"
+placement_seeds = [0]
+placement_split = "train"
+seeds = [0]
+
+[[checkpoints]]
+name = "srwm"
+path = "{CHECKPOINT}"
+
+[decision]
+K = 1
+rules = ["candidate0"]
+noise_seed = 21
+noise_scale = 0.5
+
+[protocol]
+step_limit = 40
+'''
+
+
+@pytest.mark.sim
+@pytest.mark.timeout(1800)
+def test_a_policy_rollout_build_replays_an_evaluators_recorded_rollout_up_to_the_handover(tmp_path, capsys):
+    """issue 23 item 3 / issue 22: `policy_rollout.records` turns srwm-eval's records (a rollout from a sampled
+    training placement) into deviation and repair episodes without running the model again: the build's policy
+    steps are the record's own, state for state, and the expert finishes from where the record stood."""
+    from srwm.cli.eval import main as eval_main
+    from srwm.cli.label import main
+    from srwm.eval.handover import RECORD_TOL
+
+    run = tmp_path / "run.toml"
+    run.write_text(EVAL_RUN)
+    ev = tmp_path / "ev"
+    assert eval_main(["run", str(run), "--out", str(ev)]) == 0
+    (log,) = (ev / "logs").glob("*.npz")
+    recorded = np.load(log)["states"]
+    assert len(recorded) == 41  # the 40-step limit, no success
+
+    text = TINY.replace(f'checkpoint = "{CHECKPOINT}"', f'records = "{ev}"').replace(
+        f"handover_step = {HANDOVER}", "handover_step = 24").replace("noise_seed = 21", "")
+    p = tmp_path / "from_records.toml"
+    p.write_text(text)
+    out = tmp_path / "ds"
+    assert main(["build", str(p), "--out", str(out)]) == 0
+    capsys.readouterr()
+    eps = [json.loads(line) for line in (out / "meta" / "srwm_episodes.jsonl").read_text().splitlines()]
+    rep = next(e for e in eps if e["pool"] == "repair")
+    pol, h = rep["source_info"]["policy"], rep["source_info"]["handover"]
+    assert pol["record"] == log.name and pol["recorded_steps"] == 40 and pol["steps"] == h["step"] <= 24
+    assert pol["max_state_error"] <= RECORD_TOL and pol["chunks"][0] == dict(step=0, executed=8, origin="k0")
+    assert rep["success"] and rep["window"]["suffix_start"] == h["step"]

@@ -119,6 +119,9 @@ class PolicyRolloutConfig:
     = the hand-over). Left out of the manifest's hash while unset (earlier manifests keep theirs)."""
 
     checkpoint: str = ""  # a training run dir (its selection.json names the step) or a pretrained_model dir
+    # or, instead of a checkpoint driving live: an srwm-eval run directory whose recorded rollouts (of `rule`,
+    # one checkpoint, from these sampled placements and splits) are executed again up to the hand-over
+    records: str = ""
     rule: str = "candidate0"
     K: int = 1
     prefix_steps: int = 8  # control steps executed per replan
@@ -177,7 +180,7 @@ class Manifest:
         if self.policy_rollout == PolicyRolloutConfig():  # likewise manifests from before policy rollouts
             d.pop("policy_rollout")
         else:  # and policy_rollout tables from before the phase_backward / wrong_contact triggers
-            for k in ("phase_backward_steps", "wrong_contact_steps", "calibration", "calibration_generator"):
+            for k in ("phase_backward_steps", "wrong_contact_steps", "calibration", "calibration_generator", "records"):
                 if d["policy_rollout"][k] == getattr(PolicyRolloutConfig(), k):
                     d["policy_rollout"].pop(k)
         return d
@@ -311,18 +314,23 @@ def _validate_policy(m: Manifest, bad) -> None:
         if p != PolicyRolloutConfig():
             bad(f"[policy_rollout] given but source is {m.source!r}")
         return
-    if not p.checkpoint:
-        bad("source 'policy_rollout' needs policy_rollout.checkpoint (a training run dir or a pretrained_model dir)")
-    if not Path(m.resolve(p.checkpoint)).exists():
+    if bool(p.checkpoint) == bool(p.records):
+        bad("source 'policy_rollout' needs one of policy_rollout.checkpoint (a training run dir or a pretrained_model "
+            "dir) and policy_rollout.records (an srwm-eval run directory)")
+    if p.checkpoint and not Path(m.resolve(p.checkpoint)).exists():
         bad(f"policy_rollout.checkpoint: not found: {m.resolve(p.checkpoint)}")
     if m.splits.placement != "sampled":
         bad("source 'policy_rollout' starts from sampled placements (splits.placement = 'sampled'), never from "
             "official init states")
     if p.rule not in POLICY_RULES:
         bad(f"policy_rollout.rule {p.rule!r} is not one of {POLICY_RULES}")
-    if p.rule in ("random", "selector", *POLICY_CALIBRATED_RULES) and p.K < 2:
+    if p.records:  # the recorded rollouts carry their own K, eta and budget
+        if p.calibration or p.calibration_generator:
+            bad("policy_rollout.calibration drives a checkpoint live; records were calibrated when they ran")
+        _validate_policy_records(m, p, bad)
+    elif p.rule in ("random", "selector", *POLICY_CALIBRATED_RULES) and p.K < 2:
         bad(f"policy_rollout.rule {p.rule!r} chooses among K candidates: K must be >= 2, got {p.K}")
-    if p.rule in POLICY_CALIBRATED_RULES:
+    elif p.rule in POLICY_CALIBRATED_RULES:
         _validate_policy_calibration(m, p, bad)
     elif p.calibration or p.calibration_generator:
         bad(f"policy_rollout.calibration is read by {POLICY_CALIBRATED_RULES} only, not by rule {p.rule!r}")
@@ -345,6 +353,45 @@ def _validate_policy(m: Manifest, bad) -> None:
     if p.handover_step >= m.episodes.max_steps:
         bad(f"policy_rollout.handover_step {p.handover_step} leaves the expert nothing of episodes.max_steps "
             f"{m.episodes.max_steps}")
+
+
+def _validate_policy_records(m: Manifest, p: PolicyRolloutConfig, bad) -> None:
+    """The records a build replays: an srwm-eval run with no rollout from an official (test) init state, and,
+    for every task and placement of [splits], one `rule` rollout of one checkpoint from that sampled placement
+    in the same split."""
+    from srwm.records import outcomes as R
+
+    root = Path(m.resolve(p.records))
+    files = sorted((root / "rollouts").glob(f"*{R.ROLLOUTS_SUFFIX}"))
+    if not files:
+        bad(f"policy_rollout.records: {root} holds no rollout records (rollouts/*{R.ROLLOUTS_SUFFIX})")
+    try:
+        recs = R.read_rollouts(files)
+    except R.RecordError as e:
+        bad(f"policy_rollout.records: {e}")
+    official = [r for r in recs if r.init_kind == "official"]
+    if official:
+        bad(f"policy_rollout.records: {root} holds {len(official)} rollouts from official init states "
+            f"(e.g. {official[0].suite} task {official[0].task_index} init {official[0].init_index}): test inits "
+            "never enter a training build")
+    mine = [r for r in recs if r.rule == p.rule]
+    shas = {r.checkpoint_sha256 for r in mine}
+    if len(shas) > 1:
+        bad(f"policy_rollout.records: {root} holds {p.rule} rollouts of {len(shas)} checkpoints; one a build")
+    have = {(r.suite, r.task_index, r.init_index): r.split for r in mine}
+    for t in m.tasks:
+        if t.suite is None:
+            bad(f"policy_rollout.records: tasks given as BDDL files ({t.bddl}); records name suite tasks")
+        for i in t.indices:
+            for split, seeds in (("train", m.splits.train), ("val", m.splits.val)):
+                for seed in seeds:
+                    got = have.get((t.suite, i, seed))
+                    if got is None:
+                        bad(f"policy_rollout.records: {root} has no {p.rule} rollout of {t.suite} task {i} from "
+                            f"sampled placement {seed} (the manifest's {split} split)")
+                    if got != split:
+                        bad(f"policy_rollout.records: the rollout of {t.suite} task {i} from placement {seed} is of "
+                            f"split {got!r}, the manifest has that placement in {split!r}")
 
 
 def _validate_policy_calibration(m: Manifest, p: PolicyRolloutConfig, bad) -> None:

@@ -100,10 +100,92 @@ class PolicyDriver:
                        if self.calibration else {}))
 
 
-def policy_driver(m) -> PolicyDriver:
-    """The driver of a `policy_rollout` manifest's [policy_rollout] table (checkpoint resolved like the
-    manifest's other files)."""
+#: largest |qpos| difference between the builder's placed env and a record's first state, and along the replay
+RECORD_TOL = 1e-6
+
+
+@dataclass
+class RecordDriver:
+    """The policy side of a `policy_rollout` build from an `srwm-eval` run's records (`policy_rollout.records`):
+    instead of driving a checkpoint live, it executes a recorded rollout's own actions (`logs/<key>.npz`: the
+    evaluator's executed control steps, after its safety layer) from the same sampled placement, until the
+    hand-over. So a failed closed-loop validation or training-placement rollout becomes deviation, repair and
+    near_miss data without running the model again. Only Candidate 0 on sampled placements of the build's own
+    split is read (``datasets.manifest`` refuses the rest); the replay checks every state against the record."""
+
+    records: str  # resolved srwm-eval run directory
+    rule: str = "candidate0"
+    _index: dict = field(default_factory=dict, repr=False, compare=False)
+
+    def __getstate__(self):
+        d = dict(self.__dict__)
+        d["_index"] = {}
+        return d
+
+    def record(self, suite: str, task: int, placement_seed: int):
+        """(the rollout record, its log file) of (suite, task, placement) under `rule`: one a placement (the
+        manifest checked the records; two checkpoints' rollouts of one placement are refused here too)."""
+        from pathlib import Path
+
+        from srwm.eval.runner import LOGS_SUBDIR
+        from srwm.records import outcomes as R
+
+        if not self._index:
+            root = Path(self.records)
+            for f in sorted((root / "rollouts").glob(f"*{R.ROLLOUTS_SUFFIX}")):
+                for r in R.read_rollouts(f):
+                    if r.rule != self.rule or r.init_kind != "sampled":
+                        continue
+                    k = (r.suite, r.task_index, r.init_index)
+                    if k in self._index:
+                        raise ValueError(f"policy_rollout.records {root}: two {self.rule} rollouts of {r.suite} "
+                                         f"task {r.task_index} from placement {r.init_index} (one checkpoint a run)")
+                    self._index[k] = (r, root / LOGS_SUBDIR / (f.name[:-len(R.ROLLOUTS_SUFFIX)] + ".npz"))
+        try:
+            return self._index[(suite, int(task), int(placement_seed))]
+        except KeyError:
+            raise ValueError(f"policy_rollout.records {self.records}: no {self.rule} rollout of {suite} task {task} "
+                             f"from sampled placement {placement_seed}") from None
+
+    def __call__(self, env, spec, task, job, max_steps: int, stop) -> dict:
+        import json
+
+        from srwm.labeling.sim.env import unwrap_env
+
+        rec, key = self.record(task.suite or "", int(task.task_id or 0), int(job.placement_seed))
+        if not key.is_file():
+            raise ValueError(f"{key}: the record's rollout log is missing (srwm-eval writes one a rollout)")
+        with np.load(key) as z:
+            states, actions = z["states"], z["actions"]
+            replans = json.loads(str(z["replans"]))
+        sim = unwrap_env(env).sim
+        nq = sim.model.nq
+        err0 = float(np.abs(sim.get_state().flatten()[1:1 + nq] - states[0][1:1 + nq]).max())
+        if err0 > RECORD_TOL:
+            raise ValueError(f"{key}: the build's placement {job.placement_seed} differs from the record's first "
+                             f"state by {err0:.2e} (> {RECORD_TOL}): not the rollout's start")
+        n, err = 0, 0.0
+        for a in actions[:max_steps]:
+            env.step(a)
+            n += 1
+            err = max(err, float(np.abs(sim.get_state().flatten()[1:1 + nq] - states[n][1:1 + nq]).max()))
+            if stop():
+                break
+        # the chunks the record executed before the hand-over: a near_miss anchor's candidates
+        chunks = [dict(step=int(r["step"]), executed=int(min(r["executed"], n - r["step"])), origin=r["origin"])
+                  for r in replans if r["step"] < n]
+        return dict(records=self.records, record=key.name, checkpoint_sha256=rec.checkpoint_sha256,
+                    variant=rec.variant, rule=self.rule, success=bool(rec.success and n == rec.steps), steps=n,
+                    replans=len(chunks), recorded_steps=int(rec.steps), recorded_success=bool(rec.success),
+                    max_state_error=err, chunks=chunks)
+
+
+def policy_driver(m) -> PolicyDriver | RecordDriver:
+    """The driver of a `policy_rollout` manifest's [policy_rollout] table (checkpoint or records resolved like
+    the manifest's other files)."""
     p = m.policy_rollout
+    if p.records:
+        return RecordDriver(m.resolve(p.records), p.rule)
     cal = {}
     if p.calibration:  # the repair rules' (the manifest refuses it for the others)
         from srwm.eval.protocol import load_calibration
@@ -115,4 +197,4 @@ def policy_driver(m) -> PolicyDriver:
                         p.flow_steps, p.render_size, tuple(p.cameras), **cal)
 
 
-__all__ = ["PolicyDriver", "policy_driver"]
+__all__ = ["PolicyDriver", "RecordDriver", "RECORD_TOL", "policy_driver"]
