@@ -137,6 +137,20 @@ def _replays(out, ds, dev, rep):
     assert (errs <= REPLAY_TOL).mean() >= 0.99, (np.median(errs), errs.max())
 
 
+def _build_repair(tmp_path, text, capsys):
+    """`srwm-label build` of a one-placement policy_rollout manifest -> its repair episode, policy and hand-over."""
+    from srwm.cli.label import main
+
+    p = tmp_path / "m.toml"
+    p.write_text(text)
+    out = tmp_path / "ds"
+    assert main(["build", str(p), "--out", str(out)]) == 0
+    capsys.readouterr()
+    eps = [json.loads(line) for line in (out / "meta" / "srwm_episodes.jsonl").read_text().splitlines()]
+    rep = next(e for e in eps if e["pool"] == "repair")
+    return rep, rep["source_info"]["policy"], rep["source_info"]["handover"]
+
+
 CALIBRATION = ROOT / "bench" / "records" / "libero_object50_test_calibration" / "calibration.json"
 
 
@@ -145,19 +159,10 @@ CALIBRATION = ROOT / "bench" / "records" / "libero_object50_test_calibration" / 
 def test_a_policy_rollout_deploys_suffix_repair_with_its_calibration(tmp_path, capsys):
     """issue 22: the deviation pool from the rule the test run deploys, not only Candidate 0: K = 4 candidates a
     replan, eta and the call budget from the committed checkpoint's validation calibration."""
-    from srwm.cli.label import main
-
     text = TINY.replace(f"handover_step = {HANDOVER}", "handover_step = 16").replace(
         "noise_seed = 21", f'noise_seed = 21\nrule = "suffix_repair"\nK = 4\ncalibration = "{CALIBRATION}"\n'
                            'calibration_generator = "srwm"').replace('types = ["segment_shuffle"]', "types = []")
-    p = tmp_path / "policy_repair.toml"
-    p.write_text(text)
-    out = tmp_path / "ds"
-    assert main(["build", str(p), "--out", str(out)]) == 0
-    capsys.readouterr()
-    eps = [json.loads(line) for line in (out / "meta" / "srwm_episodes.jsonl").read_text().splitlines()]
-    rep = next(e for e in eps if e["pool"] == "repair")
-    pol, h = rep["source_info"]["policy"], rep["source_info"]["handover"]
+    rep, pol, h = _build_repair(tmp_path, text, capsys)
     cal = json.loads(CALIBRATION.read_text())["generators"]["srwm"]
     assert (pol["rule"], pol["K"], pol["eta"], pol["max_calls"]) == ("suffix_repair", 4, cal["eta"],
                                                                      cal["max_generation_calls"])
@@ -198,7 +203,6 @@ def test_a_policy_rollout_build_replays_an_evaluators_recorded_rollout_up_to_the
     training placement) into deviation and repair episodes without running the model again: the build's policy
     steps are the record's own, state for state, and the expert finishes from where the record stood."""
     from srwm.cli.eval import main as eval_main
-    from srwm.cli.label import main
     from srwm.eval.handover import RECORD_TOL
 
     run = tmp_path / "run.toml"
@@ -211,14 +215,7 @@ def test_a_policy_rollout_build_replays_an_evaluators_recorded_rollout_up_to_the
 
     text = TINY.replace(f'checkpoint = "{CHECKPOINT}"', f'records = "{ev}"').replace(
         f"handover_step = {HANDOVER}", "handover_step = 24").replace("noise_seed = 21", "")
-    p = tmp_path / "from_records.toml"
-    p.write_text(text)
-    out = tmp_path / "ds"
-    assert main(["build", str(p), "--out", str(out)]) == 0
-    capsys.readouterr()
-    eps = [json.loads(line) for line in (out / "meta" / "srwm_episodes.jsonl").read_text().splitlines()]
-    rep = next(e for e in eps if e["pool"] == "repair")
-    pol, h = rep["source_info"]["policy"], rep["source_info"]["handover"]
+    rep, pol, h = _build_repair(tmp_path, text, capsys)
     assert pol["record"] == log.name and pol["recorded_steps"] == 40 and pol["steps"] == h["step"] <= 24
     assert pol["max_state_error"] <= RECORD_TOL and pol["chunks"][0] == dict(step=0, executed=8, origin="k0")
     assert rep["success"] and rep["window"]["suffix_start"] == h["step"]

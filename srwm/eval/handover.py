@@ -197,4 +197,4 @@ def policy_driver(m) -> PolicyDriver | RecordDriver:
                         p.flow_steps, p.render_size, tuple(p.cameras), **cal)
 
 
-__all__ = ["PolicyDriver", "RecordDriver", "RECORD_TOL", "policy_driver"]
+__all__ = ["RECORD_TOL", "PolicyDriver", "RecordDriver", "policy_driver"]
