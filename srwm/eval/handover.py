@@ -110,8 +110,10 @@ class RecordDriver:
     instead of driving a checkpoint live, it executes a recorded rollout's own actions (`logs/<key>.npz`: the
     evaluator's executed control steps, after its safety layer) from the same sampled placement, until the
     hand-over. So a failed closed-loop validation or training-placement rollout becomes deviation, repair and
-    near_miss data without running the model again. Only Candidate 0 on sampled placements of the build's own
-    split is read (``datasets.manifest`` refuses the rest); the replay checks every state against the record."""
+    near_miss data without running the model again. Only `rule`'s rollouts from sampled placements, in the
+    build's own split, are read (``datasets.manifest`` refuses the rest); the replay checks every state against
+    the record. The recorded actions pass through the builder's float32 store before they execute
+    (``sources.handover.Recorder``); tests/test_policy_rollout_sim.py finds the replay within RECORD_TOL."""
 
     records: str  # resolved srwm-eval run directory
     rule: str = "candidate0"
