@@ -73,6 +73,7 @@ class PolicyDriver:
         `task`: the build's TaskJob (suite, task id, benchmark language), `job`: the EpisodeJob."""
         from srwm.eval.observe import Observer
         from srwm.eval.rollout import RolloutSettings, TaskEnv, run_rollout
+        from srwm.eval.rules import REPLAN_RULES
         from srwm.labeling.sim.env import unwrap_env
 
         gen = self.generator()
@@ -81,8 +82,6 @@ class PolicyDriver:
         S = len(unwrap_env(env).sim.get_state().flatten())
         te = TaskEnv(env, spec, task.suite or "", int(task.task_id or 0), task.language, spec.task_name,
                      np.zeros((0, S)), observer)
-        from srwm.eval.rules import REPLAN_RULES
-
         st = RolloutSettings(K=self.K, prefix_steps=self.prefix_steps, step_limit=int(max_steps), wait_steps=0,
                              flow_steps=self.flow_steps, noise_scale=self.noise_scale, noise_seed=self.noise_seed,
                              eta=self.eta if self.rule in REPLAN_RULES else float("-inf"),
@@ -162,7 +161,11 @@ class RecordDriver:
             replans = json.loads(str(z["replans"]))
         sim = unwrap_env(env).sim
         nq = sim.model.nq
-        err0 = float(np.abs(sim.get_state().flatten()[1:1 + nq] - states[0][1:1 + nq]).max())
+
+        def off(t: int) -> float:  # the env's qpos against the record's state t
+            return float(np.abs(sim.get_state().flatten()[1:1 + nq] - states[t][1:1 + nq]).max())
+
+        err0 = off(0)
         if err0 > RECORD_TOL:
             raise ValueError(f"{key}: the build's placement {job.placement_seed} differs from the record's first "
                              f"state by {err0:.2e} (> {RECORD_TOL}): not the rollout's start")
@@ -170,7 +173,7 @@ class RecordDriver:
         for a in actions[:max_steps]:
             env.step(a)
             n += 1
-            err = max(err, float(np.abs(sim.get_state().flatten()[1:1 + nq] - states[n][1:1 + nq]).max()))
+            err = max(err, off(n))
             if stop():
                 break
         # the chunks the record executed before the hand-over: a near_miss anchor's candidates
