@@ -192,16 +192,21 @@ noise_seed = 21
 noise_scale = 0.5
 
 [protocol]
-step_limit = 40
+step_limit = 110
 '''
 
 
 @pytest.mark.sim
 @pytest.mark.timeout(1800)
-def test_a_policy_rollout_build_replays_an_evaluators_recorded_rollout_up_to_the_handover(tmp_path, capsys):
+def test_a_policy_rollout_build_replays_an_evaluators_failed_rollout_into_a_handover_and_a_near_miss(tmp_path, capsys):
     """issue 23 item 3 / issue 22: `policy_rollout.records` turns srwm-eval's records (a rollout from a sampled
-    training placement) into deviation and repair episodes without running the model again: the build's policy
-    steps are the record's own, state for state, and the expert finishes from where the record stood."""
+    training placement) into deviation, repair and near_miss data without running the model again. The recorded
+    rollout stalls at a missed grasp (onset near step 77, as the policy-driven near_miss test's does under the
+    same noise seed); the build's policy steps are the record's own, state for state, the labeler's stall trigger
+    hands over where the record stood, the expert finishes, and the near_miss row's negative is the record's own
+    executed actions from the anchor."""
+    import pyarrow.parquet as pq
+
     from srwm.cli.eval import main as eval_main
     from srwm.eval.handover import RECORD_TOL
 
@@ -210,12 +215,20 @@ def test_a_policy_rollout_build_replays_an_evaluators_recorded_rollout_up_to_the
     ev = tmp_path / "ev"
     assert eval_main(["run", str(run), "--out", str(ev)]) == 0
     (log,) = (ev / "logs").glob("*.npz")
-    recorded = np.load(log)["states"]
-    assert len(recorded) == 41  # the 40-step limit, no success
+    recorded = np.load(log)
+    assert len(recorded["states"]) == 111  # the 110-step limit, no success
 
     text = TINY.replace(f'checkpoint = "{CHECKPOINT}"', f'records = "{ev}"').replace(
-        f"handover_step = {HANDOVER}", "handover_step = 24").replace("noise_seed = 21", "")
+        f"handover_step = {HANDOVER}", "handover_step = 110\nstall_steps = 10").replace("noise_seed = 21", "").replace(
+        'types = ["segment_shuffle"]', 'types = ["near_miss"]')
     rep, pol, h = _build_repair(tmp_path, text, capsys)
-    assert pol["record"] == log.name and pol["recorded_steps"] == 40 and pol["steps"] == h["step"] <= 24
+    assert pol["record"] == log.name and pol["recorded_steps"] == 110 and not pol["recorded_success"]
+    assert (h["reason"], pol["steps"]) == ("stalled", h["step"]) and 0 < h["onset"] < h["step"] < 110, h
     assert pol["max_state_error"] <= RECORD_TOL and pol["chunks"][0] == dict(step=0, executed=8, origin="k0")
     assert rep["success"] and rep["window"]["suffix_start"] == h["step"]
+
+    (r,) = [r for r in pq.read_table(tmp_path / "ds" / "negatives.parquet").to_pylist() if r["type"] == "near_miss"]
+    a, H = r["anchor_step"], r["chunk"]
+    assert a < h["onset"] and a + H <= h["step"] and r["executed"] and not r.get("dropped")
+    np.testing.assert_allclose(np.asarray(r["actions"]).reshape(H, 7), recorded["actions"][a:a + H], atol=1e-6)
+    assert json.loads(r["params"])["reason"] == "stalled"
