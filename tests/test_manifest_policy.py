@@ -1,5 +1,6 @@
 """[policy_rollout] manifests (issue 22 item 1): what loads, what is refused, and earlier manifests' hashes."""
 
+import json
 from pathlib import Path
 
 import pytest
@@ -55,9 +56,9 @@ def test_registered_manifests_hash_without_the_policy_table(path):
     (("handover_step = 40", f"handover_step = 40\ncalibration = \"{CALIBRATION}\""), "not by rule 'candidate0'"),
     (("handover_step = 40", REPAIR.replace("K = 4", "K = 2")), "calibrated with K=4, the policy rollout has K=2"),
     (("handover_step = 40", REPAIR.replace('= "srwm"', '= "nope"')), "'nope' is not in"),
-    (("handover_step = 40", REPAIR.replace(str(CALIBRATION), "no/such.json")), "calibration: not found"),
+    (("handover_step = 40", REPAIR.replace(str(CALIBRATION), "no/such.json")), "calibration file not found"),
     (("handover_step = 40", REPAIR.replace("libero_object50_test_calibration/calibration.json",
-                                           "libero_object50_test/run_manifest.json")), "split=None"),
+                                           "libero_object50_test/run_manifest.json")), "malformed calibration"),
     (("libero_object\"", "libero_spatial\""), None),
     (("handover_step = 40", "handover_step = 40\nhandover = 3"), r"unknown key 'handover' in \[policy_rollout\]"),
     (("handover_step = 40", "handover_step = 40\nphase_backward_steps = 0"), "phase_backward_steps and wrong_contact"),
@@ -73,6 +74,17 @@ def test_bad_policy_rollout_manifests_are_refused(tmp_path, edit, msg):
         text = BASE.replace(*edit)
     with pytest.raises(ManifestError, match=msg):
         _load(tmp_path, text)
+
+
+def test_a_calibration_made_on_test_inits_is_refused_by_the_build_as_by_the_evaluator(tmp_path):
+    """The manifest reads the calibration through the evaluator's own reader (``records.calibration``): one
+    made on another split, or on a placement at an official init state, never reaches a build."""
+    d = json.loads(CALIBRATION.read_text())
+    for edit, msg in (({"split": "test"}, "split='test'"), ({"min_distance_to_official": 0.0}, "coincides")):
+        bad = tmp_path / "cal.json"
+        bad.write_text(json.dumps({**d, **edit}))
+        with pytest.raises(ManifestError, match=f"policy_rollout.calibration: {bad}: .*{msg}"):
+            _load(tmp_path, BASE.replace("handover_step = 40", REPAIR.replace(str(CALIBRATION), str(bad))))
 
 
 def test_a_repair_rule_drives_with_the_calibrated_eta_and_budget_of_its_own_checkpoint(tmp_path):

@@ -9,13 +9,13 @@ default. `Manifest.hash()` is the sha256 of the canonical JSON of the parsed val
 from __future__ import annotations
 
 import dataclasses
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from srwm.confio import build_dataclass, config_hash, read_toml
 from srwm.datasets.schema import CAMERA_KEYS, CONTROL_HZ, DEFAULT_NEGATIVE_TYPES, NEGATIVE_TYPES, SCHEMA_VERSION, SOURCES
 from srwm.labeling.handover import HANDOVER_TRIGGERS
+from srwm.records.calibration import CalibrationError, read_calibration
 
 
 class ManifestError(ValueError):
@@ -401,27 +401,20 @@ def _validate_policy_calibration(m: Manifest, p: PolicyRolloutConfig, bad) -> No
         bad(f"policy_rollout.rule {p.rule!r} needs policy_rollout.calibration (a calibration JSON from "
             "`srwm-eval calibrate`) and policy_rollout.calibration_generator (the generator name in it)")
         return
-    path = Path(m.resolve(p.calibration))
-    try:
-        cal = json.loads(path.read_text())
-    except FileNotFoundError:
-        bad(f"policy_rollout.calibration: not found: {path}")
+    try:  # the file's own admissibility (sampled validation placements), as the evaluator reads it
+        cal = read_calibration(m.resolve(p.calibration))
+    except CalibrationError as e:
+        bad(f"policy_rollout.calibration: {e}")
         return
-    except json.JSONDecodeError as e:
-        bad(f"policy_rollout.calibration: {path} is not valid JSON: {e}")
-        return
-    if (cal.get("split"), cal.get("placement")) != ("val", "sampled"):
-        bad(f"policy_rollout.calibration: {path} was made on split={cal.get('split')!r} "
-            f"placement={cal.get('placement')!r}; only sampled validation placements calibrate")
-    if cal.get("K") != p.K:
-        bad(f"policy_rollout.calibration: {path} was calibrated with K={cal.get('K')}, the policy rollout has K={p.K}")
+    if cal.K != p.K:
+        bad(f"policy_rollout.calibration: {cal.path} was calibrated with K={cal.K}, the policy rollout has K={p.K}")
     suites = {t.suite for t in m.tasks}
-    if cal.get("suite") not in suites:
-        bad(f"policy_rollout.calibration: {path} is of suite {cal.get('suite')!r}, the manifest's tasks are "
+    if cal.suite not in suites:
+        bad(f"policy_rollout.calibration: {cal.path} is of suite {cal.suite!r}, the manifest's tasks are "
             f"{sorted(suites)}")
-    if p.calibration_generator not in cal.get("generators", {}):
-        bad(f"policy_rollout.calibration_generator {p.calibration_generator!r} is not in {path} "
-            f"(it has {sorted(cal.get('generators', {}))})")
+    if p.calibration_generator not in cal.generators:
+        bad(f"policy_rollout.calibration_generator {p.calibration_generator!r} is not in {cal.path} "
+            f"(it has {sorted(cal.generators)})")
 
 
 def load_manifest(path: str | Path) -> Manifest:

@@ -17,13 +17,13 @@ LIBERO env uses 280 for libero_spatial. Which one a run used is in every record.
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from srwm.atomic import atomic_write_text
 from srwm.confio import build_dataclass, config_hash, read_toml
+from srwm.records.calibration import (Calibration, CalibrationError, GeneratorCalibration, read_calibration,
+                                      write_calibration)
 from srwm.records.outcomes import MASK_CONDITIONS, RULES  # the record schema names the rules
 
 #: control steps after the wait steps (OpenVLA / openpi LIBERO evaluation)
@@ -248,58 +248,14 @@ def load_run_config(path: str | Path) -> RunConfig:
 
 # -------------------------------------------------------------------------------- calibration
 
-@dataclass(frozen=True)
-class GeneratorCalibration:
-    best_fixed_id: int
-    eta: float
-    max_generation_calls: int  # per replan, every FM chunk counted (first-pass K included)
-    checkpoint_sha256: str
-    validation_success: tuple[float, ...] = ()  # per fixed stream k, on the validation placements
-    #: fraction of the selector's validation replans whose chosen chunk passes acceptance under this eta
-    #: (score >= eta and no predicted violation): the repair rules resample at the other replans, and fall
-    #: back where the budget finds no passing chunk. None in calibrations made before it
-    validation_acceptance: float | None = None
-    validation_no_violation: float | None = None  # ... of those replans with no predicted violation
-
-
-@dataclass(frozen=True)
-class Calibration:
-    """Values chosen on validation episodes started from sampled placements (never test inits)."""
-
-    run: str
-    split: str  # must be "val"
-    placement: str  # must be "sampled"
-    suite: str
-    tasks: tuple[int, ...]
-    placement_seeds: tuple[int, ...]
-    min_distance_to_official: float  # smallest state distance of a placement to any official init
-    generators: dict[str, GeneratorCalibration]
-    K: int
-    path: str = ""
-
-
 def load_calibration(path: str | Path, run: RunConfig | None = None) -> Calibration:
-    """Read a calibration JSON; refuse one not made on sampled validation placements."""
+    """Read a calibration JSON (``records.calibration.read_calibration``: sampled validation placements only);
+    with `run`, refuse one of another suite or K, or one that does not calibrate each of its checkpoints."""
     file = str(path)
     try:
-        d = json.loads(Path(path).read_text())
-    except FileNotFoundError:
-        raise RunConfigError(f"{file}: calibration file not found (make it with `srwm-eval calibrate RUN.toml`)") \
-            from None
-    except json.JSONDecodeError as e:
-        raise RunConfigError(f"{file}: not valid JSON: {e}") from None
-    try:
-        gens = {k: GeneratorCalibration(**{**v, "validation_success": tuple(v.get("validation_success", ()))})
-                for k, v in d.pop("generators").items()}
-        cal = Calibration(**{**d, "tasks": tuple(d["tasks"]), "placement_seeds": tuple(d["placement_seeds"]),
-                             "generators": gens, "path": file})
-    except (KeyError, TypeError) as e:
-        raise RunConfigError(f"{file}: malformed calibration: {e}") from None
-    if cal.split != "val" or cal.placement != "sampled":
-        raise RunConfigError(f"{file}: calibration was made on split={cal.split!r} placement={cal.placement!r}; "
-                             "only validation episodes from sampled placements may calibrate a test run")
-    if not cal.min_distance_to_official > 1e-6:
-        raise RunConfigError(f"{file}: a calibration placement coincides with an official (test) init state")
+        cal = read_calibration(path)
+    except CalibrationError as e:
+        raise RunConfigError(str(e)) from None
     if run is not None:
         if cal.suite != run.suite:
             raise RunConfigError(f"{file}: calibrated on suite {cal.suite!r}, run {run.path} is {run.suite!r}")
@@ -309,12 +265,6 @@ def load_calibration(path: str | Path, run: RunConfig | None = None) -> Calibrat
             if (ck.calibration or ck.name) not in cal.generators:
                 raise RunConfigError(f"{file}: no calibration for checkpoint {ck.name!r}")
     return cal
-
-
-def write_calibration(cal: Calibration, path: str | Path) -> None:
-    d = dataclasses.asdict(cal)
-    d.pop("path")
-    atomic_write_text(path, json.dumps(d, indent=1, sort_keys=True))
 
 
 __all__ = ["CALIBRATED_RULES", "STEP_LIMITS", "STEP_LIMIT_SOURCE", "WAIT_STEPS", "RULES", "MASK_CONDITIONS", "FALLBACKS",
