@@ -10,7 +10,7 @@ from srwm.records import outcomes as R
 from srwm.eval.diagnostics import effective_count
 from srwm.eval.protocol import RunConfigError, load_calibration, load_run_config
 from srwm.eval.rules import (Candidate, Rule, best_fixed_from_validation, decide, eta_from_validation,
-                             expand_rules, first_pass, noise_seed, oracle_at_k)
+                             expand_rules, first_pass, noise_seed, oracle_at_k, rule_eta)
 
 J = 4
 
@@ -284,3 +284,12 @@ def test_calibrations_made_before_the_acceptance_rate_still_load_and_new_ones_ro
     write_calibration(dataclasses.replace(cal, generators={"srwm": g}), tmp_path / "c.json")
     back = load_calibration(tmp_path / "c.json").generators["srwm"]
     assert (back.validation_acceptance, back.validation_no_violation) == (0.33, 0.5)
+
+
+def test_only_the_rules_that_score_and_replan_run_with_the_calibrated_eta():
+    from srwm.records.outcomes import RULES
+
+    for r in ("selector", "full_resampling", "suffix_repair"):
+        assert rule_eta(r, 0.25) == 0.25
+    for r in set(RULES) - {"selector", "full_resampling", "suffix_repair"}:
+        assert rule_eta(r, 0.25) == float("-inf")  # every chunk accepted: no resampling, no safe-stop on score

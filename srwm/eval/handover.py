@@ -73,7 +73,7 @@ class PolicyDriver:
         `task`: the build's TaskJob (suite, task id, benchmark language), `job`: the EpisodeJob."""
         from srwm.eval.observe import Observer
         from srwm.eval.rollout import RolloutSettings, TaskEnv, run_rollout
-        from srwm.eval.rules import REPLAN_RULES
+        from srwm.eval.rules import rule_eta
         from srwm.labeling.sim.env import unwrap_env
 
         gen = self.generator()
@@ -84,7 +84,7 @@ class PolicyDriver:
                      np.zeros((0, S)), observer)
         st = RolloutSettings(K=self.K, prefix_steps=self.prefix_steps, step_limit=int(max_steps), wait_steps=0,
                              flow_steps=self.flow_steps, noise_scale=self.noise_scale, noise_seed=self.noise_seed,
-                             eta=self.eta if self.rule in REPLAN_RULES else float("-inf"),
+                             eta=rule_eta(self.rule, self.eta),
                              max_calls=self.max_calls)
         res = run_rollout(te, gen, self.rule_of(), None, int(job.placement_seed), int(job.seed), st,
                           placement_seed=int(job.placement_seed), reset=False, stop=stop)

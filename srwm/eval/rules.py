@@ -32,6 +32,12 @@ import numpy as np
 REPLAN_RULES = ("selector", "full_resampling", "suffix_repair")
 
 
+def rule_eta(rule: str, eta: float) -> float:
+    """The acceptance threshold a rollout under `rule` runs with: the calibrated eta for the rules that score
+    and replan (REPLAN_RULES), -inf (every chunk accepted) for the others."""
+    return eta if rule in REPLAN_RULES else float("-inf")
+
+
 def noise_seed(base: int, task: int, init: int, env_seed: int, replan: int, k: int) -> int:
     """Recorded FM noise seed of candidate k at replan r (k >= K: resample / repair calls). 63-bit."""
     key = f"{base}/{task}/{init}/{env_seed}/{replan}/{k}".encode()
@@ -200,5 +206,5 @@ def eta_from_validation(best_scores, quantile: float) -> float:
     return float(np.quantile(s, quantile))
 
 
-__all__ = ["REPLAN_RULES", "noise_seed", "rule_rng", "Rule", "expand_rules", "first_pass", "Candidate",
-           "Decision", "accepts", "decide", "oracle_at_k", "best_fixed_from_validation", "eta_from_validation"]
+__all__ = ["REPLAN_RULES", "rule_eta", "noise_seed", "rule_rng", "Rule", "expand_rules", "first_pass",
+           "Candidate", "Decision", "accepts", "decide", "oracle_at_k", "best_fixed_from_validation", "eta_from_validation"]

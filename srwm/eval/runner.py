@@ -28,7 +28,7 @@ import numpy as np
 from srwm.atomic import atomic_path
 from srwm.records import outcomes as R
 from srwm.eval.protocol import RunConfig, load_calibration
-from srwm.eval.rules import REPLAN_RULES, Rule, expand_rules
+from srwm.eval.rules import Rule, expand_rules, rule_eta
 from srwm.timebase import TimeBase
 
 RUNS_SUBDIR, LOGS_SUBDIR, VIDEOS_SUBDIR = "rollouts", "logs", "videos"
@@ -155,7 +155,7 @@ def run_group(args) -> list[str]:
             st = RolloutSettings(K=d.K, prefix_steps=gen.prefix_steps or d.prefix_steps, step_limit=cfg.step_limit,
                                  wait_steps=p.wait_steps, flow_steps=d.flow_steps, noise_seed=d.noise_seed,
                                  noise_scale=d.noise_scale,
-                                 eta=s["eta"] if job.rule.name in REPLAN_RULES else float("-inf"),
+                                 eta=rule_eta(job.rule.name, s["eta"]),
                                  max_calls=s["max_calls"], fallback=d.fallback, delta_dup=d.delta_dup,
                                  gripper=p.gripper, gripper_threshold=p.gripper_threshold,
                                  temporal_ensemble=d.temporal_ensemble, ensemble_m=d.ensemble_m)
