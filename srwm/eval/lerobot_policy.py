@@ -82,6 +82,10 @@ class LeRobotModel:
     def eval(self):
         return self
 
+    def begin(self, suite: str, task: int, language: str, placement_seed: int | None) -> None:
+        """A rollout starts (``Generator.on_rollout``): its task's language is the policy's `task` input."""
+        self.language = language
+
     def encode(self, inputs):
         """ModelInputs (images (1, T, V, 3, S, S) uint8, state (1, T, 8); T = n_obs_steps) -> the policy's
         batch, normalised by its preprocessor."""

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import hashlib
 from dataclasses import dataclass, field
+from typing import Callable
 
 
 @dataclass
@@ -26,6 +27,16 @@ class Generator:
     norm_stats: dict | None
     info: dict = field(default_factory=dict)
     replay: object | None = None  # eval.replay.ReplayModel: told each rollout's start and every replan's step
+    #: told each rollout's (suite, task, language, placement seed) before its first replan: a LeRobot policy
+    #: reads the task's language as its `task` input (``eval.lerobot_policy.LeRobotModel.begin``)
+    on_rollout: Callable[[str, int, str, int | None], None] | None = None
+
+    def begin_rollout(self, suite: str, task: int, language: str, placement_seed: int | None) -> None:
+        """A rollout starts (``eval.rollout.run_rollout``, before its wait steps): tell the hooks."""
+        if self.replay is not None:  # a dataset replay: the episode built under this placement
+            self.replay.begin(suite, task, placement_seed)
+        if self.on_rollout is not None:
+            self.on_rollout(suite, task, language, placement_seed)
 
     @property
     def sha256(self) -> str:
@@ -90,7 +101,7 @@ def load_generator(path: str, device: str = "cpu", cameras: tuple[str, ...] = ("
 
         pdir, _, selection = found
         model, cfg, variant, info = open_lerobot(pdir, selection, cameras, fps, device)
-        return Generator(model, cfg, variant, libero_vocabulary(), None, info)
+        return Generator(model, cfg, variant, libero_vocabulary(), None, info, on_rollout=model.begin)
     from srwm.model.pretrained import load_policy  # contract 3
 
     lp = load_policy(path)

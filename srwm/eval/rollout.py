@@ -260,10 +260,7 @@ def run_rollout(task_env: TaskEnv, gen, rule: Rule, init_state: np.ndarray | Non
         reset_to(env, init_state, settle=0, reset=True, seed=env_seed)
     start_state = flat_state(env)
     physics += time.perf_counter() - t0
-    if gen.replay is not None:  # a dataset replay: the episode built under this placement
-        gen.replay.begin(task_env.suite, task_env.task, placement_seed)
-    if hasattr(replanner.model, "language"):  # a LeRobot policy reads the task language as its `task`
-        replanner.model.language = task_env.language
+    gen.begin_rollout(task_env.suite, task_env.task, task_env.language, placement_seed)
     for w in range(settings.wait_steps if reset else 0):  # the no-op wait (the dataset's episodes start after the same settle)
         tp = time.perf_counter()
         env.step(NOOP_ACTION)
