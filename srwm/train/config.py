@@ -120,6 +120,11 @@ class TrainConfig:
     #: train and validate with every image zeroed: the blind shortcut baseline beside a ranking figure
     #: (issue 23; it ranks from actions, state and instruction alone). Not for closed-loop evaluation
     blind_images: bool = False
+    #: a trained checkpoint (a run dir: its selection.json's step; or a pretrained_model dir) whose weights
+    #: and normalisation start this run instead of a random init: a data-aggregation round fine-tunes the
+    #: previous round's policy on the aggregate (issue 22). Same model preset and variant. "" = from scratch
+    #: (the paper's); a resumed run continues from its own last checkpoint either way
+    init_from: str = ""
     acceptance: AcceptanceConfig = field(default_factory=AcceptanceConfig)
 
     def __post_init__(self):
@@ -159,6 +164,8 @@ class TrainConfig:
         d["betas"] = list(self.betas)
         if not self.blind_images:  # configs from before the option hash (and resume) as they did
             d.pop("blind_images")
+        if not self.init_from:  # likewise
+            d.pop("init_from")
         return d
 
     def lr_factor(self, step: int) -> float:

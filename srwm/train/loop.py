@@ -153,6 +153,9 @@ class Trainer:
         torch.manual_seed(cfg.seed)  # identical initial weights on every rank
         model = build_model(model_cfg, cfg.variant)
         model.set_norm_stats(self.data.norm_stats)
+        self.norm_stats, init = self.data.norm_stats, None
+        if cfg.init_from:  # its weights and normalisation buffers; the saved config.json then says them too
+            self.norm_stats, init = initial_weights(cfg, model_cfg, self.data.vocabulary, model)
         model.to(self.device)
         opt = make_optimizer(model, cfg)
         self.sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_lambda(cfg))
@@ -168,7 +171,7 @@ class Trainer:
         self.raw = acc.unwrap_model(self.model)
         self.role_names = getattr(self.raw, "role_names", None)
         self.extra = {"data_manifest_hashes": data_manifest_hashes(cfg.data), "train_config_sha256": cfg.sha256(),
-                      "train_config": cfg.to_dict(), "table4": cfg.table4}
+                      "train_config": cfg.to_dict(), "table4": cfg.table4, **({"init_from": init} if init else {})}
         self.t0, self.status = time.monotonic(), "finished"
         self.last_plot = float("-inf")  # when curves.png was last drawn (the first validation draws it)
         self.bar = tqdm(total=cfg.max_steps, initial=self.step, disable=not self.main, dynamic_ncols=True,
@@ -198,7 +201,7 @@ class Trainer:
         if self.main:
             d, cfg = self.data, self.cfg
             self.last_ckpt = ck.save_checkpoint(
-                self.run_dir, self.step, self.raw, cfg.variant, d.vocabulary, d.norm_stats,
+                self.run_dir, self.step, self.raw, cfg.variant, d.vocabulary, self.norm_stats,
                 {**self.extra, "step": self.step, "tag": tag}, self.opt, self.sched, d.sampler_state(self.consumed),
                 {"epoch": d.sampler.epoch})
             _prune(self.run_dir, cfg.keep_last, self.accept, cfg.keep_every)
@@ -329,6 +332,24 @@ class Trainer:
         sel = self.accept.selected()
         return TrainResult(self.status, self.step, self.run_dir, self.last_ckpt, None if sel is None else sel.step,
                            curves, self.last_val)
+
+
+def initial_weights(cfg: TrainConfig, model_cfg, vocabulary, model) -> tuple[dict, dict]:
+    """Load ``cfg.init_from``'s weights (normalisation buffers included) into ``model`` -> (its norm stats,
+    {path, step, checkpoint_sha256} for the run's provenance). ValueError naming the checkpoint when it is
+    another variant, model config or instruction vocabulary than this run's."""
+    from srwm.model.pretrained import load_policy
+
+    lp = load_policy(cfg.init_from)
+    where = lp.info["path"]
+    if lp.variant != cfg.variant:
+        raise ValueError(f"init_from {where}: a {lp.variant!r} checkpoint, this run trains {cfg.variant!r}")
+    if lp.config != model_cfg:
+        raise ValueError(f"init_from {where}: its model config differs from the {cfg.model!r} preset this run trains")
+    if tuple(lp.vocabulary.words) != tuple(vocabulary.words):
+        raise ValueError(f"init_from {where}: its instruction vocabulary differs from this run's data")
+    model.load_state_dict(lp.model.state_dict())
+    return lp.norm_stats, {"path": where, "step": lp.info.get("step"), "checkpoint_sha256": lp.info["checkpoint_sha256"]}
 
 
 def train(cfg: TrainConfig, run_dir: str | Path, resume: bool = False, log=print) -> TrainResult:
