@@ -41,8 +41,9 @@ def test_a_policy_rollout_manifest_loads_and_hashes_its_table(tmp_path):
 
 
 @pytest.mark.parametrize("path", sorted((ROOT / "data_manifests").glob("*.toml")), ids=lambda p: p.stem)
-def test_registered_manifests_hash_without_the_policy_table(path):
-    assert "policy_rollout" not in load_manifest(path).to_dict()
+def test_registered_manifests_hash_without_the_policy_table_unless_they_set_one(path):
+    """Manifests registered before [policy_rollout] keep their hashes; one that sets it (a DAgger round) hashes it."""
+    assert ("policy_rollout" in load_manifest(path).to_dict()) == ("\n[policy_rollout]" in path.read_text())
 
 
 @pytest.mark.parametrize("edit, msg", [
